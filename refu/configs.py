@@ -1,0 +1,166 @@
+"""Presets ``paper``, ``demo`` and ``test``: plain typed values bundling every component's configuration
+(the implicit field, the volume renderer, input sizes, the camera template) with the initial stage's
+training numbers, so a run, a checkpoint and a test name one preset and agree on all of it.
+
+``paper`` is the paper's setting (section 4.1, supplementary A.1): 512^2 images, the PIFu hourglass
+(256 x 128^2 features), PaMIR's volume encoder (128^3 -> 32 x 32^3), MLP (1024, 512, 256, 128), 48 samples
+per ray, batch 3, 5000 + 5000 points, 1000 rays, Adam 2e-4 (0.9, 0.999), 200k iterations. The paper gives
+no loss weights; every term of L_R and L_vol is weighted 1.0 here. ``demo`` is sized to train the
+initial stage on a 2-core CPU in about an hour: 256^2 images, one 64-channel hourglass stack
+(64 x 64^2), 64^3 -> 16 x 16^3, MLP (256, 128, 64, 32), 32 samples per ray, batch 1 and the paper's point
+and ray counts, 4000 iterations. ``test`` is tiny (64^2 images, 32^3 volume) for the test suite. The
+camera template is the data side's default: perspective, 10 units from the origin, half-extent 1 (the
+image spans the box on the plane through the origin).
+
+Measured on this 2-core CPU (float32, one subject, model only: no data loading, which shares the cores):
+``demo`` encodes in 0.07 s, answers ~200k points/s under ``no_grad`` and takes 0.79 s per training step
+(encode, 5000 + 5000 points, 1000 rays x 32 samples, backward and Adam), so its 4000 iterations take
+~53 min plus data loading. ``paper`` encodes in 3.2 s, answers ~24k points/s and takes ~30 s per
+single-subject step (~90 s at batch 3): it is a GPU setting.
+
+Presets round-trip through ``dataclasses.asdict`` (and JSON): :meth:`Preset.from_dict` rebuilds one,
+so a checkpoint stores ``asdict(preset)`` and loads it without pickling.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from refu.cameras import Camera
+from refu.data.dataset import SampleConfig
+from refu.data.dataset import Stage as DataStage
+from refu.fields import FieldConfig, Stage
+from refu.rendering.volume import VolumeRendererConfig
+from refu.serialization import config_from_dict
+
+PresetName = Literal["paper", "demo", "test"]
+PRESET_NAMES: tuple[PresetName, ...] = ("paper", "demo", "test")
+
+@dataclass(frozen=True)
+class FieldTrainingConfig:
+    """Training numbers of an implicit-field stage (paper 4.1; the fusion stage differs in batch size)."""
+
+    batch_size: int = 3
+    """Subjects per step (paper: 3 in the initial stage)."""
+    n_occupancy: int = 5000
+    """Occupancy query points per subject (L_R's alpha term)."""
+    n_color: int = 5000
+    """Near-surface colour query points per subject (L_R's c and c' terms)."""
+    n_rays: int = 1000
+    """Rays from one random view per subject (L_vol)."""
+    lr: float = 2e-4
+    """Adam learning rate."""
+    betas: tuple[float, float] = (0.9, 0.999)
+    """Adam (beta_1, beta_2)."""
+    iterations: int = 200_000
+    """Optimiser steps."""
+    weight_occupancy: float = 1.0
+    """Weight of L_R's occupancy MSE (paper: none given, 1.0)."""
+    weight_color: float = 1.0
+    """Weight of L_R's L1 on the predicted colour c."""
+    weight_color_composited: float = 1.0
+    """Weight of L_R's L1 on the gamma-composited colour c'."""
+    weight_volume: float = 1.0
+    """Weight of L_vol's L1 on the volume-rendered c (0 gives the 3D-only, PaMIR-like baseline)."""
+    weight_volume_composited: float = 1.0
+    """Weight of L_vol's L1 on the volume-rendered c'."""
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "iterations"):
+            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        for name in ("n_occupancy", "n_color", "n_rays"):
+            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 0:
+                raise ValueError(f"{name} must be a non-negative integer, got {getattr(self, name)!r}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be positive, got {self.lr}")
+        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ValueError(f"betas must be two values in [0, 1), got {self.betas!r}")
+        object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
+        weights = [f.name for f in dataclasses.fields(self) if f.name.startswith("weight_")]
+        if any(getattr(self, w) < 0 for w in weights):
+            raise ValueError(f"loss weights must be non-negative, got {[getattr(self, w) for w in weights]}")
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Every component's configuration for one named setting."""
+
+    name: PresetName
+    """Which preset this is (recorded with checkpoints)."""
+    field: FieldConfig
+    """The implicit field of the initial stage (the fusion stage uses ``field_config("fusion")``)."""
+    renderer: VolumeRendererConfig
+    """Volume renderer for L_vol and the coarse back view (samples per ray, chunking, background)."""
+    image_size: int
+    """Side of the square source/back/ray-view images in pixels (= the hourglass's input size)."""
+    body_resolution: int
+    """Side of the body occupancy volume V_O (= the volume encoder's input size)."""
+    camera: Camera
+    """Camera template at yaw 0, pitch 0 and ``image_size`` resolution (model, distance, half-extent)."""
+    initial: FieldTrainingConfig
+    """Initial-stage training numbers."""
+
+    def __post_init__(self) -> None:
+        if self.name not in PRESET_NAMES:
+            raise ValueError(f"name must be one of {PRESET_NAMES}, got {self.name!r}")
+        if self.field.stage != "initial":
+            raise ValueError(f"field must be the initial-stage config, got stage {self.field.stage!r}")
+        hg, vol = self.field.hourglass, self.field.volume
+        if self.image_size != hg.input_size or self.image_size % hg.size_multiple:
+            raise ValueError(f"image_size {self.image_size} must equal field.hourglass.input_size {hg.input_size} "
+                             f"(a multiple of {hg.size_multiple})")
+        if self.body_resolution != vol.input_size:
+            raise ValueError(f"body_resolution {self.body_resolution} must equal field.volume.input_size "
+                             f"{vol.input_size}")
+        if self.camera.resolution != self.image_size or self.camera.yaw != 0.0 or self.camera.pitch != 0.0:
+            raise ValueError(f"camera must be a yaw-0, pitch-0 template at resolution {self.image_size}, got "
+                             f"{self.camera}")
+
+    def field_config(self, stage: Stage = "initial") -> FieldConfig:
+        """The field of ``stage``: the initial one, or the same architecture as the fusion field."""
+        return self.field.with_stage(stage)
+
+    def sample_config(self, stage: DataStage = "initial") -> SampleConfig:
+        """The data side's per-sample configuration matching this preset (sizes, camera, point/ray counts)."""
+        return SampleConfig(stage=stage, image_size=self.image_size, camera=self.camera,
+                            n_occupancy=self.initial.n_occupancy, n_color=self.initial.n_color,
+                            n_rays=self.initial.n_rays, body_resolution=self.body_resolution)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Preset:
+        """Inverse of ``dataclasses.asdict`` (lists from JSON become tuples); unknown keys are errors."""
+        return config_from_dict(cls, data)
+
+
+def paper() -> Preset:
+    """The paper's setting (section 4.1, supplementary A.1)."""
+    return Preset(name="paper", field=FieldConfig.paper(), renderer=VolumeRendererConfig.paper(),
+                  image_size=512, body_resolution=128, camera=Camera(resolution=512),
+                  initial=FieldTrainingConfig(batch_size=3))
+
+
+def demo() -> Preset:
+    """Trains on a 2-core CPU in about an hour: the nets' demo sizes, batch 1, paper point/ray counts."""
+    return Preset(name="demo", field=FieldConfig.demo(), renderer=VolumeRendererConfig.demo(),
+                  image_size=256, body_resolution=64, camera=Camera(resolution=256),
+                  initial=FieldTrainingConfig(batch_size=1, iterations=4000))
+
+
+def test() -> Preset:
+    """Tiny sizes for the test suite: 64^2 images, 32^3 volume, 512 + 256 points, 128 rays, batch 2."""
+    return Preset(name="test", field=FieldConfig.test(), renderer=VolumeRendererConfig.test(),
+                  image_size=64, body_resolution=32, camera=Camera(resolution=64),
+                  initial=FieldTrainingConfig(batch_size=2, n_occupancy=512, n_color=256, n_rays=128,
+                                              iterations=4))
+
+
+def preset(name: PresetName) -> Preset:
+    """The preset called ``name``."""
+    builders = {"paper": paper, "demo": demo, "test": test}
+    if name not in builders:
+        raise ValueError(f"preset name must be one of {PRESET_NAMES}, got {name!r}")
+    return builders[name]()

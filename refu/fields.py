@@ -1,0 +1,441 @@
+"""ImplicitField: ReFu's occupancy and texture field G(p, C(p)) = (alpha, c, gamma) of the initial stage
+(paper 3.2) and the fusion stage (3.3.2), as one object that encodes its condition once and then answers
+point queries in chunks, so training, volume rendering, mesh extraction and the viewer all use it alike.
+
+``encode`` runs the encoders once per subject: E_I (stacked hourglass) on the source image, E_V (3D CNN)
+on the body occupancy V_O, and, in the fusion stage, a second hourglass on the back view; the result is
+a frozen :class:`FieldCondition`. ``query`` then evaluates any number of world points: it projects them
+with the source camera, pi(p) (``Camera.project``, image coordinates x right, y down), samples
+S(F_I, pi(p)), S(F_V, p) and the positional encoding of p, runs the MLP G and decodes and composites its
+outputs (``refu.nets.implicit_mlp``) into a frozen :class:`FieldOutputs`. ``query_fn`` wraps a condition
+into the ``PointQuery`` callable of ``refu.rendering.volume``. Everything is in the world frame of
+``refu.cameras`` (box [-1, 1]^3, +Y up, the source camera on +Z); images are sRGB in [0, 1] and are
+normalised inside the field (``FieldConfig.image_mean``/``image_std``), so callers never do it.
+
+Fusion stage, one encoder or two: the back view gets its OWN hourglass (same architecture, separate
+weights, ``ImplicitField.back_image_encoder``). The paper's condition (eq. 12) names a feature map
+F_{I_trg} beside F_I and says the fusion network is otherwise that of the initial stage; it does not say
+the two share weights, and the inputs differ in kind: at inference I_trg is the refinement generator's
+output (trained against ground-truth back renders) while I is a photograph, and the back features must
+describe the surface facing away from the source camera. Separate weights let each encoder specialise
+(and let the back encoder start from the initial stage's E_I); they cost parameters (14.4 M more in the
+``paper`` preset, 0.29 M in ``demo``), not compute, since each image goes through one hourglass either
+way. The back view is sampled at its own camera's projection pi_trg(p) (eq. 12 and 13 write pi(p) for
+both views, which can only mean each image's own camera).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import nn
+
+from refu.cameras import Camera
+from refu.nets.encoding import PositionalEncodingConfig, positional_encoding
+from refu.nets.hourglass import HourglassConfig, StackedHourglass
+from refu.nets.implicit_mlp import (Activation, ImplicitMLP, ImplicitMLPConfig, composite_fusion,
+                                    composite_initial, condition_features, decode_fusion, decode_initial,
+                                    num_outputs)
+from refu.nets.sampling import sample_image, sample_volume
+from refu.nets.volume_encoder import VolumeEncoder, VolumeEncoderConfig
+
+Stage = Literal["initial", "fusion"]
+
+BOX_BOUND = 1.0
+"""Half-size of the world box [-1, 1]^3 that V_O and F_V cover (``refu.cameras``)."""
+
+
+@dataclass(frozen=True)
+class FieldConfig:
+    """Architecture and query options of :class:`ImplicitField` (encoders, MLP, chunking, normalisation)."""
+
+    stage: Stage = "initial"
+    """``initial`` (source image + body, 5 outputs) or ``fusion`` (adds the back view, 7 outputs)."""
+    hourglass: HourglassConfig = HourglassConfig()
+    """Image encoder E_I (and the fusion stage's back-view encoder); ``in_channels`` must be 3."""
+    volume: VolumeEncoderConfig = VolumeEncoderConfig()
+    """Body-volume encoder E_V; ``in_channels`` must be 1 (V_O)."""
+    encoding: PositionalEncodingConfig = PositionalEncodingConfig()
+    """Positional encoding of the query point appended to the condition."""
+    mlp_hidden: tuple[int, ...] = (1024, 512, 256, 128)
+    """Hidden widths of G (the condition is fed to every hidden layer)."""
+    mlp_activation: Activation = "leaky_relu"
+    """Hidden non-linearity of G."""
+    chunk: int = 16384
+    """Query points per MLP call, summed over the batch (N is sliced into pieces of max(1, chunk // B))."""
+    image_mean: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    """Per-channel mean subtracted from the sRGB [0, 1] images before E_I."""
+    image_std: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    """Per-channel divisor applied after the mean (0.5 and 0.5 map [0, 1] to [-1, 1], as PIFu)."""
+
+    def __post_init__(self) -> None:
+        if self.stage not in ("initial", "fusion"):
+            raise ValueError(f"stage must be 'initial' or 'fusion', got {self.stage!r}")
+        if self.hourglass.in_channels != 3:
+            raise ValueError(f"hourglass.in_channels must be 3 (RGB), got {self.hourglass.in_channels}")
+        if self.volume.in_channels != 1:
+            raise ValueError(f"volume.in_channels must be 1 (the body occupancy), got {self.volume.in_channels}")
+        if self.chunk < 1:
+            raise ValueError(f"chunk must be positive, got {self.chunk}")
+        if len(self.image_mean) != 3 or len(self.image_std) != 3 or min(self.image_std) <= 0:
+            raise ValueError(f"image_mean and image_std need 3 entries, std positive; got "
+                             f"{self.image_mean}, {self.image_std}")
+        object.__setattr__(self, "mlp_hidden", tuple(int(w) for w in self.mlp_hidden))
+        _ = self.mlp  # builds G's config now, so bad widths or activations fail here
+
+    @property
+    def num_images(self) -> int:
+        """Images whose pixel-aligned features enter C(p): 1 (initial) or 2 (fusion: source and back)."""
+        return 1 if self.stage == "initial" else 2
+
+    @property
+    def mlp(self) -> ImplicitMLPConfig:
+        """Configuration of G, with ``in_features`` the width of the condition this field assembles."""
+        width = condition_features(image_channels=self.hourglass.out_channels,
+                                   volume_channels=self.volume.out_channels, encoding=self.encoding,
+                                   num_images=self.num_images)
+        return ImplicitMLPConfig(in_features=width, hidden=self.mlp_hidden, out_features=num_outputs(self.stage),
+                                 activation=self.mlp_activation)
+
+    def with_stage(self, stage: Stage) -> FieldConfig:
+        """The same architecture for another stage (the fusion field of an initial-stage preset)."""
+        return dataclasses.replace(self, stage=stage)
+
+    @classmethod
+    def paper(cls, *, stage: Stage = "initial") -> FieldConfig:
+        """Paper sizes: 512^2 -> 256 x 128^2, 128^3 -> 32 x 32^3, PE F = 10, MLP (1024, 512, 256, 128)."""
+        return cls(stage=stage, hourglass=HourglassConfig.paper(), volume=VolumeEncoderConfig.paper(),
+                   encoding=PositionalEncodingConfig.paper(), mlp_hidden=(1024, 512, 256, 128))
+
+    @classmethod
+    def demo(cls, *, stage: Stage = "initial") -> FieldConfig:
+        """CPU demo: 256^2 -> 64 x 64^2 (one stack), 64^3 -> 16 x 16^3, PE F = 6, MLP (256, 128, 64, 32)."""
+        return cls(stage=stage, hourglass=HourglassConfig.demo(), volume=VolumeEncoderConfig.demo(),
+                   encoding=PositionalEncodingConfig.demo(), mlp_hidden=(256, 128, 64, 32))
+
+    @classmethod
+    def test(cls, *, stage: Stage = "initial") -> FieldConfig:
+        """Tests: 64^2 -> 8 x 16^2 (two stacks), 32^3 -> 8 x 8^3, PE F = 2, MLP (16, 8), 256-point chunks."""
+        return cls(stage=stage, hourglass=dataclasses.replace(HourglassConfig.test(), input_size=64),
+                   volume=dataclasses.replace(VolumeEncoderConfig.test(), input_size=32),
+                   encoding=PositionalEncodingConfig.test(), mlp_hidden=(16, 8), chunk=256)
+
+
+# ------------------------------------------------------------------------------------ pure helpers
+def normalise_image(image: torch.Tensor, mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:
+    """``(B, 3, H, W)`` sRGB [0, 1] -> ``(image - mean) / std`` per channel (same dtype/device)."""
+    m = image.new_tensor(tuple(mean))[:, None, None]
+    s = image.new_tensor(tuple(std))[:, None, None]
+    return (image - m) / s
+
+
+def project_points(cameras: Sequence[Camera], points: torch.Tensor) -> torch.Tensor:
+    """pi(p) per subject: ``points (B, N, 3)`` world, one camera per subject -> ``(B, N, 2)`` normalised
+    image coordinates (x right, y down; [-1, 1] inside the image). One batched projection when all the
+    cameras are equal."""
+    if len(cameras) != points.shape[0]:
+        raise ValueError(f"need one camera per subject ({points.shape[0]}), got {len(cameras)}")
+    if all(c == cameras[0] for c in cameras):
+        return cameras[0].project(points)[0]
+    return torch.stack([cam.project(points[b])[0] for b, cam in enumerate(cameras)])
+
+
+def _pixel_major(features: Sequence[torch.Tensor]) -> tuple[torch.Tensor, ...]:
+    """Feature maps in channels-last memory order (same values and shape): ``grid_sample`` then reads a
+    pixel's channels contiguously, measured ~4x faster forward and ~1.5x forward + backward for the paper's
+    256 x 128^2 map on this CPU (F_V, 32 x 32^3, gains little and stays as it is)."""
+    return tuple(f.contiguous(memory_format=torch.channels_last) for f in features)
+
+
+def _as_cameras(name: str, camera: Camera | Sequence[Camera], batch: int) -> tuple[Camera, ...]:
+    if isinstance(camera, Camera):
+        return (camera,) * batch
+    cams = tuple(camera) if isinstance(camera, Sequence) else ()
+    if len(cams) != batch or not all(isinstance(c, Camera) for c in cams):
+        raise ValueError(f"{name} must be a Camera or a sequence of {batch} Cameras (one per subject), got "
+                         f"{len(cams)} item(s) of types {sorted({type(c).__name__ for c in cams})}")
+    return cams
+
+
+def _check_image(name: str, image: torch.Tensor, config: HourglassConfig, batch: int | None = None) -> None:
+    if not isinstance(image, torch.Tensor) or image.ndim != 4 or image.shape[1] != 3:
+        shape = tuple(image.shape) if isinstance(image, torch.Tensor) else type(image).__name__
+        raise ValueError(f"{name} must be a (B, 3, H, W) sRGB tensor, got {shape}")
+    if not image.is_floating_point():
+        raise ValueError(f"{name} must be floating point sRGB in [0, 1], got {image.dtype}")
+    m = config.size_multiple
+    if image.shape[2] % m or image.shape[3] % m:
+        raise ValueError(f"{name} height and width must be multiples of {m} (the hourglass), got "
+                         f"{tuple(image.shape[2:])}")
+    if batch is not None and image.shape[0] != batch:
+        raise ValueError(f"{name} must have batch size {batch} (the source image's), got {image.shape[0]}")
+
+
+# ----------------------------------------------------------------------------------- boundaries
+@dataclass(frozen=True, eq=False)
+class FieldCondition:
+    """The encoded condition of ``B`` subjects (what ``encode`` computes once and ``query`` reuses)."""
+
+    image_features: tuple[torch.Tensor, ...]
+    """F_I per hourglass stack, each ``(B, C_I, H / 4, W / 4)`` (channels-last memory order); the last one
+    is used for inference, all of them for intermediate supervision."""
+    volume_features: torch.Tensor
+    """F_V ``(B, C_V, D / 4, H / 4, W / 4)`` over the box [-1, 1]^3 (``sample_volume`` order)."""
+    image: torch.Tensor
+    """``(B, 3, H, W)`` the source image I itself, sRGB [0, 1], for S(I, pi(p)) in c'."""
+    camera: tuple[Camera, ...]
+    """Source camera of each subject (length B): pi."""
+    back_features: tuple[torch.Tensor, ...] | None = None
+    """Fusion stage: F_{I_trg} per stack, shapes as ``image_features``; None in the initial stage."""
+    back_image: torch.Tensor | None = None
+    """Fusion stage: ``(B, 3, H, W)`` the back view I_trg (refined or ground truth), sRGB [0, 1]."""
+    back_camera: tuple[Camera, ...] | None = None
+    """Fusion stage: back camera of each subject (length B): pi_trg."""
+
+    def __post_init__(self) -> None:
+        B = self.image.shape[0]
+        if not self.image_features:
+            raise ValueError("image_features must hold at least one stack")
+        tensors = [("volume_features", self.volume_features),
+                   *((f"image_features[{i}]", f) for i, f in enumerate(self.image_features))]
+        if self.back_features is not None:
+            tensors += [(f"back_features[{i}]", f) for i, f in enumerate(self.back_features)]
+        if self.back_image is not None:
+            tensors.append(("back_image", self.back_image))
+        for name, t in tensors:
+            if t.shape[0] != B:
+                raise ValueError(f"{name} has batch size {t.shape[0]}, the image has {B}")
+        if len(self.camera) != B:
+            raise ValueError(f"camera must hold {B} cameras (one per subject), got {len(self.camera)}")
+        back = (self.back_features, self.back_image, self.back_camera)
+        if any(v is None for v in back) and not all(v is None for v in back):
+            raise ValueError("back_features, back_image and back_camera come together (fusion) or not at all")
+        if self.back_features is not None:
+            if len(self.back_features) != len(self.image_features):
+                raise ValueError(f"back_features has {len(self.back_features)} stacks, image_features "
+                                 f"{len(self.image_features)}")
+            if len(self.back_camera) != B:
+                raise ValueError(f"back_camera must hold {B} cameras, got {len(self.back_camera)}")
+
+    @property
+    def stage(self) -> Stage:
+        """``fusion`` when the back view is part of the condition, else ``initial``."""
+        return "initial" if self.back_features is None else "fusion"
+
+    @property
+    def batch_size(self) -> int:
+        """B, the number of subjects."""
+        return self.image.shape[0]
+
+    @property
+    def num_stacks(self) -> int:
+        """Hourglass stacks whose features are held."""
+        return len(self.image_features)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """dtype of the features (query points are cast to it)."""
+        return self.volume_features.dtype
+
+    @property
+    def device(self) -> torch.device:
+        """Device of the features."""
+        return self.volume_features.device
+
+    def select(self, index: int) -> FieldCondition:
+        """The condition of subject ``index`` alone (B = 1), e.g. to render one image."""
+        if not -self.batch_size <= index < self.batch_size:
+            raise IndexError(f"index {index} out of range for {self.batch_size} subject(s)")
+        i = index % self.batch_size
+        sl = slice(i, i + 1)
+
+        def pick(maps: tuple[torch.Tensor, ...] | None) -> tuple[torch.Tensor, ...] | None:
+            return None if maps is None else tuple(f[sl] for f in maps)
+
+        return FieldCondition(
+            image_features=pick(self.image_features), volume_features=self.volume_features[sl],
+            image=self.image[sl], camera=(self.camera[i],), back_features=pick(self.back_features),
+            back_image=None if self.back_image is None else self.back_image[sl],
+            back_camera=None if self.back_camera is None else (self.back_camera[i],))
+
+
+@dataclass(frozen=True, eq=False)
+class FieldOutputs:
+    """The field at ``N`` query points of each of ``B`` subjects; colours sRGB in [0, 1]."""
+
+    alpha: torch.Tensor
+    """``(B, N)`` occupancy probability, inside = 1 (also the volume-rendering alpha)."""
+    rgb: torch.Tensor
+    """``(B, N, 3)`` predicted colour c."""
+    gamma: torch.Tensor
+    """``(B, N, 1)`` initial stage: weight of S(I, pi(p)); ``(B, N, 3)`` fusion stage: softmax weights of
+    (source image, back image, predicted colour)."""
+    rgb_composited: torch.Tensor
+    """``(B, N, 3)`` final colour c' (gamma-composited)."""
+    source_rgb: torch.Tensor
+    """``(B, N, 3)`` S(I, pi(p)): the source image at the point's projection."""
+    uv_source: torch.Tensor
+    """``(B, N, 2)`` pi(p): normalised source-image coordinates (x right, y down), the warp's per-point value."""
+    back_rgb: torch.Tensor | None = None
+    """Fusion stage: ``(B, N, 3)`` S(I_trg, pi_trg(p)); None in the initial stage."""
+    uv_back: torch.Tensor | None = None
+    """Fusion stage: ``(B, N, 2)`` pi_trg(p), normalised back-image coordinates; None in the initial stage."""
+
+
+def _cat_outputs(parts: Sequence[FieldOutputs]) -> FieldOutputs:
+    if len(parts) == 1:
+        return parts[0]
+    values = {}
+    for f in dataclasses.fields(FieldOutputs):
+        items = [getattr(p, f.name) for p in parts]
+        values[f.name] = None if items[0] is None else torch.cat(items, dim=1)
+    return FieldOutputs(**values)
+
+
+# ----------------------------------------------------------------------------------------- field
+class ImplicitField(nn.Module):
+    """E_I, E_V (and the fusion stage's back-view E_I) and G; ``encode`` once, ``query`` in chunks."""
+
+    def __init__(self, config: FieldConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.image_encoder = StackedHourglass(config.hourglass)
+        self.back_image_encoder = StackedHourglass(config.hourglass) if config.stage == "fusion" else None
+        self.volume_encoder = VolumeEncoder(config.volume)
+        self.mlp = ImplicitMLP(config.mlp)
+
+    def encode(self, image: torch.Tensor, body_volume: torch.Tensor, camera: Camera | Sequence[Camera], *,
+               back_image: torch.Tensor | None = None,
+               back_camera: Camera | Sequence[Camera] | None = None) -> FieldCondition:
+        """Run the encoders once.
+
+        Args:
+            image: ``(B, 3, H, W)`` source view, sRGB [0, 1], row 0 at the top; H, W multiples of
+                ``config.hourglass.size_multiple``.
+            body_volume: ``(B, 1, D, H, W)`` body occupancy V_O over the box (``sample_volume`` order);
+                cast to the image's dtype.
+            camera: the source camera, shared, or one per subject.
+            back_image: fusion stage only (required there): ``(B, 3, H, W)`` back view I_trg.
+            back_camera: fusion stage only (required there): its camera, shared or one per subject.
+
+        Returns the :class:`FieldCondition` (features keep the image's dtype and device).
+        """
+        cfg = self.config
+        _check_image("image", image, cfg.hourglass)
+        B = image.shape[0]
+        if not isinstance(body_volume, torch.Tensor) or body_volume.ndim != 5 or body_volume.shape[1] != 1:
+            shape = tuple(body_volume.shape) if isinstance(body_volume, torch.Tensor) else type(body_volume).__name__
+            raise ValueError(f"body_volume must be a (B, 1, D, H, W) occupancy tensor, got {shape}")
+        if body_volume.shape[0] != B:
+            raise ValueError(f"body_volume must have batch size {B} (the image's), got {body_volume.shape[0]}")
+        if any(s % 4 for s in body_volume.shape[2:]):
+            raise ValueError(f"body_volume D, H, W must be multiples of 4, got {tuple(body_volume.shape[2:])}")
+        cameras = _as_cameras("camera", camera, B)
+        if cfg.stage == "initial":
+            if back_image is not None or back_camera is not None:
+                raise ValueError("back_image and back_camera belong to the fusion stage; this field is 'initial'")
+        elif back_image is None or back_camera is None:
+            raise ValueError("the fusion stage needs back_image and back_camera")
+        else:
+            _check_image("back_image", back_image, cfg.hourglass, batch=B)
+            back_cameras = _as_cameras("back_camera", back_camera, B)
+        image_features = _pixel_major(self.image_encoder(normalise_image(image, cfg.image_mean, cfg.image_std)))
+        volume_features = self.volume_encoder(body_volume.to(image.dtype))
+        if cfg.stage == "initial":
+            return FieldCondition(image_features=image_features, volume_features=volume_features, image=image,
+                                  camera=cameras)
+        back_features = _pixel_major(self.back_image_encoder(normalise_image(back_image, cfg.image_mean,
+                                                                             cfg.image_std)))
+        return FieldCondition(image_features=image_features, volume_features=volume_features, image=image,
+                              camera=cameras, back_features=back_features, back_image=back_image,
+                              back_camera=back_cameras)
+
+    def query(self, condition: FieldCondition, points: torch.Tensor, *, stack: int = -1) -> FieldOutputs:
+        """Evaluate the field at world points.
+
+        Args:
+            condition: from :meth:`encode` (same stage as this field).
+            points: ``(B, N, 3)`` world points (box [-1, 1]^3; outside it the features repeat the border);
+                cast to the condition's dtype.
+            stack: which hourglass stack's features to use (-1, the last, for inference).
+
+        Returns :class:`FieldOutputs` ``(B, N, ...)``. The MLP sees at most ``config.chunk`` points per
+        call; the result does not depend on the chunk size. Works under autograd and ``torch.no_grad``.
+        """
+        if not isinstance(condition, FieldCondition):
+            raise TypeError(f"condition must be a FieldCondition (from encode), got {type(condition).__name__}")
+        if condition.stage != self.config.stage:
+            raise ValueError(f"condition is for the {condition.stage!r} stage, this field is {self.config.stage!r}")
+        B = condition.batch_size
+        if not isinstance(points, torch.Tensor) or points.ndim != 3 or points.shape[-1] != 3 or points.shape[0] != B:
+            shape = tuple(points.shape) if isinstance(points, torch.Tensor) else type(points).__name__
+            raise ValueError(f"points must be (B, N, 3) with B = {B} (the condition's), got {shape}")
+        if not -condition.num_stacks <= stack < condition.num_stacks:
+            raise ValueError(f"stack must index one of {condition.num_stacks} stacks, got {stack}")
+        points = points.to(condition.dtype)
+        N = points.shape[1]
+        step = max(1, self.config.chunk // B)
+        parts = [self._query_chunk(condition, points[:, s:s + step], stack) for s in range(0, max(N, 1), step)]
+        return _cat_outputs(parts)
+
+    def _query_chunk(self, condition: FieldCondition, points: torch.Tensor, stack: int) -> FieldOutputs:
+        enc = self.config.encoding
+        uv = project_points(condition.camera, points)
+        features = [sample_image(condition.image_features[stack], uv)]
+        uv_back = None
+        if condition.back_features is not None:
+            uv_back = project_points(condition.back_camera, points)
+            features.append(sample_image(condition.back_features[stack], uv_back))
+        features.append(sample_volume(condition.volume_features, points, bound=BOX_BOUND))
+        features.append(positional_encoding(points, num_frequencies=enc.num_frequencies,
+                                            include_input=enc.include_input))
+        raw = self.mlp(torch.cat(features, dim=-1))
+        source_rgb = sample_image(condition.image, uv)
+        if uv_back is None:
+            decoded = decode_initial(raw)
+            return FieldOutputs(alpha=decoded.alpha, rgb=decoded.rgb, gamma=decoded.gamma,
+                                rgb_composited=composite_initial(decoded.gamma, source_rgb, decoded.rgb),
+                                source_rgb=source_rgb, uv_source=uv)
+        decoded = decode_fusion(raw)
+        back_rgb = sample_image(condition.back_image, uv_back)
+        return FieldOutputs(alpha=decoded.alpha, rgb=decoded.rgb, gamma=decoded.gamma,
+                            rgb_composited=composite_fusion(decoded.gamma, source_rgb, back_rgb, decoded.rgb),
+                            source_rgb=source_rgb, uv_source=uv, back_rgb=back_rgb, uv_back=uv_back)
+
+    def query_fn(self, condition: FieldCondition, *, stack: int = -1) -> FieldQuery:
+        """``condition`` bound into a ``refu.rendering.volume.PointQuery``: points ``(B, N, 3)`` ->
+        :class:`FieldOutputs` (read by key: ``alpha``, ``rgb``, ``rgb_composited``, ``uv_source``, ...)."""
+        if not -condition.num_stacks <= stack < condition.num_stacks:
+            raise ValueError(f"stack must index one of {condition.num_stacks} stacks, got {stack}")
+        return FieldQuery(field=self, condition=condition, stack=stack)
+
+
+@dataclass(frozen=True, eq=False)
+class FieldQuery:
+    """A field bound to its condition: the callable the volume renderer, mesh extraction and the viewer take.
+    ``dtype``/``device`` tell ``render_image`` what its rays should be."""
+
+    field: ImplicitField
+    """The field."""
+    condition: FieldCondition
+    """Its encoded condition (B subjects; the renderer's rays need the same B, or use ``select``)."""
+    stack: int = -1
+    """Hourglass stack whose features are read."""
+
+    def __call__(self, points: torch.Tensor) -> FieldOutputs:
+        """``points (B, N, 3)`` world -> :class:`FieldOutputs`."""
+        return self.field.query(self.condition, points, stack=self.stack)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """dtype of the condition."""
+        return self.condition.dtype
+
+    @property
+    def device(self) -> torch.device:
+        """Device of the condition."""
+        return self.condition.device

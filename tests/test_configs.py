@@ -1,0 +1,102 @@
+"""Presets: the paper preset's tensor shapes (on the meta device: a real 512^2 hourglass forward takes
+~17 s here), consistency between the components of every preset, and the asdict/JSON round trip."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from refu import configs
+from refu.configs import PRESET_NAMES, FieldTrainingConfig, Preset, preset
+from refu.fields import ImplicitField
+
+
+@pytest.mark.parametrize("stage", ["initial", "fusion"])
+def test_paper_preset_shapes_on_the_meta_device(stage):
+    p = configs.paper()
+    cfg = p.field_config(stage)
+    with torch.device("meta"):
+        field = ImplicitField(cfg)
+    meta = dict(device="meta")
+    image = torch.empty(3, 3, 512, 512, **meta)
+    volume = torch.empty(3, 1, 128, 128, 128, **meta)
+    back = dict(back_image=image, back_camera=p.camera.with_yaw(180.0)) if stage == "fusion" else {}
+    cond = field.encode(image, volume, p.camera, **back)
+    assert [tuple(f.shape) for f in cond.image_features] == [(3, 256, 128, 128)] * 4
+    assert tuple(cond.volume_features.shape) == (3, 32, 32, 32, 32)
+    out = field.query(cond, torch.empty(3, 1000, 3, **meta))  # G checks its in_features on the condition
+    width = (256 if stage == "initial" else 512) + 32 + 63
+    assert field.mlp.config.in_features == width and field.mlp.config.hidden == (1024, 512, 256, 128)
+    assert field.mlp.config.out_features == (5 if stage == "initial" else 7)
+    assert field.mlp.hidden[0].in_features == width
+    assert tuple(out.alpha.shape) == (3, 1000) and tuple(out.rgb_composited.shape) == (3, 1000, 3)
+    assert tuple(out.gamma.shape) == (3, 1000, 1 if stage == "initial" else 3)
+    assert p.renderer.n_samples == 48 and p.initial.batch_size == 3
+    print(f"paper {stage} field parameters: {sum(t.numel() for t in field.parameters()):,}")
+
+
+def test_paper_training_numbers():
+    t = configs.paper().initial
+    assert (t.n_occupancy, t.n_color, t.n_rays, t.iterations) == (5000, 5000, 1000, 200_000)
+    assert t.lr == 2e-4 and t.betas == (0.9, 0.999)
+    assert all(getattr(t, f.name) == 1.0 for f in dataclasses.fields(t) if f.name.startswith("weight_"))
+
+
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_presets_round_trip_through_asdict_and_json(name):
+    p = preset(name)
+    assert p.name == name
+    data = dataclasses.asdict(p)
+    assert Preset.from_dict(data) == p
+    assert Preset.from_dict(json.loads(json.dumps(data))) == p
+
+
+def test_from_dict_rejects_unknown_keys_and_bad_values():
+    data = json.loads(json.dumps(dataclasses.asdict(configs.test())))
+    with pytest.raises(ValueError, match="unknown key"):
+        Preset.from_dict({**data, "extra": 1})
+    bad = json.loads(json.dumps(data))
+    bad["field"]["stage"] = "middle"
+    with pytest.raises(ValueError, match="Preset.field.stage"):
+        Preset.from_dict(bad)
+    bad = json.loads(json.dumps(data))
+    bad["initial"]["betas"] = [0.9]
+    with pytest.raises(ValueError, match="Preset.initial.betas"):
+        Preset.from_dict(bad)
+
+
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_components_agree_with_each_other(name):
+    p = preset(name)
+    assert p.field.hourglass.input_size == p.image_size == p.camera.resolution
+    assert p.field.volume.input_size == p.body_resolution
+    s = p.sample_config("fusion")
+    assert (s.image_size, s.body_resolution, s.camera) == (p.image_size, p.body_resolution, p.camera)
+    assert (s.n_occupancy, s.n_color, s.n_rays) == (p.initial.n_occupancy, p.initial.n_color, p.initial.n_rays)
+    assert p.field_config("fusion").stage == "fusion" and p.field_config("fusion").hourglass == p.field.hourglass
+
+
+def test_demo_uses_the_nets_demo_sizes():
+    p = configs.demo()
+    assert (p.image_size, p.body_resolution) == (256, 64)
+    assert p.field.hourglass.num_stacks == 1 and p.field.hourglass.out_channels == 64
+    assert p.field.volume.out_channels == 16 and p.field.mlp.in_features == 64 + 16 + 39
+
+
+def test_inconsistent_presets_are_refused():
+    p = configs.test()
+    with pytest.raises(ValueError, match="image_size"):
+        dataclasses.replace(p, image_size=128)
+    with pytest.raises(ValueError, match="body_resolution"):
+        dataclasses.replace(p, body_resolution=64)
+    with pytest.raises(ValueError, match="camera"):
+        dataclasses.replace(p, camera=p.camera.with_yaw(180.0))
+    with pytest.raises(ValueError, match="initial-stage"):
+        dataclasses.replace(p, field=p.field_config("fusion"))
+    with pytest.raises(ValueError, match="preset name"):
+        preset("large")
+    with pytest.raises(ValueError, match="betas"):
+        FieldTrainingConfig(betas=(0.9, 1.5))

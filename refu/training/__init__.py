@@ -1,0 +1,1 @@
+"""Training: losses and one trainer per stage (only the initial stage so far), single process or torchrun."""

@@ -1,0 +1,245 @@
+"""Trainer of the initial stage: the implicit field with 3D supervision and the volume-rendering loss.
+
+One step (paper 3.2, 4.1): encode each subject's source image and body volume, query the occupancy and
+colour points, volume-render the rays of a random view with alpha as the occupancy, and take Adam on
+L_R + L_vol. PIFu-style intermediate supervision: L_R is applied to every hourglass stack's features,
+L_vol (which needs a full hierarchical render) to the last stack only.
+
+A run folder holds ``initial.safetensors`` (the checkpoint: weights, preset, provenance),
+``initial.training.safetensors`` (weights, optimiser, RNG and data position: what ``--resume`` reads),
+``log.csv`` (one row of losses per logged step) and ``previews/`` (source | volume-rendered back view
+c' | ground-truth back view). Both safetensors files are written atomically and together, so a
+killed run resumes from its last save exactly. Under ``torchrun`` each rank takes its share of every
+batch's subjects and gradients are averaged across ranks after each backward, so the weights stay in
+sync (gloo on CPU, NCCL on GPUs).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from refu.checkpoint import (StageState, capture_rng, load_training_state, provenance, restore_rng,
+                             save_checkpoint, save_training_state, training_state_path)
+from refu.configs import Preset
+from refu.data.dataset import RefuDataset, TrainingBatch, collate
+from refu.fields import ImplicitField
+from refu.rendering.volume import render_image, render_rays
+from refu.training import distributed as dist_utils
+from refu.training.losses import LossWeights, initial_losses
+
+CHECKPOINT_NAME = "initial.safetensors"
+LOG_FIELDS = ("step", "seconds", "total", "occupancy", "color", "color_composited", "volume", "volume_composited")
+
+
+@dataclass(frozen=True)
+class InitialRunConfig:
+    """What one ``refu-train initial`` run does (the preset holds the model and the paper's numbers)."""
+
+    data: Path
+    """refu-layout data folder (``refu-synth`` output) or scan folder."""
+    out: Path
+    """Run folder."""
+    preset: Preset
+    """Architecture, sizes and training numbers."""
+    steps: int | None = None
+    """Optimiser steps in all (None: the preset's iterations)."""
+    volume_loss: bool = True
+    """False trains with 3D supervision only (the paper's PaMIR-like baseline)."""
+    seed: int = 0
+    """Seeds the weights, the data order and every sample."""
+    workers: int = 0
+    """DataLoader worker processes per rank."""
+    checkpoint_every: int = 200
+    """Steps between checkpoints (and at the end)."""
+    preview_every: int = 500
+    """Steps between preview images (0 = never)."""
+    preview_size: int = 96
+    """Side of the volume-rendered preview in pixels."""
+    log_every: int = 10
+    """Steps between rows of log.csv."""
+    device: str = "cpu"
+    """torch device ("cpu", "cuda", "cuda:1"...); under torchrun each rank takes its local GPU."""
+
+
+class InitialTrainer:
+    """Holds the field, the optimiser and the data position; ``step()`` runs one optimiser step."""
+
+    def __init__(self, run: InitialRunConfig, *, resume: bool = False) -> None:
+        self.run = run
+        self.rank, self.world = dist_utils.rank_and_world()
+        self.device = dist_utils.device_for_rank(run.device)
+        preset = run.preset
+        self.train = preset.initial
+        self.weights = LossWeights(
+            occupancy=self.train.weight_occupancy, color=self.train.weight_color,
+            color_composited=self.train.weight_color_composited,
+            volume=self.train.weight_volume if run.volume_loss else 0.0,
+            volume_composited=self.train.weight_volume_composited if run.volume_loss else 0.0)
+        self.total_steps = int(run.steps or self.train.iterations)
+        torch.manual_seed(run.seed)  # same initial weights on every rank
+        self.field = ImplicitField(preset.field_config("initial")).to(self.device)
+        self.optimizer = torch.optim.Adam(self.field.parameters(), lr=self.train.lr, betas=self.train.betas)
+        self.dataset = RefuDataset(run.data, split="train", config=preset.sample_config("initial"), seed=run.seed)
+        self.step_index = 0
+        self.epoch = 0
+        self.offset = 0  # batches of the current epoch already consumed
+        self.render_generator = torch.Generator().manual_seed(run.seed + 7919 * self.rank)
+        if resume:
+            self._resume()
+        self._batches = None
+
+    # ----------------------------------------------------------------------------------- data
+    def _epoch_order(self, epoch: int) -> list[list[int]]:
+        """Global batches of dataset indices for ``epoch`` (the same on every rank)."""
+        n = len(self.dataset)
+        order = np.random.default_rng([self.run.seed, epoch]).permutation(n)
+        per_step = self.train.batch_size * self.world
+        reps = max(1, math.ceil(per_step / n))
+        order = np.concatenate([order] * reps) if reps > 1 else order
+        return [order[i:i + per_step].tolist() for i in range(0, len(order) - per_step + 1, per_step)]
+
+    def _next_batch(self) -> TrainingBatch:
+        while True:
+            if self._batches is None:
+                batches = self._epoch_order(self.epoch)[self.offset:]
+                mine = [b[self.rank::self.world] for b in batches]
+                self.dataset.set_epoch(self.epoch)
+                loader = torch.utils.data.DataLoader(self.dataset, batch_sampler=mine, collate_fn=collate,
+                                                     num_workers=self.run.workers)
+                self._batches = iter(loader)
+            try:
+                batch = next(self._batches)
+            except StopIteration:
+                self._batches, self.epoch, self.offset = None, self.epoch + 1, 0
+                continue
+            self.offset += 1
+            return batch.to(self.device)
+
+    # ----------------------------------------------------------------------------------- step
+    def step(self) -> dict[str, float]:
+        """One optimiser step; returns the loss terms (this rank's values)."""
+        batch = self._next_batch()
+        self.field.train()
+        condition = self.field.encode(batch.image, batch.body_volume, list(batch.source_camera))
+        terms_per_stack = []
+        for stack in range(condition.num_stacks):
+            occ = self.field.query(condition, batch.occ_points, stack=stack)
+            col = self.field.query(condition, batch.color_points, stack=stack)
+            last = stack == condition.num_stacks - 1
+            rendered = None
+            if last and self.weights.volume + self.weights.volume_composited > 0:
+                rays = render_rays(self.field.query_fn(condition, stack=stack), batch.ray_origins,
+                                   batch.ray_directions, batch.ray_near, batch.ray_far,
+                                   config=self.run.preset.renderer, generator=self.render_generator,
+                                   values=("rgb", "rgb_composited"))
+                rendered = dict(rays.values)
+            terms_per_stack.append(initial_losses(occ, batch.occ_alpha, col, batch.color_rgb, rendered,
+                                                  batch.ray_rgb, self.weights))
+        loss = sum(t["total"] for t in terms_per_stack)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        dist_utils.average_gradients(self.field)
+        self.optimizer.step()
+        self.step_index += 1
+        last_terms = terms_per_stack[-1]
+        return {k: float(v.detach()) for k, v in last_terms.items()}
+
+    # ------------------------------------------------------------------------------ save/load
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.run.out / CHECKPOINT_NAME
+
+    def save(self, metrics: dict[str, float] | None = None) -> None:
+        """Write the checkpoint and the training state (rank 0 only; atomic), after checking that every
+        rank holds the same weights."""
+        dist_utils.assert_in_sync(self.field)
+        if self.rank != 0:
+            return
+        info = {"steps": self.step_index, "volume_loss": self.run.volume_loss, "metrics": metrics or {}}
+        meta = {"preset": self.run.preset.name, "preset_config": dataclasses.asdict(self.run.preset),
+                "provenance": provenance(data=str(self.run.data), metrics=metrics or {},
+                                         steps=self.step_index, seed=self.run.seed)}
+        save_checkpoint(self.checkpoint_path,
+                        stages={"initial": StageState.from_module(self.field, config=self.run.preset.field, info=info)},
+                        meta=meta)
+        save_training_state(training_state_path(self.checkpoint_path), step=self.step_index,
+                            optimizers={"initial": self.optimizer}, models={"initial": self.field},
+                            rng=capture_rng(), extra={"epoch": self.epoch, "offset": self.offset,
+                                                      "render_generator": self.render_generator.get_state()})
+
+    def _resume(self) -> None:
+        path = training_state_path(self.checkpoint_path)
+        if not path.is_file():
+            raise FileNotFoundError(f"--resume: no training state at {path}; start without --resume")
+        state = load_training_state(path, map_location=self.device)
+        self.field.load_state_dict(state.models["initial"])
+        self.optimizer.load_state_dict(state.optimizers["initial"])
+        restore_rng(state.rng)
+        self.step_index, self.epoch, self.offset = state.step, int(state.extra["epoch"]), int(state.extra["offset"])
+        self.render_generator.set_state(state.extra["render_generator"])
+
+    # ------------------------------------------------------------------------------- previews
+    @torch.no_grad()
+    def preview(self, path: Path) -> None:
+        """Save source | volume-rendered back view (c') | ground-truth back view of the first subject."""
+        import cv2
+
+        cfg = dataclasses.replace(self.run.preset.sample_config("initial"), stage="fusion", source_yaws=(0,))
+        sample = RefuDataset(self.run.data, split="train", config=cfg, seed=self.run.seed).assemble(0)
+        self.field.eval()
+        cond = self.field.encode(sample.image[None].to(self.device), sample.body_volume[None].to(self.device),
+                                 [sample.source_camera])
+        back = render_image(self.field.query_fn(cond), sample.back_camera.with_resolution(self.run.preview_size),
+                            config=self.run.preset.renderer.deterministic(), values=("rgb_composited",))
+        size = self.run.preview_size
+        as_img = lambda t: cv2.resize((t.permute(1, 2, 0).clamp(0, 1).cpu().numpy() * 255).astype(np.uint8),  # noqa: E731
+                                      (size, size), interpolation=cv2.INTER_AREA)
+        strip = np.concatenate([as_img(sample.image), as_img(back.values["rgb_composited"]),
+                                as_img(sample.back_image)], axis=1)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(path), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
+        self.field.train()
+
+
+def train_initial(run: InitialRunConfig, *, resume: bool = False, progress: bool = True) -> Path:
+    """Train (or continue) the initial stage; returns the checkpoint path."""
+    from tqdm import tqdm
+
+    dist_utils.init_if_launched()
+    trainer = InitialTrainer(run, resume=resume)
+    log_path = run.out / "log.csv"
+    if trainer.rank == 0:
+        run.out.mkdir(parents=True, exist_ok=True)
+        new_log = not log_path.is_file() or not resume
+        with open(log_path, "w" if new_log else "a", newline="") as f:
+            if new_log:
+                csv.writer(f).writerow(LOG_FIELDS)
+    bar = tqdm(total=trainer.total_steps, initial=trainer.step_index, desc="initial", unit="step",
+               disable=not progress or trainer.rank != 0)
+    start = time.perf_counter()
+    terms: dict[str, float] = {}
+    while trainer.step_index < trainer.total_steps:
+        terms = trainer.step()
+        s = trainer.step_index
+        if trainer.rank == 0:
+            bar.update(1)
+            bar.set_postfix({k: f"{v:.4f}" for k, v in terms.items() if k in ("total", "occupancy", "volume")})
+            if s % run.log_every == 0 or s == trainer.total_steps:
+                with open(log_path, "a", newline="") as f:
+                    csv.writer(f).writerow([s, f"{time.perf_counter() - start:.2f}"]
+                                           + [f"{terms.get(k, float('nan')):.6f}" for k in LOG_FIELDS[2:]])
+            if run.preview_every and s % run.preview_every == 0:
+                trainer.preview(run.out / "previews" / f"step_{s:07d}.png")
+        if s % run.checkpoint_every == 0 or s == trainer.total_steps:
+            trainer.save({k: round(v, 6) for k, v in terms.items()})
+    bar.close()
+    dist_utils.barrier()
+    return trainer.checkpoint_path

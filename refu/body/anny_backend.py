@@ -55,7 +55,7 @@ def ensure_anny_cache(*, verbose: bool = True) -> Path:
     if _compact_files(cache):
         return cache
     if verbose:
-        print(f"refu: building the Anny body model once (about 70 s, 1.5 GB of RAM) into {cache}; "
+        print(f"refu: building the Anny body model once (1-3 minutes, 1.5 GB of RAM) into {cache}; "
               "later runs load a ~51 MB file from there.", file=sys.stderr, flush=True)
     start = time.perf_counter()
     _load_anny()

@@ -10,7 +10,7 @@ import time
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="refu-setup",
-        description="Build the Anny body model's cache once (about 70 s and 1.5 GB of RAM the first time, "
+        description="Build the Anny body model's cache once (1-3 minutes and 1.5 GB of RAM the first time, "
                     "then a ~51 MB file that loads in well under a second). Everything else calls this "
                     "implicitly; running it first just makes the wait visible and separate. The cache lives "
                     "in $REFU_ANNY_CACHE, else $ANNY_CACHE_DIR, else ~/.cache/refu/anny.")

@@ -67,6 +67,8 @@ class InitialRunConfig:
     """Steps between rows of log.csv."""
     device: str = "cpu"
     """torch device ("cpu", "cuda", "cuda:1"...); under torchrun each rank takes its local GPU."""
+    source_yaws: tuple[int, ...] | None = None
+    """Restrict the source views to these yaws (None: any of 360, as the paper); for overfit checks."""
 
 
 class InitialTrainer:
@@ -87,7 +89,10 @@ class InitialTrainer:
         torch.manual_seed(run.seed)  # same initial weights on every rank
         self.field = ImplicitField(preset.field_config("initial")).to(self.device)
         self.optimizer = torch.optim.Adam(self.field.parameters(), lr=self.train.lr, betas=self.train.betas)
-        self.dataset = RefuDataset(run.data, split="train", config=preset.sample_config("initial"), seed=run.seed)
+        sample_config = preset.sample_config("initial")
+        if run.source_yaws is not None:
+            sample_config = dataclasses.replace(sample_config, source_yaws=tuple(run.source_yaws))
+        self.dataset = RefuDataset(run.data, split="train", config=sample_config, seed=run.seed)
         self.step_index = 0
         self.epoch = 0
         self.offset = 0  # batches of the current epoch already consumed

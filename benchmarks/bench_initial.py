@@ -6,9 +6,9 @@
 1. Overfit: the demo preset trains on one subject (source view fixed at yaw 0) for --minutes of wall
    time, then prints the occupancy IoU on held-out points of that subject (target >= 0.90) and the
    PSNR of its volume-rendered back view (c') against the ground-truth render (target >= 20 dB).
-2. Diffused occupancy (the paper's Fig. 2 claim): the same short training with and without L_vol
-   (--minutes / 2 each), then the mean alpha of points more than 2 cm outside the surface; the paper
-   predicts "with" < "without".
+2. Diffused occupancy (the paper's Fig. 2 claim): the same short training (--diffused-steps steps
+   each) with and without L_vol, then the mean alpha of points more than 2 cm outside the surface;
+   the paper predicts "with" < "without".
 3. Step time of the demo and paper presets (batch as the preset) on this machine.
 
 The overfit runs use a higher learning rate than the paper's 2e-4 (--lr) because they get minutes,
@@ -40,16 +40,18 @@ def one_subject_folder(data: Path, subject: str, tmp: Path) -> Path:
     return out
 
 
-def train_for(data: Path, out: Path, *, minutes: float, lr: float, volume_loss: bool):
+def train_for(data: Path, out: Path, *, minutes: float, lr: float, volume_loss: bool, steps: int | None = None,
+              workers: int = 1):
+    """Train on ``data`` for ``minutes`` of wall time, or exactly ``steps`` steps when given."""
     from refu.configs import demo
     from refu.training.initial import InitialRunConfig, InitialTrainer
 
     p = demo()
     p = dataclasses.replace(p, initial=dataclasses.replace(p.initial, lr=lr))
     trainer = InitialTrainer(InitialRunConfig(data=data, out=out, preset=p, steps=10**9, volume_loss=volume_loss,
-                                              source_yaws=(0,), seed=0))
+                                              source_yaws=(0,), seed=0, workers=workers))
     start = time.perf_counter()
-    while time.perf_counter() - start < 60 * minutes:
+    while (trainer.step_index < steps) if steps else (time.perf_counter() - start < 60 * minutes):
         terms = trainer.step()
     return trainer, trainer.step_index, terms
 
@@ -113,6 +115,8 @@ def main() -> None:
     p.add_argument("--minutes", type=float, default=5.0)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--skip-paper", action="store_true", help="skip the paper preset's step time (~1 min/step on CPU)")
+    p.add_argument("--only", choices=("overfit", "diffused", "steps"), default=None, help="run one part only")
+    p.add_argument("--diffused-steps", type=int, default=150, help="steps of each diffused-occupancy run")
     args = p.parse_args()
     torch.manual_seed(0)
     from refu.data.scans import read_scan_folder
@@ -121,22 +125,26 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         one = one_subject_folder(args.data, subject, tmp)
-        trainer, steps, _ = train_for(one, tmp / "overfit", minutes=args.minutes, lr=args.lr, volume_loss=True)
-        m = evaluate(trainer, one, subject)
-        print(f"overfit {subject}, demo preset, {args.minutes:g} min ({steps} steps, lr {args.lr:g}): "
-              f"occupancy IoU on held-out points {m['iou']:.3f} (target >= 0.90: {'met' if m['iou'] >= 0.9 else 'NOT met'}), "
-              f"back-view PSNR {m['psnr']:.2f} dB (target >= 20: {'met' if m['psnr'] >= 20 else 'NOT met'})")
-        half = args.minutes / 2
-        res = {}
-        for vol in (True, False):
-            tr, n, _ = train_for(one, tmp / f"vol{vol}", minutes=half, lr=args.lr, volume_loss=vol)
-            res[vol] = (evaluate(tr, one, subject), n)
-        w, wo = res[True][0]["diffused_alpha"], res[False][0]["diffused_alpha"]
-        print(f"diffused occupancy (mean alpha of {res[True][0]['diffused_points']} points > 2 cm outside), "
-              f"{half:g} min each: with L_vol {w:.4f} ({res[True][1]} steps), without {wo:.4f} ({res[False][1]} steps) "
-              f"-> {'with < without, as the paper predicts' if w < wo else 'NOT smaller with L_vol'}; "
-              f"back-view PSNR with {res[True][0]['psnr']:.2f} dB, without {res[False][0]['psnr']:.2f} dB")
+        if args.only in (None, "overfit"):
+            trainer, steps, _ = train_for(one, tmp / "overfit", minutes=args.minutes, lr=args.lr, volume_loss=True)
+            m = evaluate(trainer, one, subject)
+            print(f"overfit {subject}, demo preset, {args.minutes:g} min ({steps} steps, lr {args.lr:g}): "
+                  f"occupancy IoU on held-out points {m['iou']:.3f} (target >= 0.90: {'met' if m['iou'] >= 0.9 else 'NOT met'}), "
+                  f"back-view PSNR {m['psnr']:.2f} dB (target >= 20: {'met' if m['psnr'] >= 20 else 'NOT met'})")
+        if args.only in (None, "diffused"):
+            res = {}
+            for vol in (True, False):
+                tr, n, _ = train_for(one, tmp / f"vol{vol}", minutes=0, lr=args.lr, volume_loss=vol,
+                                     steps=args.diffused_steps)
+                res[vol] = (evaluate(tr, one, subject), n)
+            w, wo = res[True][0]["diffused_alpha"], res[False][0]["diffused_alpha"]
+            print(f"diffused occupancy (mean alpha of {res[True][0]['diffused_points']} points > 2 cm outside), "
+                  f"{args.diffused_steps} steps each: with L_vol {w:.4f} ({res[True][1]} steps), without {wo:.4f} ({res[False][1]} steps) "
+                  f"-> {'with < without, as the paper predicts' if w < wo else 'NOT smaller with L_vol'}; "
+                  f"back-view PSNR with {res[True][0]['psnr']:.2f} dB, without {res[False][0]['psnr']:.2f} dB")
         shutil.rmtree(tmp / "overfit", ignore_errors=True)
+    if args.only not in (None, "steps"):
+        return
     print(f"step time, demo preset (batch 1): {step_time('demo', args.data, 5):.2f} s")
     if not args.skip_paper:
         print(f"step time, paper preset (batch 3): {step_time('paper', args.data, 1):.1f} s  (CPU; a GPU setting)")

@@ -36,6 +36,7 @@ from refu.training import distributed as dist_utils
 from refu.training.losses import LossWeights, initial_losses
 
 CHECKPOINT_NAME = "initial.safetensors"
+VIEWS_PER_SUBJECT = 360
 LOG_FIELDS = ("step", "seconds", "total", "occupancy", "color", "color_composited", "volume", "volume_composited")
 
 
@@ -92,7 +93,10 @@ class InitialTrainer:
         sample_config = preset.sample_config("initial")
         if run.source_yaws is not None:
             sample_config = dataclasses.replace(sample_config, source_yaws=tuple(run.source_yaws))
-        self.dataset = RefuDataset(run.data, split="train", config=sample_config, seed=run.seed)
+        # Many views per subject make an epoch long, so a DataLoader (and its workers) lives for many steps
+        # even on a handful of subjects; every index still draws its own source yaw and samples.
+        self.dataset = RefuDataset(run.data, split="train", config=sample_config, seed=run.seed,
+                                   views_per_subject=VIEWS_PER_SUBJECT)
         self.step_index = 0
         self.epoch = 0
         self.offset = 0  # batches of the current epoch already consumed

@@ -33,7 +33,7 @@ from refu.data.dataset import RefuDataset, TrainingBatch, collate
 from refu.fields import ImplicitField
 from refu.rendering.volume import render_image, render_rays
 from refu.training import distributed as dist_utils
-from refu.training.losses import LossWeights, initial_losses
+from refu.training.losses import TERMS, initial_losses
 
 CHECKPOINT_NAME = "initial.safetensors"
 VIEWS_PER_SUBJECT = 360
@@ -81,11 +81,9 @@ class InitialTrainer:
         self.device = dist_utils.device_for_rank(run.device)
         preset = run.preset
         self.train = preset.initial
-        self.weights = LossWeights(
-            occupancy=self.train.weight_occupancy, color=self.train.weight_color,
-            color_composited=self.train.weight_color_composited,
-            volume=self.train.weight_volume if run.volume_loss else 0.0,
-            volume_composited=self.train.weight_volume_composited if run.volume_loss else 0.0)
+        # Loss weights from the preset (FieldTrainingConfig.weight_<term>); L_vol off for the 3D-only baseline.
+        self.weights = {name: 0.0 if name.startswith("volume") and not run.volume_loss
+                        else float(getattr(self.train, f"weight_{name}")) for name in TERMS}
         self.total_steps = int(run.steps or self.train.iterations)
         torch.manual_seed(run.seed)  # same initial weights on every rank
         self.field = ImplicitField(preset.field_config("initial")).to(self.device)
@@ -144,7 +142,7 @@ class InitialTrainer:
             col = self.field.query(condition, batch.color_points, stack=stack)
             last = stack == condition.num_stacks - 1
             rendered = None
-            if last and self.weights.volume + self.weights.volume_composited > 0:
+            if last and self.weights["volume"] + self.weights["volume_composited"] > 0:
                 rays = render_rays(self.field.query_fn(condition, stack=stack), batch.ray_origins,
                                    batch.ray_directions, batch.ray_near, batch.ray_far,
                                    config=self.run.preset.renderer, generator=self.render_generator,
@@ -203,7 +201,7 @@ class InitialTrainer:
 
         cfg = dataclasses.replace(self.run.preset.sample_config("initial"), stage="fusion", source_yaws=(0,))
         sample = RefuDataset(self.run.data, split="train", config=cfg, seed=self.run.seed).assemble(0)
-        self.field.eval()
+        self.field.train(False)
         cond = self.field.encode(sample.image[None].to(self.device), sample.body_volume[None].to(self.device),
                                  [sample.source_camera])
         back = render_image(self.field.query_fn(cond), sample.back_camera.with_resolution(self.run.preview_size),

@@ -8,23 +8,15 @@ the three channels (a per-pixel mean absolute error), which only rescales the pa
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
 
 import torch
 
 from refu.fields import FieldOutputs
 
 
-@dataclass(frozen=True)
-class LossWeights:
-    """Weights of the initial stage's terms (the paper gives none; 1.0 each by default)."""
-
-    occupancy: float = 1.0
-    color: float = 1.0
-    color_composited: float = 1.0
-    volume: float = 1.0
-    """0 trains with 3D supervision only (the PaMIR-like baseline, ``--no-volume-loss``)."""
-    volume_composited: float = 1.0
+TERMS = ("occupancy", "color", "color_composited", "volume", "volume_composited")
+"""Names of the initial stage's loss terms (the keys of the weights mapping)."""
 
 
 def occupancy_loss(alpha: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -39,9 +31,10 @@ def l1_color_loss(rgb: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 def initial_losses(occupancy: FieldOutputs, occupancy_target: torch.Tensor, color: FieldOutputs,
                    color_target: torch.Tensor, rendered: dict[str, torch.Tensor] | None,
-                   ray_target: torch.Tensor | None, weights: LossWeights) -> dict[str, torch.Tensor]:
-    """All terms by name plus ``total`` (the weighted sum). ``rendered`` maps "rgb"/"rgb_composited" to
-    ``(B, R, 3)`` volume-rendered colours (None when the volume loss is off)."""
+                   ray_target: torch.Tensor | None, weights: Mapping[str, float]) -> dict[str, torch.Tensor]:
+    """All terms by name plus ``total`` (the weighted sum). ``weights`` maps each name of TERMS to its
+    weight; ``rendered`` maps "rgb"/"rgb_composited" to ``(B, R, 3)`` volume-rendered colours (None
+    when the volume loss is off)."""
     terms = {
         "occupancy": occupancy_loss(occupancy.alpha, occupancy_target),
         "color": l1_color_loss(color.rgb, color_target),
@@ -50,5 +43,5 @@ def initial_losses(occupancy: FieldOutputs, occupancy_target: torch.Tensor, colo
     if rendered is not None and ray_target is not None:
         terms["volume"] = l1_color_loss(rendered["rgb"], ray_target)
         terms["volume_composited"] = l1_color_loss(rendered["rgb_composited"], ray_target)
-    total = sum(getattr(weights, name) * value for name, value in terms.items())
+    total = sum(weights[name] * value for name, value in terms.items())
     return {**terms, "total": total}

@@ -1,6 +1,6 @@
 """Anny backend of the body-model interface (PyPI ``anny``, Apache-2.0; MakeHuman assets CC0).
 
-Anny is free, offline and differentiable. Its first model build takes about 70 s and writes ~790 MB
+Anny is free, offline and differentiable. Its first model build takes 1-3 minutes (70 s on a quiet machine) and writes ~790 MB
 to its cache, of which only the compact model file (~51 MB) is read afterwards: `ensure_anny_cache`
 does that build once, says so on stderr, and prunes the rest. `refu-setup` calls it explicitly;
 everything else calls it implicitly (and is then fast).

@@ -20,7 +20,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from refu.body.anny_backend import AnnyBody
-from refu.body.frames import Normalisation, fit_normalisation
+from refu.body.frames import fit_normalisation
 from refu.body.model import BodyParams
 from refu.body.sampling import sample_body
 from refu.body.voxelize import winding_volume
@@ -231,11 +231,6 @@ def _layers(outfit: Outfit, regions: BodyRegions) -> dict[str, tuple[np.ndarray,
     return out
 
 
-def _rounded_box(q: np.ndarray, centre, half, radius: float) -> np.ndarray:
-    d = np.abs(q - np.asarray(centre)) - (np.asarray(half) - radius)
-    return np.linalg.norm(np.maximum(d, 0.0), axis=-1) + np.minimum(d.max(-1), 0.0) - radius
-
-
 def _solids(outfit: Outfit, regions: BodyRegions, posed: _Posed) -> list[_Solid]:
     """Skirt cones (pelvis rest frame), long-hair curtains and buns (head rest frame)."""
     lm = regions.landmarks
@@ -318,8 +313,3 @@ def _colours(label: np.ndarray, names: list[str], rest: np.ndarray, outfit: Outf
         else:
             colors[sel] = tx.garment_colors(garments[name].look, p, lm)
     return colors
-
-
-def normalisation_of(meta: dict) -> Normalisation:
-    """The subject's normalisation as recorded in its metadata."""
-    return Normalisation.from_dict(meta["normalisation"])

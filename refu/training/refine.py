@@ -158,6 +158,26 @@ class BackViewCache:
 
 
 # ----------------------------------------------------------------------------------------- trainer
+def mirror_views(batch: dict[str, torch.Tensor], flips: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The items of ``batch`` where ``flips`` ``(B,)`` is True mirrored left-right: every image and mask
+    flipped along x, and the warp flipped with its x coordinate negated, so it still points at the same
+    (mirrored) source pixel. That is the same subject mirrored through the plane x = 0 seen by mirrored
+    cameras, a valid training view (off-mask warp values stay outside [-1, 1]). ``batch``: INPUT_KEYS,
+    ``(B, C, H, W)`` each; returns a new dict."""
+    if flips.shape != (len(batch["source"]),):
+        raise ValueError(f"flips must be ({len(batch['source'])},), got {tuple(flips.shape)}")
+    if not bool(flips.any()):
+        return batch
+    out = {}
+    pick = flips.view(-1, 1, 1, 1)
+    for key, value in batch.items():
+        mirrored = value.flip(-1)
+        if key == "warp":
+            mirrored = torch.cat([-mirrored[:, :1], mirrored[:, 1:]], dim=1)
+        out[key] = torch.where(pick, mirrored, value)
+    return out
+
+
 class RefineTrainer:
     """Generator, discriminator, their optimisers, the cache and the data position; ``step()`` trains both."""
 
@@ -271,6 +291,10 @@ class RefineTrainer:
     def step(self) -> dict[str, float]:
         """One discriminator step and one generator step; returns the loss terms (this rank's)."""
         batch = self._next_batch()
+        if self.train.mirror:
+            flips = torch.rand(len(batch["source"]), generator=torch.Generator().manual_seed(
+                self.run.seed * 1_000_003 + 7919 * self.rank + self.step_index)) < 0.5
+            batch = mirror_views(batch, flips.to(self.device))
         mask, target, coarse = batch["target_mask"], batch["target"], batch["coarse"]
         real = self._composite(target, mask)
         self.generator.train()
@@ -294,7 +318,8 @@ class RefineTrainer:
         fake = self.refine(batch, mask, generator=self.noise)
         adv = generator_adv_loss(self.discriminator(self._composite(fake, mask), coarse))
         vgg = None if self.perceptual is None else self.perceptual(fake, target, mask)
-        terms = generator_total(l1=masked_l1(fake, target, mask), adv=adv, vgg=vgg, weights=self.weights)
+        terms = generator_total(l1=masked_l1(fake, target, mask), adv=adv, vgg=vgg, weights=self.weights,
+                                adv_weight=self.weights.adv_at(self.step_index))
         self.opt_g.zero_grad(set_to_none=True)
         terms["total"].backward()
         self.discriminator.requires_grad_(True)

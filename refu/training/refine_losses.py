@@ -2,8 +2,10 @@
 
 Images are sRGB ``(B, 3, H, W)`` in [0, 1]; masks ``(B, 1, H, W)`` in [0, 1] (the ground-truth foreground
 M_trg of the target view, soft values allowed). Eq. 8, :func:`masked_l1`, is the L1 distance of the masked
-refined and ground-truth images, normalised as a mean over all B*C*H*W elements (the paper's ``||.||_1``
-divided by the element count, as in ``refu.training.losses``), so an empty mask gives 0, not NaN. Eq. 9,
+refined and ground-truth images, normalised as a mean over the masked elements (the paper's ``||.||_1``
+divided by C * sum(M)), so the term's weight does not depend on how much of the image the person fills
+(with a mean over all B*C*H*W elements it was 4-5x weaker on our framing, and the adversarial term
+swamped it); an empty mask gives 0, not NaN. Eq. 9,
 :class:`PerceptualLoss`, sums w_i * mean|VGG_l_i(I^ M) - VGG_l_i(I M)| over VGG19 Sequential indices
 l = [1, 6, 11, 20, 29] (relu1_1 ... relu5_1) with w = [1/32, 1/16, 1/8, 1/4, 1]; it needs user-supplied
 ImageNet VGG19 weights, and without them the term is off (:func:`perceptual_loss_from`).
@@ -54,13 +56,15 @@ def _check_pair(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) ->
 
 
 def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Eq. 8: mean over all B*C*H*W elements of ``|pred * mask - target * mask|``; scalar.
+    """Eq. 8: ``sum |pred * mask - target * mask|`` divided by the masked element count
+    ``C * sum(mask)`` (``sum(mask)`` for a per-channel mask); scalar.
 
     ``pred``, ``target``: ``(B, C, H, W)``; ``mask``: ``(B, 1, H, W)`` (or ``(B, C, H, W)``) in [0, 1].
     Pixels outside the mask contribute 0; an empty mask gives 0. Gradients reach every input that
     requires them (the caller passes the ground-truth target and mask)."""
     _check_pair(pred, target, mask)
-    return torch.mean(torch.abs(pred * mask - target * mask))
+    count = mask.sum() * (pred.shape[1] if mask.shape[1] == 1 else 1)
+    return torch.abs(pred * mask - target * mask).sum() / count.clamp_min(1.0)
 
 
 class PerceptualLoss(nn.Module):
@@ -152,11 +156,12 @@ def r1_penalty(real_logits: torch.Tensor, real_inputs: torch.Tensor | Sequence[t
 
 
 def generator_total(*, l1: torch.Tensor, adv: torch.Tensor, vgg: torch.Tensor | None,
-                    weights: RefineLossWeights) -> dict[str, torch.Tensor]:
-    """Eq. 11: the terms by name plus ``total`` = adv * L_adv + vgg * L_vgg + l1 * L_l1 (all scalars).
+                    weights: RefineLossWeights, adv_weight: float | None = None) -> dict[str, torch.Tensor]:
+    """Eq. 11: the terms by name plus ``total`` = adv * L_adv + vgg * L_vgg + l1 * L_l1 (all scalars);
+    ``adv_weight`` replaces ``weights.adv`` (the trainer passes :meth:`RefineLossWeights.adv_at` of its step).
     ``vgg`` is None when the perceptual loss is off; the term is then absent and its weight counts as 0."""
     terms = {"l1": l1, "adv": adv}
-    total = weights.l1 * l1 + weights.adv * adv
+    total = weights.l1 * l1 + (weights.adv if adv_weight is None else adv_weight) * adv
     if vgg is not None:
         terms["vgg"] = vgg
         total = total + weights.vgg * vgg

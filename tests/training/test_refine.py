@@ -6,7 +6,7 @@ import torch
 from refu.checkpoint import CheckpointError, load_checkpoint
 from refu.configs import preset
 from refu.training.field import FieldRunConfig, train_field
-from refu.training.refine import INPUT_KEYS, RefineRunConfig, RefineTrainer, train_refine
+from refu.training.refine import INPUT_KEYS, RefineRunConfig, RefineTrainer, mirror_views, train_refine
 
 
 @pytest.fixture(scope="module")
@@ -100,3 +100,24 @@ def test_a_cache_rendered_for_other_views_is_refused(initial, tmp_path):
     RefineTrainer(_run(data, ckpt, out, steps=1))
     with pytest.raises(ValueError, match="views_per_subject"):
         RefineTrainer(_run(data, ckpt, out, steps=1, views_per_subject=3))
+
+
+def test_mirror_views_keeps_the_warp_pointing_at_the_same_mirrored_pixel():
+    from refu.refine.warp import OUTSIDE_FLOW, warp
+
+    g = torch.Generator().manual_seed(3)
+    batch = {k: torch.rand(2, 3 if k in ("source", "target", "coarse") else 1, 16, 16, generator=g) for k in INPUT_KEYS}
+    flow = torch.rand(2, 2, 16, 16, generator=g) * 2 - 1
+    flow[:, :, :3] = OUTSIDE_FLOW
+    batch["warp"] = flow
+    out = mirror_views(batch, torch.tensor([True, False]))
+    # The mirrored item: warping the mirrored source along the mirrored warp is the mirror of the warp.
+    want = warp(batch["source"], batch["warp"])
+    got = warp(out["source"], out["warp"])
+    torch.testing.assert_close(got[0], want[0].flip(-1), atol=1e-5, rtol=0)
+    torch.testing.assert_close(got[1], want[1])
+    assert torch.equal(out["target_mask"][0], batch["target_mask"][0].flip(-1))
+    assert torch.equal(out["coarse"][1], batch["coarse"][1])
+    assert mirror_views(batch, torch.tensor([False, False])) is batch
+    with pytest.raises(ValueError, match="flips"):
+        mirror_views(batch, torch.tensor([True]))

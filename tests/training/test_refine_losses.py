@@ -21,13 +21,15 @@ def images_and_mask(seed=0, size=16):
 
 
 # ------------------------------------------------------------------------------------------- eq. 8
-def test_masked_l1_ignores_outside_and_matches_the_element_mean():
+def test_masked_l1_ignores_outside_and_is_the_mean_over_masked_elements():
     target, mask = images_and_mask()
     pred = torch.where(mask.bool(), target, torch.rand_like(target))
     assert float(masked_l1(pred, target, mask)) == 0.0
     pred = target + 0.5 * mask + 3.0 * (1 - mask)  # off by 0.5 inside, by 3 outside
-    inside = float(mask.sum()) * 3  # mask pixels times channels
-    assert float(masked_l1(pred, target, mask)) == pytest.approx(0.5 * inside / target.numel())
+    assert float(masked_l1(pred, target, mask)) == pytest.approx(0.5)
+    # A per-channel mask counts its own elements; a soft mask weights both the sum and the count.
+    assert float(masked_l1(pred, target, mask.expand_as(target))) == pytest.approx(0.5)
+    assert float(masked_l1(target + 0.25, target, 0.5 * mask)) == pytest.approx(0.25)
 
 
 def test_masked_l1_empty_mask_is_zero_with_finite_gradient():
@@ -161,6 +163,11 @@ def test_weights_schedule_and_validation():
     assert weights.r1_scale == 80.0
     assert weights.without_perceptual().vgg == 0.0
     assert not RefineLossWeights(r1_gamma=0.0).r1_due(0)
+    ramp = RefineLossWeights(adv=2.0, adv_warmup=4)
+    assert [ramp.adv_at(s) for s in range(6)] == pytest.approx([0.5, 1.0, 1.5, 2.0, 2.0, 2.0])
+    assert RefineLossWeights(adv=0.5).adv_at(0) == 0.5
+    with pytest.raises(ValueError):
+        RefineLossWeights(adv_warmup=-1)
     assert all(RefineLossWeights(r1_every=1).r1_due(s) for s in range(3))
     with pytest.raises(ValueError, match="vgg"):
         RefineLossWeights(vgg=-1.0)

@@ -8,7 +8,8 @@ per ray, batch 3, 5000 + 5000 points, 1000 rays, Adam 2e-4 (0.9, 0.999), 200k it
 no loss weights; every term of L_R and L_vol is weighted 1.0 here. ``demo`` is sized to train the
 initial stage on a 2-core CPU in about an hour: 256^2 images, one 64-channel hourglass stack
 (64 x 64^2), 64^3 -> 16 x 16^3, MLP (256, 128, 64, 32), 32 samples per ray, batch 1 and the paper's point
-and ray counts, 4000 iterations; with 50x fewer steps than the paper it takes a 10x higher learning rate
+and ray counts, 3000 initial and 800 fusion iterations (the fusion encoders start from the initial
+stage's; the whole demo recipe, ``refu-train all``, then fits in about two hours here); with 60x fewer steps than the paper it takes a 10x higher learning rate
 (2e-3) annealed along a cosine to 1e-4 (the paper keeps 2e-4 constant): in 5-minute overfit trials a
 constant 2e-4 to 1e-3 left the occupancy clearly short of a cosine-annealed 5e-3. ``test`` is tiny (64^2 images, 32^3 volume) for the test suite. The
 camera template is the data side's default: perspective, 10 units from the origin, half-extent 1 (the
@@ -16,8 +17,8 @@ image spans the box on the plane through the origin).
 
 Measured on this 2-core CPU (float32, one subject, model only: no data loading, which shares the cores):
 ``demo`` encodes in 0.07 s, answers ~200k points/s under ``no_grad`` and takes 0.79 s per training step
-(encode, 5000 + 5000 points, 1000 rays x 32 samples, backward and Adam), so its 4000 iterations take
-~53 min plus data loading. ``paper`` encodes in 3.2 s, answers ~24k points/s and takes ~30 s per
+(encode, 5000 + 5000 points, 1000 rays x 32 samples, backward and Adam), so its 3000 iterations take
+~40 min plus data loading (1.0-1.5 s a step in practice). ``paper`` encodes in 3.2 s, answers ~24k points/s and takes ~30 s per
 single-subject step (~90 s at batch 3): it is a GPU setting.
 
 Presets round-trip through ``dataclasses.asdict`` (and JSON): :meth:`Preset.from_dict` rebuilds one,
@@ -119,14 +120,25 @@ class RefineLossWeights:
     """R1 gamma: the discriminator adds (gamma / 2) * R1; 0 turns R1 off."""
     r1_every: int = 16
     """Lazy regularisation interval in discriminator steps (1 = every step; StyleGAN2 uses 16)."""
+    adv_warmup: int = 0
+    """Generator steps over which the adversarial weight ramps linearly from 0 to ``adv`` (0: from the
+    first step, as the paper). The discriminator trains from the first step either way."""
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.adv_warmup, int) and self.adv_warmup >= 0):
+            raise ValueError(f"RefineLossWeights.adv_warmup must be an integer >= 0, got {self.adv_warmup!r}")
         for name in ("l1", "vgg", "adv", "r1_gamma"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"RefineLossWeights.{name} must be a finite number >= 0, got {value!r}")
         if not (isinstance(self.r1_every, int) and self.r1_every >= 1):
             raise ValueError(f"RefineLossWeights.r1_every must be an integer >= 1, got {self.r1_every!r}")
+
+    def adv_at(self, step: int) -> float:
+        """Adversarial weight of generator step ``step`` (counted from 0) under the warm-up ramp."""
+        if self.adv_warmup == 0:
+            return self.adv
+        return self.adv * min(1.0, (step + 1) / self.adv_warmup)
 
     def r1_due(self, step: int) -> bool:
         """Whether discriminator step ``step`` (counted from 0) adds the R1 term."""
@@ -162,6 +174,9 @@ class RefineTrainingConfig:
     views_per_subject: int = 8
     """Source views per training subject whose coarse back views are rendered once and cached (the
     initial field is frozen while the refiner trains)."""
+    mirror: bool = False
+    """Mirror half the training views left-right (images, masks and warp together; our addition for small
+    data sets, the paper does not augment)."""
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "iterations", "views_per_subject"):
@@ -253,10 +268,22 @@ def paper() -> Preset:
 
 def demo() -> Preset:
     """Trains on a 2-core CPU in about an hour: the nets' demo sizes, batch 1, paper point/ray counts."""
-    train = FieldTrainingConfig(batch_size=1, iterations=4000, lr=2e-3, lr_schedule="cosine", lr_final=0.05)
+    train = FieldTrainingConfig(batch_size=1, iterations=3000, lr=2e-3, lr_schedule="cosine", lr_final=0.05)
     return Preset(name="demo", field=FieldConfig.demo(), renderer=VolumeRendererConfig.demo(),
-                  image_size=256, body_resolution=64, camera=Camera(resolution=256), initial=train, fusion=train,
-                  refine=RefineConfig.demo(), refine_training=RefineTrainingConfig(iterations=3000))
+                  image_size=256, body_resolution=64, camera=Camera(resolution=256), initial=train,
+                  fusion=dataclasses.replace(train, iterations=800),
+                  refine=RefineConfig.demo(), refine_training=demo_refine_training())
+
+
+def demo_refine_training() -> RefineTrainingConfig:
+    """The demo's refinement numbers. Deviations from the paper's recipe, for a few thousand steps on ~40
+    subjects without VGG weights: the masked L1 weighs 10 (not 1) and the adversarial weight ramps in
+    over the first 500 generator steps; with the paper's weights the adversarial term (~0.7 with the
+    discriminator at chance) outweighed L1 (~0.05) and the refined back view came out worse than the
+    coarse one (issue 4); with the masked L1 alone the refiner fitted its 78 training views (-13% L1) and
+    did not generalise, so the demo mirrors half its views and caches 4 per subject."""
+    return RefineTrainingConfig(iterations=1500, views_per_subject=4, mirror=True,
+                                losses=RefineLossWeights(l1=10.0, adv_warmup=500))
 
 
 def test() -> Preset:

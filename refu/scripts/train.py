@@ -1,7 +1,8 @@
 """``refu-train``: train ReFu's stages. ``initial`` trains the initial field (paper 3.2), ``refine`` the
 refinement generator on the initial field's coarse back views (3.3.1), ``fusion`` the fusion field on
 ground-truth back views (3.3.2); each writes a checkpoint that also carries the stages of
-the checkpoint given with ``--from``, so the last stage's file holds the whole model."""
+the checkpoint given with ``--from``, so the last stage's file holds the whole model. ``all`` runs the
+demo recipe (``refu.training.recipe``): data, every stage, merge, evaluation and the bundled assets."""
 
 from __future__ import annotations
 
@@ -67,6 +68,29 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--views-per-subject", type=int, default=None,
                    help="source views per subject rendered into the cache (default: the preset's)")
     q.add_argument("--preview-every", type=int, default=250, help="steps between preview images, 0 = never")
+    q = sub.add_parser("all", help="the recipe: data, every stage, merge, evaluation, bundled assets",
+                       description="Generate the synthetic data (train and held-out test folders), train the "
+                                   "initial, refine, fusion and body stages, merge them into "
+                                   "OUT/checkpoint.safetensors, evaluate it on the test subjects and (with "
+                                   "--assets) copy it and sample inputs there. Seeded; run it again after an "
+                                   "interruption and it skips finished steps and resumes the others.")
+    q.add_argument("--out", type=Path, default=Path("runs/demo"), help="run folder (default: runs/demo)")
+    q.add_argument("--data", type=Path, default=Path("data/demo"), help="holds train/ and test/ (default: data/demo)")
+    q.add_argument("--preset", choices=("paper", "demo", "test"), default="demo", help="default: demo")
+    q.add_argument("--seed", type=int, default=0, help="training subjects' and stages' seed (test: seed + 1)")
+    q.add_argument("--train-subjects", type=int, default=40)
+    q.add_argument("--test-subjects", type=int, default=6)
+    q.add_argument("--synth-workers", type=int, default=2, help="processes building subjects (default: 2)")
+    q.add_argument("--eval-views", type=int, default=4, help="source views per test subject (default: 4)")
+    q.add_argument("--eval-resolution", type=int, default=256, help="occupancy grid of the evaluation (default 256)")
+    q.add_argument("--no-eval-estimated", action="store_true", help="evaluate with ground-truth bodies only")
+    q.add_argument("--assets", type=Path, default=None, help="copy the checkpoint and samples here (the "
+                   "repository's bundled ones: --assets assets)")
+    q.add_argument("--samples", type=int, default=3, help="test subjects written as samples (default: 3)")
+    q.add_argument("--only", default=None, help="comma-separated steps to run, of: data, initial, refine, fusion, "
+                   "body, merge, eval, assets (default: all, in that order)")
+    q.add_argument("--device", default="cpu", help="cpu, cuda, ... (default: cpu)")
+    q.add_argument("--workers", type=int, default=1, help="data-loader processes of the field stages (default: 1)")
     q = sub.add_parser("body", help="the body estimator: image + mask -> Anny pose, shape and placement",
                        description="Train the body estimator on synthetic renders with a per-vertex loss through "
                                    "the differentiable body model (the inference pipeline follows it with body "
@@ -113,6 +137,8 @@ def _check_run_folder(args: argparse.Namespace, name: str) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.stage == "all":
+        return _train_all(args)
     from refu.checkpoint import CheckpointError
     from refu.configs import preset
     from refu.training.field import FieldRunConfig, checkpoint_name, train_field
@@ -175,6 +201,29 @@ def _train_refine(args: argparse.Namespace) -> int:
     try:
         path = train_refine(run, resume=args.resume)
     except (FileNotFoundError, ValueError, CheckpointError, WeightsFileError) as err:
+        return _fail(str(err))
+    print(f"checkpoint: {path}")
+    return 0
+
+
+def _train_all(args: argparse.Namespace) -> int:
+    from refu.checkpoint import CheckpointError
+    from refu.training.recipe import STEPS, RecipeConfig, run_recipe
+
+    only = None if args.only is None else [s.strip() for s in args.only.split(",") if s.strip()]
+    if only is not None and (bad := sorted(set(only) - set(STEPS))):
+        return _fail(f"--only: unknown steps {', '.join(bad)}; choose from {', '.join(STEPS)}")
+    for key in ("train_subjects", "test_subjects", "eval_views", "synth_workers"):
+        if getattr(args, key) < 1:
+            return _fail(f"--{key.replace('_', '-')} must be at least 1")
+    config = RecipeConfig(out=args.out, data=args.data, preset=args.preset, seed=args.seed,
+                          train_subjects=args.train_subjects, test_subjects=args.test_subjects,
+                          synth_workers=args.synth_workers, eval_views=args.eval_views,
+                          eval_resolution=args.eval_resolution, eval_estimated=not args.no_eval_estimated,
+                          assets=args.assets, samples=args.samples, device=args.device, workers=args.workers)
+    try:
+        path = run_recipe(config, only=only)
+    except (FileNotFoundError, ValueError, RuntimeError, CheckpointError) as err:
         return _fail(str(err))
     print(f"checkpoint: {path}")
     return 0

@@ -1,0 +1,261 @@
+"""The demo recipe (``refu-train all``): data, every stage, evaluation and the bundled assets, in order.
+
+One seeded command makes the synthetic data (a training folder and a held-out test folder of other subjects,
+generated from another seed, so the split is by subject), trains the initial stage, the refiner on the
+initial stage's cached coarse back views, the fusion stage (on ground-truth back views as the paper, its
+encoders started from the initial stage's, so it does not wait for the refiner) and the body estimator, merges them into ``OUT/checkpoint.safetensors``, evaluates
+it on the test subjects (``OUT/eval/summary.md``) and, with ``assets``, copies the checkpoint and a few test
+inputs into the repository's ``assets/`` folder.
+
+``--only refine`` and ``--only fusion`` may run at the same time in two processes (each depends on the
+initial stage only), which is how the bundled checkpoint was made on a 2-core machine.
+
+Every step is resumable: a finished step (its checkpoint holds the preset's step count, or its outputs
+exist) is skipped, an interrupted training step continues from its last save with ``--resume`` semantics,
+so running the same command again after an interruption finishes the job. Nothing outside ``OUT``,
+``data`` and ``assets`` is written; the data folders are only ever extended.
+
+Layout::
+
+    DATA/train/  DATA/test/                      refu-synth folders (seed, seed + 1)
+    OUT/initial/ OUT/refine/ OUT/fusion/ OUT/body/   the stage runs (log.csv, previews, checkpoints)
+    OUT/checkpoint.safetensors                   initial + refine + fusion + body
+    OUT/eval/ (OUT/eval_estimated/)              refu-eval results with ground-truth (estimated) bodies
+    ASSETS/demo.safetensors  ASSETS/samples/<subject>/{image.png, mask.png, body.json}
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from refu.configs import PresetName
+
+STEPS = ("data", "initial", "refine", "fusion", "body", "merge", "eval", "assets")
+"""The recipe's steps, in order."""
+
+ASSET_LIMIT_BYTES = 50 * 1024 * 1024
+"""The bundled checkpoint must stay under this size (it is committed)."""
+
+
+@dataclass(frozen=True)
+class RecipeConfig:
+    """What one ``refu-train all`` run does."""
+
+    out: Path = Path("runs/demo")
+    """Run folder of the stages, the merged checkpoint and the evaluation."""
+    data: Path = Path("data/demo")
+    """Holds the ``train`` and ``test`` refu-synth folders (made or completed here)."""
+    preset: PresetName = "demo"
+    """Sizes and training numbers of every stage."""
+    seed: int = 0
+    """Seeds the training subjects (the test subjects use seed + 1) and every stage."""
+    train_subjects: int = 40
+    """Subjects of the training folder (its own 10 % test split is left out of training too)."""
+    test_subjects: int = 6
+    """Held-out subjects for the evaluation and the samples."""
+    synth_workers: int = 2
+    """Processes building synthetic subjects."""
+    voxel_size: float = 0.006
+    """Metres per voxel of the synthetic subjects' solids (refu-synth's default)."""
+    eval_views: int = 4
+    """Source views per test subject in the evaluation (paper: 4)."""
+    eval_resolution: int = 256
+    """Occupancy-grid resolution of the evaluation's reconstructions."""
+    eval_estimated: bool = True
+    """Also evaluate with the estimated (and optimised) body instead of the ground-truth one."""
+    assets: Path | None = None
+    """Where to put ``demo.safetensors`` and ``samples/`` (None: skip the assets step)."""
+    samples: int = 3
+    """Test subjects written as bundled samples."""
+    device: str = "cpu"
+    """torch device of every stage."""
+    workers: int = 1
+    """Data-loader processes of the field stages."""
+
+    @property
+    def train_data(self) -> Path:
+        return self.data / "train"
+
+    @property
+    def test_data(self) -> Path:
+        return self.data / "test"
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.out / "checkpoint.safetensors"
+
+
+def _say(message: str) -> None:
+    print(f"[refu-train all] {message}", flush=True)
+
+
+def _stage_steps(path: Path, stage: str) -> int | None:
+    """Steps recorded for ``stage`` in the checkpoint at ``path`` (None: no such file or stage)."""
+    from refu.checkpoint import load_checkpoint
+
+    if not path.is_file():
+        return None
+    ckpt = load_checkpoint(path, stages=(stage,))
+    if stage not in ckpt.stages:
+        return None
+    steps = ckpt.stages[stage].info.get("steps")
+    return None if steps is None else int(steps)
+
+
+def _train_step(name: str, folder: Path, stage: str, target: int, train: Callable[[bool], Path]) -> Path:
+    """Run (or resume, or skip) one training step whose checkpoint is ``folder/<stage>.safetensors``."""
+    from refu.checkpoint import training_state_path
+
+    ckpt = folder / f"{stage}.safetensors"
+    done = _stage_steps(ckpt, stage)
+    if done is not None and done >= target:
+        _say(f"{name}: done ({done} steps in {ckpt}), skipped")
+        return ckpt
+    resume = training_state_path(ckpt).is_file()
+    _say(f"{name}: {'resuming at step ' + str(done) if resume else 'starting'}, {target} steps -> {ckpt}")
+    t0 = time.perf_counter()
+    path = train(resume)
+    _say(f"{name}: finished in {(time.perf_counter() - t0) / 60:.1f} min")
+    return path
+
+
+def make_data(config: RecipeConfig) -> None:
+    """The training and test folders (each completed if it exists)."""
+    from refu.data.synth.folder import synthesise
+
+    for folder, count, seed, fraction in ((config.train_data, config.train_subjects, config.seed, 0.1),
+                                          (config.test_data, config.test_subjects, config.seed + 1, 1.0)):
+        _say(f"data: {count} subjects in {folder} (seed {seed})")
+        result = synthesise(folder, subjects=count, seed=seed, workers=config.synth_workers, test_fraction=fraction,
+                            voxel_size=config.voxel_size)
+        if result.failed:
+            raise RuntimeError(f"data: {len(result.failed)} subjects failed: {result.failed}")
+
+
+def write_samples(config: RecipeConfig, folder: Path) -> list[Path]:
+    """The first ``config.samples`` test subjects seen from yaw 0, framed as the checkpoint expects:
+    ``image.png`` (RGB), ``mask.png`` and the ground-truth ``body.json`` (world frame = source frame at yaw 0)."""
+    import numpy as np
+    from PIL import Image
+
+    from refu.configs import preset as preset_named
+    from refu.data.dataset import RefuDataset
+
+    preset = preset_named(config.preset)
+    sample_config = dataclasses.replace(preset.sample_config("refine"), source_yaws=(0.0,), pitch_range=(0.0, 0.0))
+    dataset = RefuDataset(config.test_data, split="test", config=sample_config, seed=0, views_per_subject=1)
+    written = []
+    for i, subject in enumerate(dataset.subjects[:config.samples]):
+        sample = dataset.assemble(i)
+        target = folder / subject.id
+        tmp = folder / f".{subject.id}.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        rgb = (sample.image.permute(1, 2, 0).clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+        Image.fromarray(rgb).save(tmp / "image.png")
+        mask = (sample.mask[0].clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+        Image.fromarray(mask).save(tmp / "mask.png")
+        shutil.copyfile(subject.body_path, tmp / "body.json")
+        if target.exists():
+            shutil.rmtree(target)
+        tmp.rename(target)
+        written.append(target)
+    return written
+
+
+def run_recipe(config: RecipeConfig, *, only: Sequence[str] | None = None, progress: bool = True) -> Path:
+    """Run the recipe's steps (all, or those named in ``only``, in recipe order); returns the checkpoint."""
+    from refu.checkpoint import merge_checkpoints
+    from refu.configs import preset as preset_named
+    from refu.training.body import BodyRunConfig, BodyTrainingConfig, train_body
+    from refu.training.field import FieldRunConfig, train_field
+    from refu.training.refine import RefineRunConfig, train_refine
+
+    unknown = sorted(set(only or ()) - set(STEPS))
+    if unknown:
+        raise ValueError(f"unknown recipe steps {unknown}; choose from {', '.join(STEPS)}")
+    wanted = [s for s in STEPS if only is None or s in only]
+    preset = preset_named(config.preset)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "recipe.json").write_text(json.dumps({k: str(v) if isinstance(v, Path) else v
+                                                 for k, v in dataclasses.asdict(config).items()}, indent=1))
+    t_start = time.perf_counter()
+    for step in wanted:
+        if step == "data":
+            make_data(config)
+        elif step == "initial":
+            _train_step("initial", out / "initial", "initial", preset.initial.iterations,
+                        lambda resume: train_field(FieldRunConfig(
+                            data=config.train_data, out=out / "initial", preset=preset, seed=config.seed,
+                            workers=config.workers, device=config.device, stage="initial", checkpoint_every=100,
+                            preview_every=500), resume=resume, progress=progress))
+        elif step == "refine":
+            _train_step("refine", out / "refine", "refine", preset.refine_training.iterations,
+                        lambda resume: train_refine(RefineRunConfig(
+                            data=config.train_data, out=out / "refine", preset=preset,
+                            init_from=out / "initial" / "initial.safetensors", seed=config.seed,
+                            device=config.device, checkpoint_every=100, preview_every=500),
+                            resume=resume, progress=progress))
+        elif step == "fusion":
+            _train_step("fusion", out / "fusion", "fusion", preset.fusion.iterations,
+                        lambda resume: train_field(FieldRunConfig(
+                            data=config.train_data, out=out / "fusion", preset=preset, seed=config.seed,
+                            workers=config.workers, device=config.device, stage="fusion", checkpoint_every=100,
+                            preview_every=500, init_from=out / "initial" / "initial.safetensors"),
+                            resume=resume, progress=progress))
+        elif step == "body":
+            _train_step("body", out / "body", "body", BodyTrainingConfig.for_preset(config.preset).iterations,
+                        lambda resume: train_body(BodyRunConfig(
+                            data=config.train_data, out=out / "body", preset=config.preset, seed=config.seed,
+                            device=config.device), resume=resume, progress=progress))
+        elif step == "merge":
+            tmp = out / ".checkpoint.merging.safetensors"
+            merge_checkpoints([out / "refine" / "refine.safetensors", out / "fusion" / "fusion.safetensors",
+                               out / "body" / "body.safetensors"], tmp)
+            tmp.replace(config.checkpoint)
+            _say(f"merge: {config.checkpoint} ({config.checkpoint.stat().st_size / 2**20:.1f} MiB)")
+        elif step == "eval":
+            _evaluate(config, progress=progress)
+        elif step == "assets":
+            if config.assets is None:
+                _say("assets: no --assets folder given, skipped")
+                continue
+            size = config.checkpoint.stat().st_size
+            if size > ASSET_LIMIT_BYTES:
+                raise RuntimeError(f"assets: the checkpoint is {size / 2**20:.1f} MiB, over the "
+                                   f"{ASSET_LIMIT_BYTES / 2**20:.0f} MiB limit of a committed asset")
+            assets = Path(config.assets)
+            assets.mkdir(parents=True, exist_ok=True)
+            tmp = assets / ".demo.safetensors.tmp"
+            shutil.copyfile(config.checkpoint, tmp)
+            tmp.replace(assets / "demo.safetensors")
+            samples = write_samples(config, assets / "samples")
+            _say(f"assets: {assets / 'demo.safetensors'} ({size / 2**20:.1f} MiB) and {len(samples)} samples "
+                 f"in {assets / 'samples'}")
+    _say(f"finished {', '.join(wanted)} in {(time.perf_counter() - t_start) / 60:.1f} min")
+    return config.checkpoint
+
+
+def _evaluate(config: RecipeConfig, *, progress: bool) -> None:
+    from refu.evaluation.protocol import EvalConfig, merge_results, run_protocol
+
+    bodies = ("gt", "estimated") if config.eval_estimated else ("gt",)
+    for body in bodies:
+        folder = config.out / ("eval" if body == "gt" else "eval_estimated")
+        if (folder / "summary.md").is_file() and (folder / "summary.md").stat().st_mtime > \
+                config.checkpoint.stat().st_mtime:
+            _say(f"eval ({body} body): {folder / 'summary.md'} is newer than the checkpoint, skipped")
+            continue
+        _say(f"eval ({body} body): {config.eval_views} views of each test subject -> {folder}")
+        eval_config = EvalConfig(split="test", views=config.eval_views, body=body, resolution=config.eval_resolution)
+        run_protocol(config.checkpoint, config.test_data, folder, eval_config, device=config.device,
+                     progress=progress)
+        summary = merge_results(folder)
+        _say(f"eval ({body} body): {summary}")

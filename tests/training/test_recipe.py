@@ -1,0 +1,70 @@
+"""The demo recipe end to end at the test preset: data, four stages, merge, evaluation, assets; resume and skip."""
+
+import json
+
+import pytest
+
+from refu.checkpoint import load_checkpoint
+from refu.configs import preset
+from refu.training.field import FieldRunConfig, train_field
+from refu.training.recipe import RecipeConfig, run_recipe
+
+
+@pytest.fixture(scope="module")
+def recipe_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("recipe")
+    config = RecipeConfig(out=root / "run", data=root / "data", preset="test", train_subjects=1, test_subjects=1,
+                          synth_workers=1, voxel_size=0.012, eval_views=1, eval_resolution=32, assets=root / "assets",
+                          samples=1)
+    # An interrupted initial stage (2 of the preset's 4 steps) that the recipe must continue, not restart.
+    run_recipe(config, only=["data"], progress=False)
+    train_field(FieldRunConfig(data=config.train_data, out=config.out / "initial", preset=preset("test"), steps=2,
+                               preview_every=0, checkpoint_every=1), progress=False)
+    run_recipe(config, progress=False)
+    return config
+
+
+def test_recipe_makes_a_split_by_subject(recipe_run):
+    train = json.loads((recipe_run.train_data / "index.json").read_text())
+    test = json.loads((recipe_run.test_data / "index.json").read_text())
+    # Subjects are rebuilt from (seed, index): another seed makes other people, all of them held out.
+    assert test["seed"] == train["seed"] + 1
+    assert test["splits"] == {"train": [], "test": test["subjects"]} and len(test["subjects"]) == 1
+    assert train["splits"]["train"] == train["subjects"]
+
+
+def test_recipe_checkpoint_holds_every_stage_at_the_preset_steps(recipe_run):
+    ckpt = load_checkpoint(recipe_run.checkpoint)
+    assert set(ckpt.stages) == {"initial", "refine", "fusion", "body"}
+    p = preset("test")
+    assert ckpt.stages["initial"].info["steps"] == p.initial.iterations  # resumed from step 2 to 4
+    assert ckpt.stages["refine"].info["steps"] == p.refine_training.iterations
+    assert ckpt.stages["fusion"].info["steps"] == p.fusion.iterations
+    log = (recipe_run.out / "initial" / "log.csv").read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in log[1:]][-1] == p.initial.iterations
+
+
+def test_recipe_evaluates_and_writes_assets(recipe_run):
+    for folder in ("eval", "eval_estimated"):
+        summary = (recipe_run.out / folder / "summary.md").read_text()
+        assert "initial" in summary and "fused" in summary
+    assets = recipe_run.assets
+    assert (assets / "demo.safetensors").stat().st_size == recipe_run.checkpoint.stat().st_size
+    (sample,) = sorted((assets / "samples").iterdir())
+    assert {p.name for p in sample.iterdir()} == {"image.png", "mask.png", "body.json"}
+    from PIL import Image
+
+    assert Image.open(sample / "image.png").size == (preset("test").image_size,) * 2
+
+
+def test_recipe_run_again_skips_finished_steps(recipe_run, capsys):
+    before = recipe_run.checkpoint.stat().st_mtime_ns
+    run_recipe(recipe_run, only=["initial", "refine", "fusion", "body", "eval"], progress=False)
+    said = capsys.readouterr().out
+    assert said.count("skipped") == 6, said
+    assert recipe_run.checkpoint.stat().st_mtime_ns == before
+
+
+def test_recipe_rejects_unknown_steps(tmp_path):
+    with pytest.raises(ValueError, match="unknown recipe steps"):
+        run_recipe(RecipeConfig(out=tmp_path / "run", data=tmp_path / "data"), only=["nope"])

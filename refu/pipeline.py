@@ -4,10 +4,12 @@ evaluation protocol and the viewer alike.
 ``Reconstructor.from_checkpoint(path)`` loads whichever stages the checkpoint holds (``initial``,
 ``refine``, ``fusion``, ``body``); ``reconstruct(image, mask=None, body=None)`` runs, in order:
 
-1. inputs: decode and check the image, find the mask (file, alpha channel or segmentation) and frame the
-   person as the training renders are framed (``refu.inputs``);
+1. inputs: decode and check the image, find the mask (file, alpha channel, or segmentation: MediaPipe's
+   person segmentation with the ``photo`` extra, the colour models otherwise; ``ReconstructOptions.
+   segmentation``) and frame the person as the training renders are framed (``refu.inputs``);
 2. body: the given body parameters, or the checkpoint's estimator followed by body reference
-   optimisation against the initial field and the mask; posed, voxelised into V_O;
+   optimisation against the initial field and the mask, and, with the ``photo`` extra, MediaPipe's 2D
+   keypoints and 3D limb directions (``ReconstructOptions.keypoints``); posed, voxelised into V_O;
 3. initial: encode E_I and E_V; the initial field is then queryable;
 4. back view: volume-render the initial field from the back (coarse I'_trg, mask, warp f) on the
    footprint of a quarter-resolution render;
@@ -31,7 +33,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -102,6 +104,17 @@ class Reconstruction:
     framing: Any = None
     """The ``refu.inputs.framing.FramedInput`` mapping the input image to ``image`` and back (its
     ``to_original``, ``unframe_image``); None for inputs given already framed."""
+    mask_source: str = ""
+    """Where the mask came from: ``file``, ``array``, ``alpha``, ``segmentation:mediapipe``,
+    ``segmentation:plain``, ``segmentation:grabcut``, or ``given`` (a framed tensor's mask)."""
+    keypoints: Any = None
+    """The ``refu.inputs.body_fit.KeypointTargets`` (MediaPipe's, in the framed source view) the body fit
+    used, or None when it used none."""
+
+    @property
+    def keypoints_used(self) -> bool:
+        """Whether detected keypoints entered body reference optimisation."""
+        return self.keypoints is not None
 
     def field_for(self, mesh_name: str) -> FieldQuery | None:
         """The field whose geometry the mesh ``mesh_name`` has."""
@@ -157,6 +170,39 @@ class ReconstructOptions:
     """Steps of body reference optimisation after the estimator (0 = none)."""
     remove_floaters: bool = False
     """Drop small disconnected components of the meshes (off: artefacts stay visible)."""
+    segmentation: Literal["auto", "mediapipe", "colour"] = "auto"
+    """How the mask is found when none is given and the image has no usable alpha: ``mediapipe`` (the
+    ``photo`` extra), ``colour`` (plain-background model / grabCut), or ``auto`` (the colour model on a clean
+    backdrop or without the extra, MediaPipe otherwise, the colour model when MediaPipe finds nobody; see
+    ``refu.inputs.mask``)."""
+    keypoints: Literal["auto", "off"] = "auto"
+    """``auto``: when the body is estimated and the ``photo`` extra is installed, MediaPipe's keypoints (from
+    the segmentation's detection, else a detection run for them) join body reference optimisation;
+    ``off``: never."""
+
+    def __post_init__(self) -> None:
+        if self.segmentation not in ("auto", "mediapipe", "colour"):
+            raise ValueError(f"segmentation must be 'auto', 'mediapipe' or 'colour', got {self.segmentation!r}")
+        if self.keypoints not in ("auto", "off"):
+            raise ValueError(f"keypoints must be 'auto' or 'off', got {self.keypoints!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class _Inputs:
+    """The framed inputs and what the photo path needs later (keypoints for the body fit)."""
+
+    image: torch.Tensor
+    mask: torch.Tensor
+    framing: Any
+    notes: list[str]
+    mask_source: str
+    person: Any = None
+    """The ``PhotoPerson`` MediaPipe found for the mask, if it did."""
+    mediapipe_tried: bool = False
+    detect_rgb: np.ndarray | None = None
+    """(H, W, 3) float sRGB image a keypoint detection would run on (pixels that ``to_uv`` maps)."""
+    to_uv: Callable[[np.ndarray], np.ndarray] | None = None
+    """(N, 2) pixels of ``detect_rgb`` -> (N, 2) normalised coordinates of the framed source view."""
 
 
 class Reconstructor:
@@ -243,15 +289,17 @@ class Reconstructor:
         clock = _Stages(timings, progress, cancel)
 
         clock.start("inputs")
-        img, msk, framing, input_notes = self._prepare_inputs(image, mask)
-        notes += input_notes
+        inputs = self._prepare_inputs(image, mask, options)
+        img, msk, framing = inputs.image, inputs.mask, inputs.framing
+        notes += inputs.notes
         S = self.preset.image_size
         cam = self.camera.with_resolution(S)
         clock.start("body")
+        keypoints = None
         if isinstance(body, BodyMesh):
             body_params, estimated, posed = None, None, body
         else:
-            body_params, estimated = self._body(body, img, msk, notes, cam, options)
+            body_params, estimated, keypoints = self._body(body, inputs, notes, cam, options)
             posed = self.body_model().pose(body_params)
         volume = torch.from_numpy(np.ascontiguousarray(
             voxelize(posed.vertices, posed.faces, resolution=self.preset.body_resolution), dtype=np.float32))[None]
@@ -292,7 +340,8 @@ class Reconstructor:
                              body_volume=volume, initial_field=initial_query, timings=timings,
                              body_estimated=estimated, back_view=back, refined_back=refined,
                              fusion_field=fusion_query, grids=grids, meshes=meshes, threshold=options.threshold,
-                             missing=tuple(missing), notes=tuple(notes), framing=framing)
+                             missing=tuple(missing), notes=tuple(notes), framing=framing,
+                             mask_source=inputs.mask_source, keypoints=keypoints)
         fields = [("initial", initial_query)] + ([("fusion", fusion_query)] if fusion_query is not None else [])
         for i, (name, query) in enumerate(fields):
             grids[name] = evaluate_coarse_to_fine(query, resolution=options.resolution, band=options.band)
@@ -312,7 +361,9 @@ class Reconstructor:
         return replace(rec, notes=tuple(notes))
 
     # ------------------------------------------------------------------------------------ inputs
-    def _prepare_inputs(self, image: Any, mask: Any) -> tuple[torch.Tensor, torch.Tensor, Any, list[str]]:
+    def _prepare_inputs(self, image: Any, mask: Any, options: ReconstructOptions) -> _Inputs:
+        from refu.inputs.framing import frame_person, pixels_to_uv, training_framing
+
         S = self.preset.image_size
         if isinstance(image, torch.Tensor):
             if image.shape != (3, S, S):
@@ -326,13 +377,14 @@ class Reconstructor:
                 raise ReconstructionError("the image or mask contains NaN or inf")
             if float(m.sum()) < 1e-3 * S * S:
                 raise ReconstructionError("the mask is empty: no person to reconstruct")
-            return img.clamp(0, 1), (m > 0.5).float(), None, []
-        from refu.inputs.framing import frame_person, training_framing
+            img = img.clamp(0, 1)
+            return _Inputs(image=img, mask=(m > 0.5).float(), framing=None, notes=[], mask_source="given",
+                           detect_rgb=img.permute(1, 2, 0).cpu().numpy(), to_uv=lambda px: pixels_to_uv(px, S))
         from refu.inputs.image import from_array, load_image
         from refu.inputs.mask import foreground_mask
 
         loaded = from_array(image) if isinstance(image, np.ndarray) else load_image(image)
-        found = foreground_mask(loaded, mask=mask)
+        found = foreground_mask(loaded, mask=mask, segmentation=options.segmentation)
         bg = tuple(self.preset.renderer.background or (1.0, 1.0, 1.0))
         framed = frame_person(loaded.rgb, found.mask, framing=training_framing(self.camera.with_resolution(S)),
                               background=bg, composite=True)
@@ -341,10 +393,35 @@ class Reconstructor:
         notes = [f"mask: {found.source}" + (f" ({found.note})" if found.note else "")]
         if loaded.downscaled_from is not None:
             notes.append(f"image downscaled from {loaded.downscaled_from[1]}x{loaded.downscaled_from[0]} first")
-        return img, msk, framed, notes
+        return _Inputs(image=img, mask=msk, framing=framed, notes=notes, mask_source=found.source,
+                       person=found.person, mediapipe_tried=found.mediapipe_tried, detect_rgb=loaded.composited(),
+                       to_uv=lambda px: pixels_to_uv(framed.to_framed(px), S))
 
-    def _body(self, body, img: torch.Tensor, msk: torch.Tensor, notes: list[str], cam: Camera,
-              options: ReconstructOptions) -> tuple[BodyParams, BodyParams | None]:
+    def _keypoints(self, inputs: _Inputs, options: ReconstructOptions, notes: list[str]):
+        """MediaPipe's keypoints in the framed source view for the body fit, or None (extra not installed,
+        ``keypoints="off"``, nobody found, nothing visible); says which in ``notes``."""
+        from refu.inputs.photo import detect_person, keypoint_targets, mediapipe_available
+
+        if options.keypoints == "off" or inputs.to_uv is None:
+            return None
+        person = inputs.person
+        if person is None:
+            if inputs.mediapipe_tried or not mediapipe_available():
+                return None
+            person = detect_person(inputs.detect_rgb)
+            if person is None:
+                notes.append("keypoints: MediaPipe found no person, the body fit used none")
+                return None
+        targets = keypoint_targets(person, to_uv=inputs.to_uv)
+        if targets.count == 0:
+            notes.append("keypoints: MediaPipe saw no landmark clearly enough, the body fit used none")
+            return None
+        notes.append(f"keypoints: {targets.count} of MediaPipe's landmarks (and its 3D limb directions) joined the "
+                     f"body fit ({person.note})")
+        return targets
+
+    def _body(self, body, inputs: _Inputs, notes: list[str], cam: Camera,
+              options: ReconstructOptions) -> tuple[BodyParams, BodyParams | None, Any]:
         if body is not None:
             params = body if isinstance(body, BodyParams) else BodyParams.load(body)
             if params.normalisation is None:
@@ -353,14 +430,16 @@ class Reconstructor:
             if params.backend != self.body_model().name:
                 raise ReconstructionError(f"the body parameters are for {params.backend!r}, this installation "
                                           f"poses {self.body_model().name!r}")
-            return params, None
+            return params, None, None
         if self.estimator is None:
             raise ReconstructionError("no body parameters: pass body= (a refu.body/1 JSON file); this checkpoint "
                                       "has no body estimator (train one with refu-train body)")
-        return self._estimate_body(img, msk, notes, cam, options)
+        keypoints = self._keypoints(inputs, options, notes) if options.body_fit_steps > 0 else None
+        fitted, estimated = self._estimate_body(inputs.image, inputs.mask, notes, cam, options, keypoints)
+        return fitted, estimated, keypoints
 
     def _estimate_body(self, img: torch.Tensor, msk: torch.Tensor, notes: list[str], cam: Camera,
-                       options: ReconstructOptions) -> tuple[BodyParams, BodyParams]:
+                       options: ReconstructOptions, keypoints=None) -> tuple[BodyParams, BodyParams]:
         """The estimator's two most likely facing directions, each refined by body reference optimisation
         against the initial field conditioned on that body and against the mask; the fit with the lower
         energy wins (front/back confusion is the estimator's usual failure)."""
@@ -379,7 +458,8 @@ class Reconstructor:
             cond = self.initial.encode(img[None].to(dev), volume[None, None].to(dev), [cam])
             with torch.enable_grad():
                 fit = optimise_body(self.body_model(), candidate, occupancy=self.initial.query_fn(cond),
-                                    mask=msk[0].to(dev), camera=cam, steps=options.body_fit_steps)
+                                    mask=msk[0].to(dev), camera=cam, steps=options.body_fit_steps,
+                                    keypoints=keypoints)
             energy = float(fit.losses[fit.best_step]["total"])
             if best is None or energy < best[0]:
                 best = (energy, fit, rank)

@@ -24,6 +24,15 @@ normalisation. The energy, per step:
 * ``coverage``: mask pixels should be near the projected body: the distance from a subset of mask
   pixels to the nearest projected vertex, truncated at ``coverage_cap`` because clothing and hair
   cover pixels no body vertex reaches. It pulls a wrong limb towards its uncovered silhouette.
+* ``keypoints`` (only with :class:`KeypointTargets`, e.g. MediaPipe's landmarks on a photo): the body
+  model's keypoints (Anny's COCO regressor, a fixed linear blend of the vertices) projected by the
+  camera should land on the detected 2D keypoints: confidence-weighted mean of the robust
+  ``c d^2 / (d^2 + c^2)`` of the image distance ``d`` (``c = keypoint_scale``; quadratic below ``c``,
+  saturating at ``c`` so a wrong detection cannot drag a limb across the image).
+* ``bones`` (only when the targets carry 3D landmarks): the directions of the limbs (shoulder-elbow,
+  elbow-wrist, hip-knee, knee-ankle, and across the shoulders and hips) should agree with the
+  detector's 3D ones: weighted mean of ``1 - cos``. It adds what 2D keypoints cannot say, which way a
+  limb points in depth.
 * ``prior``: squared corrections of pose (rad^2) and shape, keeping the result near the estimate.
 
 The result is the parameters of the step with the lowest energy (Adam may overshoot at the end).
@@ -70,13 +79,104 @@ class BodyFitWeights:
     """Squared log-scale and translation (world units) corrections."""
     coverage_cap: float = 0.05
     """Truncation of the coverage distance (image units; 0.05 ~ 6 px at 256^2)."""
+    keypoints: float = 1.0
+    """Projected body keypoints far from detected 2D keypoints (robust distance, image units)."""
+    keypoint_scale: float = 0.05
+    """Scale ``c`` of the robust keypoint distance (image units): errors well beyond it stop pulling."""
+    bones: float = 0.1
+    """Limb directions that disagree with the detector's 3D landmarks (1 - cos)."""
 
     def __post_init__(self) -> None:
         for name in ("inside", "surface", "silhouette", "coverage", "pose_prior", "shape_prior", "placement_prior",
-                     "coverage_cap"):
+                     "coverage_cap", "keypoints", "keypoint_scale", "bones"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= 0):
                 raise ValueError(f"BodyFitWeights.{name} must be a finite number >= 0, got {value!r}")
+        if self.keypoint_scale <= 0:
+            raise ValueError(f"BodyFitWeights.keypoint_scale must be > 0, got {self.keypoint_scale!r}")
+
+
+BONES: tuple[tuple[str, str], ...] = (
+    ("left_shoulder", "left_elbow"), ("left_elbow", "left_wrist"), ("right_shoulder", "right_elbow"),
+    ("right_elbow", "right_wrist"), ("left_hip", "left_knee"), ("left_knee", "left_ankle"),
+    ("right_hip", "right_knee"), ("right_knee", "right_ankle"), ("right_shoulder", "left_shoulder"),
+    ("right_hip", "left_hip"))
+"""Keypoint pairs (body-model keypoint names) whose direction the ``bones`` term compares."""
+
+
+@dataclass(frozen=True, eq=False)
+class KeypointTargets:
+    """Detected keypoints for the fit, named by the body model's keypoint names (``BodyMesh.keypoint_names``)."""
+
+    names: tuple[str, ...]
+    """The K body-model keypoints the rows correspond to (unique)."""
+    uv: np.ndarray
+    """(K, 2) float64 detections in the fit camera's normalised image coordinates ([-1, 1], x right, y down)."""
+    weight: np.ndarray
+    """(K,) float64 >= 0: detection confidence times a per-keypoint weight (0 = ignore)."""
+    world: np.ndarray | None = None
+    """(K, 3) float64 3D detections in our axes (+Y up, +Z towards the camera), any origin and scale (only
+    directions are used), or None."""
+    source: str = ""
+    """Where they came from (for notes)."""
+
+    def __post_init__(self) -> None:
+        K = len(self.names)
+        if K == 0 or len(set(self.names)) != K:
+            raise ValueError(f"names must be non-empty and unique, got {self.names!r}")
+        for name, value, shape in (("uv", self.uv, (K, 2)), ("weight", self.weight, (K,)),
+                                   ("world", self.world, (K, 3))):
+            if value is None and name == "world":
+                continue
+            arr = np.asarray(value, dtype=np.float64)
+            if arr.shape != shape:
+                raise ValueError(f"KeypointTargets.{name} must be {shape} for {K} names, got {arr.shape}")
+            if not np.isfinite(arr).all():
+                raise ValueError(f"KeypointTargets.{name} contains NaN or inf")
+            object.__setattr__(self, name, arr)
+        if (self.weight < 0).any():
+            raise ValueError("KeypointTargets.weight must be >= 0")
+
+    @property
+    def count(self) -> int:
+        """Keypoints with a positive weight."""
+        return int((self.weight > 0).sum())
+
+
+def keypoint_regressor(body_model: AnnyBody) -> tuple[tuple[str, ...], torch.Tensor]:
+    """The body model's keypoint names and its ``(K, V)`` float32 regression matrix (rows sum to 1, so
+    ``W @ vertices`` commutes with any rotation, scale and translation of the body)."""
+    import anny
+
+    regressor = anny.KeypointsRegressor.coco(body_model.model)
+    if getattr(regressor, "is_sparse", False):
+        raise ValueError("expected Anny's dense COCO keypoint regressor")
+    weights = regressor.regression_weights.detach().to(torch.float32)
+    names = tuple(body_model.keypoint_names)
+    if weights.shape != (len(names), len(body_model.model.template_vertices)):
+        raise ValueError(f"keypoint regressor is {tuple(weights.shape)}, expected ({len(names)}, V)")
+    return names, weights
+
+
+def keypoint_terms(projected: torch.Tensor, world: torch.Tensor, targets: KeypointTargets,
+                   weights: BodyFitWeights) -> dict[str, torch.Tensor]:
+    """The ``keypoints`` and ``bones`` energies for body keypoints ``projected (K, 2)`` (image units) and
+    ``world (K, 3)`` (world box), rows already in ``targets.names`` order (see the module docstring)."""
+    uv = torch.as_tensor(targets.uv, dtype=projected.dtype, device=projected.device)
+    w = torch.as_tensor(targets.weight, dtype=projected.dtype, device=projected.device)
+    c = weights.keypoint_scale
+    d2 = (projected - uv).square().sum(-1)
+    terms = {"keypoints": (w * c * d2 / (d2 + c * c)).sum() / w.sum().clamp_min(1e-9)}
+    if targets.world is not None:
+        index = {n: i for i, n in enumerate(targets.names)}
+        pairs = [(index[a], index[b]) for a, b in BONES if a in index and b in index]
+        if pairs:
+            a, b = (torch.tensor(i, device=projected.device) for i in zip(*pairs))
+            target = torch.as_tensor(targets.world, dtype=world.dtype, device=world.device)
+            cos = torch.nn.functional.cosine_similarity(world[b] - world[a], target[b] - target[a], dim=-1)
+            wb = torch.minimum(w[a], w[b])
+            terms["bones"] = (wb * (1 - cos)).sum() / wb.sum().clamp_min(1e-9)
+    return terms
 
 
 @dataclass(frozen=True)
@@ -180,9 +280,11 @@ def skin_vertex_subset(body: AnnyBody, count: int, *, seed: int = 0) -> np.ndarr
 def optimise_body(body_model: AnnyBody, initial: BodyParams, *, occupancy: Occupancy, mask: torch.Tensor,
                   camera: Camera, steps: int = 50, lr: float = 0.01, weights: BodyFitWeights = BodyFitWeights(),
                   joints: Sequence[str] | None = None, occupancy_vertices: int = 2000,
-                  coverage_pixels: int = 500, seed: int = 0) -> BodyFitResult:
+                  coverage_pixels: int = 500, seed: int = 0,
+                  keypoints: KeypointTargets | None = None) -> BodyFitResult:
     """Refine ``initial`` (normalised into the world box of ``camera`` and ``occupancy``) against the
-    occupancy field and the source silhouette ``mask (H, W)`` (1 on the subject) seen by ``camera``.
+    occupancy field and the source silhouette ``mask (H, W)`` (1 on the subject) seen by ``camera``,
+    and against detected ``keypoints`` when given (None, or no positive weight: the terms are left out).
 
     ``joints``: bones whose rotations are optimised (default: those the synthetic data poses plus any
     ``initial`` poses). ``occupancy_vertices`` skin vertices feed the occupancy terms (see
@@ -195,6 +297,8 @@ def optimise_body(body_model: AnnyBody, initial: BodyParams, *, occupancy: Occup
         raise ValueError(f"mask must be an (H, W) tensor, got {getattr(mask, 'shape', type(mask).__name__)}")
     if int(steps) != steps or steps < 0:
         raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
+    if keypoints is not None and not isinstance(keypoints, KeypointTargets):
+        raise TypeError(f"keypoints must be KeypointTargets or None, got {type(keypoints).__name__}")
     import roma
 
     start = time.perf_counter()
@@ -227,6 +331,13 @@ def optimise_body(body_model: AnnyBody, initial: BodyParams, *, occupancy: Occup
     d_log_scale = torch.zeros((), dtype=dtype, device=device, requires_grad=True)
     d_translation = torch.zeros(3, dtype=dtype, device=device, requires_grad=True)
     variables = [d_shape, d_pose, d_global, d_log_scale, d_translation]
+    regress = None
+    if keypoints is not None and keypoints.count > 0:
+        kp_names, kp_weights = keypoint_regressor(body_model)
+        unknown = [n for n in keypoints.names if n not in kp_names]
+        if unknown:
+            raise ValueError(f"keypoints name {unknown}, not keypoints of the body model ({kp_names})")
+        regress = kp_weights[[kp_names.index(n) for n in keypoints.names]].to(device, dtype)  # (K, V)
     optimizer = torch.optim.Adam(variables, lr=lr)
 
     def evaluate() -> tuple[dict[str, torch.Tensor], tuple]:
@@ -254,6 +365,9 @@ def optimise_body(body_model: AnnyBody, initial: BodyParams, *, occupancy: Occup
             "shape_prior": (shape - shape0).square().sum(),
             "placement_prior": d_log_scale.square() + d_translation.square().sum(),
         }
+        if regress is not None:
+            kp_world = regress @ world
+            terms.update(keypoint_terms(camera.project(kp_world)[0], kp_world, keypoints, weights))
         terms["total"] = sum(getattr(weights, k) * v for k, v in terms.items())
         return terms, (shape, pose0 + d_pose, G, scale, translation)
 

@@ -39,13 +39,23 @@ plain mask: 0.986 / 0.998 on the plain backdrops (better, at ~0.3 s and 256 px r
 centred box on a busy background of random colour blobs: 0.859 / 0.982. A mask
 covering less than :data:`MIN_FOREGROUND_FRACTION` of the image is an :class:`InputError` telling the
 user to supply one. Masks are (H, W) float32, row 0 at the top, 1 = person.
+
+With the ``photo`` extra installed, ``segmentation`` picks between these colour models and MediaPipe's
+person segmentation (:mod:`refu.inputs.photo`, with its retry crops): ``"colour"`` never uses MediaPipe,
+``"mediapipe"`` always does (an :class:`InputError` when it is not installed or finds nobody), and
+``"auto"`` uses the colour model when the border is a clean backdrop (plain, and at least
+:data:`CLEAN_BORDER_FIT` of it fits the smooth field: the colour model measured 0.98-0.99 IoU there, MediaPipe
+0.5-0.98 on the same renders), MediaPipe otherwise (a real photo's border: the colour model measured 0.0-0.7
+IoU on renders over photos, where MediaPipe, when it finds the person, gives 0.8-0.96), and falls back to the
+colour model, saying so, when MediaPipe is not installed or finds nobody. MediaPipe's soft mask is
+thresholded at 0.5 and its specks (components under 2% of the largest) dropped.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -55,6 +65,8 @@ from refu.inputs.image import InputError, LoadedImage, from_array, load_image
 
 MaskMethod = Literal["auto", "file", "alpha", "segment"]
 Segmenter = Literal["auto", "plain", "grabcut"]
+SegmentationChoice = Literal["auto", "mediapipe", "colour"]
+SEGMENTATION_CHOICES: tuple[str, ...] = ("auto", "mediapipe", "colour")
 
 MIN_FOREGROUND_FRACTION = 0.005
 """Smallest accepted foreground, as a fraction of the image's pixels (0.5%)."""
@@ -76,6 +88,9 @@ SMALL_HOLE = 0.002
 """Enclosed holes smaller than this fraction of the foreground are always filled."""
 MAX_COLOUR_OVERLAP = 0.8
 """A grabCut foreground whose colour histogram overlaps the background's more than this is no subject."""
+CLEAN_BORDER_FIT = 0.95
+"""``segmentation="auto"`` keeps the colour model when the border is plain and at least this fraction of it
+fits the smooth background field (a backdrop, not a photo); a photo's sky and ground fit ~86%."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,6 +107,11 @@ class MaskResult:
     """One sentence on what was done (resizing, thresholds, fallbacks) for logs and the viewer."""
     background: tuple[float, float, float] | None = None
     """sRGB background colour estimated by the segmentation (median of the border), else None."""
+    person: Any = None
+    """The :class:`refu.inputs.photo.PhotoPerson` MediaPipe found when it made the mask (its keypoints feed
+    the body fit), else None."""
+    mediapipe_tried: bool = False
+    """Whether MediaPipe was run for this mask (found someone or not)."""
 
     @property
     def fraction(self) -> float:
@@ -111,23 +131,29 @@ class Segmentation:
     background: tuple[float, float, float]
     """sRGB median colour of the border pixels that fit the background field."""
     note: str
+    border_fit: float = float("nan")
+    """Fraction of the border pixels that fit the smooth background field (plain method; NaN otherwise)."""
 
 
 # ---------------------------------------------------------------------------------- entry point
 def foreground_mask(image: LoadedImage, *, mask: str | Path | bytes | np.ndarray | None = None,
                     method: MaskMethod = "auto", segmenter: Segmenter = "auto",
+                    segmentation: SegmentationChoice = "colour",
                     min_fraction: float = MIN_FOREGROUND_FRACTION) -> MaskResult:
     """The person's mask for ``image`` (same (H, W) as ``image.rgb``).
 
     ``mask``: an explicit mask (path, bytes or (H', W') / (H', W', C) array; resized when its aspect
     matches the image's). ``method``: ``auto`` (explicit mask, else alpha, else segmentation), or force
-    one of ``file`` / ``alpha`` / ``segment``. ``segmenter``: which automatic method (see module doc).
+    one of ``file`` / ``alpha`` / ``segment``. ``segmenter``: which colour model (see module doc).
+    ``segmentation``: ``colour``, ``mediapipe`` or ``auto`` (see module doc; the default keeps MediaPipe out).
     Raises :class:`InputError` for a missing, empty (< ``min_fraction``), fully transparent or
     mis-shaped mask."""
     if not isinstance(image, LoadedImage):
         raise TypeError(f"image must be a LoadedImage (see refu.inputs.load_image), got {type(image).__name__}")
     if method not in ("auto", "file", "alpha", "segment"):
         raise ValueError(f"method must be 'auto', 'file', 'alpha' or 'segment', got {method!r}")
+    if segmentation not in SEGMENTATION_CHOICES:
+        raise ValueError(f"segmentation must be one of {SEGMENTATION_CHOICES}, got {segmentation!r}")
     name = image.source
     if method == "file" or (method == "auto" and mask is not None):
         if mask is None:
@@ -136,15 +162,48 @@ def foreground_mask(image: LoadedImage, *, mask: str | Path | bytes | np.ndarray
     elif method == "alpha" or (method == "auto" and image.alpha is not None and image.has_transparency):
         result = _alpha_mask(image)
     else:
-        seg = segment_person(image.composited(), segmenter=segmenter)
-        result = MaskResult(mask=seg.mask, matte=seg.mask, source=f"segmentation:{seg.method}", note=seg.note,
-                            background=seg.background)
+        result = _segment(image, segmenter, segmentation, min_fraction)
     if result.fraction < min_fraction:
         raise InputError(
             f"no person found in the image {name}: the mask from {result.source} covers {result.fraction:.2%} of "
             f"the image, less than {min_fraction:.1%} ({result.note}). Supply a mask with --mask (white = person, "
             "same aspect as the image) or an RGBA image whose background is transparent.")
     return result
+
+
+def _segment(image: LoadedImage, segmenter: Segmenter, segmentation: SegmentationChoice,
+             min_fraction: float) -> MaskResult:
+    """The automatic branch of :func:`foreground_mask`: MediaPipe and/or a colour model (module doc)."""
+    from refu.inputs.photo import INSTALL_HINT, detect_person, mediapipe_available
+
+    rgb = image.composited()
+    why = ""
+    colour = None
+    if segmentation == "auto":
+        colour = segment_person(rgb, segmenter=segmenter)
+        clean = colour.plain_border and colour.border_fit >= CLEAN_BORDER_FIT
+        if clean or not mediapipe_available():
+            why = ("clean plain backdrop, colour model kept; " if clean else
+                   "MediaPipe not installed (photo extra), colour model; ")
+            return MaskResult(mask=colour.mask, matte=colour.mask, source=f"segmentation:{colour.method}",
+                              note=why + colour.note, background=colour.background)
+    if segmentation in ("auto", "mediapipe"):
+        if not mediapipe_available():
+            raise InputError(f"{image.source}: segmentation='mediapipe' needs MediaPipe: {INSTALL_HINT}")
+        person = detect_person(rgb)
+        if person is not None:
+            fg = _keep_components((person.mask > 0.5).astype(np.uint8)).astype(np.float32)
+            if fg.mean() >= min_fraction:
+                return MaskResult(mask=fg, matte=np.clip(person.mask, 0.0, 1.0) * fg, source="segmentation:mediapipe",
+                                  note=f"MediaPipe Pose segmentation (model complexity 1), {person.note}",
+                                  person=person, mediapipe_tried=True)
+        if segmentation == "mediapipe":
+            raise InputError(f"{image.source}: MediaPipe found no person (full image and retry crops); supply a "
+                             "mask with --mask, or let the colour model try (segmentation 'colour')")
+        why = "MediaPipe found no person (full image and retry crops), fell back to the colour model; "
+    seg = colour if colour is not None else segment_person(rgb, segmenter=segmenter)
+    return MaskResult(mask=seg.mask, matte=seg.mask, source=f"segmentation:{seg.method}", note=why + seg.note,
+                      background=seg.background, mediapipe_tried=bool(why))
 
 
 def _alpha_mask(image: LoadedImage) -> MaskResult:
@@ -208,7 +267,7 @@ def segment_person(rgb: np.ndarray, *, segmenter: Segmenter = "auto") -> Segment
         cut = grabcut_segmentation(rgb)
         how = "from a centred box (the border is not plain)"
     return Segmentation(mask=cut.mask, method="grabcut", plain_border=plain.plain_border,
-                        background=plain.background, note=f"{cut.note}, {how}")
+                        background=plain.background, note=f"{cut.note}, {how}", border_fit=plain.border_fit)
 
 
 def plain_background_segmentation(rgb: np.ndarray, *, work_side: int = 1024) -> Segmentation:
@@ -249,7 +308,7 @@ def plain_background_segmentation(rgb: np.ndarray, *, work_side: int = 1024) -> 
             f"(Otsu {otsu:.1f}, floor {floor:.1f})"
             f"{', bilateral-filtered' if denoised else ''}")
     return Segmentation(mask=_grow(fg, rgb.shape[:2]), method="plain", plain_border=plain,
-                        background=background, note=note)
+                        background=background, note=note, border_fit=float(inliers.mean()))
 
 
 def grabcut_segmentation(rgb: np.ndarray, *, init_mask: np.ndarray | None = None,

@@ -11,6 +11,11 @@ retries on a crop, first around the plain-background mask of :func:`~refu.inputs
 plain_background_segmentation` (when that mask is plausible), then on a centred crop, because the
 detector misses people who fill little of a cluttered picture. Results are mapped back to the full
 image's pixels (OpenCV convention: pixel (row i, column j) centred at (x, y) = (j, i)).
+:func:`keypoint_targets` turns a detection into the body fit's :class:`~refu.inputs.body_fit.
+KeypointTargets`: only the landmarks with a clear counterpart among the body model's COCO keypoints
+(:data:`CORRESPONDENCES`: nose, eyes, ears, shoulders, elbows, wrists, hips, knees, ankles, heels, and the
+foot tip as the big toe), weighted by MediaPipe's visibility (those below ``min_visibility`` dropped) times
+a per-landmark weight (face and foot points count half: small, and the foot tip is only roughly a toe).
 """
 
 from __future__ import annotations
@@ -19,10 +24,14 @@ import importlib.util
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from refu.inputs.mask import MIN_FOREGROUND_FRACTION, plain_background_segmentation
+
+if TYPE_CHECKING:  # torch comes with the body fit; this module stays light to import
+    from refu.inputs.body_fit import KeypointTargets
 
 LANDMARK_NAMES = (
     "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye", "right_eye_outer",
@@ -31,6 +40,19 @@ LANDMARK_NAMES = (
     "left_thumb", "right_thumb", "left_hip", "right_hip", "left_knee", "right_knee", "left_ankle",
     "right_ankle", "left_heel", "right_heel", "left_foot_index", "right_foot_index")
 """MediaPipe Pose's 33 landmarks in index order; left/right are the person's own."""
+CORRESPONDENCES: tuple[tuple[str, str, float], ...] = (
+    ("nose", "nose", 0.5), ("left_eye", "left_eye", 0.5), ("right_eye", "right_eye", 0.5),
+    ("left_ear", "left_ear", 0.5), ("right_ear", "right_ear", 0.5),
+    ("left_shoulder", "left_shoulder", 1.0), ("right_shoulder", "right_shoulder", 1.0),
+    ("left_elbow", "left_elbow", 1.0), ("right_elbow", "right_elbow", 1.0),
+    ("left_wrist", "left_wrist", 1.0), ("right_wrist", "right_wrist", 1.0),
+    ("left_hip", "left_hip", 1.0), ("right_hip", "right_hip", 1.0),
+    ("left_knee", "left_knee", 1.0), ("right_knee", "right_knee", 1.0),
+    ("left_ankle", "left_ankle", 1.0), ("right_ankle", "right_ankle", 1.0),
+    ("left_heel", "left_heel", 0.5), ("right_heel", "right_heel", 0.5),
+    ("left_foot_index", "left_big_toe", 0.5), ("right_foot_index", "right_big_toe", 0.5))
+"""(MediaPipe landmark, body-model keypoint, weight) pairs that correspond; MediaPipe's hands (pinky,
+index, thumb), inner/outer eye corners and mouth corners have no counterpart and are not used."""
 INSTALL_HINT = ("install the photo extra: pip install 'refu[photo]' (mediapipe==0.10.14; it installs "
                 "opencv-contrib-python, which replaces opencv-python-headless's cv2 module)")
 
@@ -70,6 +92,28 @@ class PhotoPerson:
         """(33, 3) world landmarks turned into refu's axes (+Y up, facing +Z towards the camera, +X the
         person's left), still metres and hip-centred: ``(x, -y, -z)`` of MediaPipe's."""
         return self.world_landmarks * np.array([1.0, -1.0, -1.0])
+
+
+def keypoint_targets(person: PhotoPerson, *, to_uv: Callable[[np.ndarray], np.ndarray],
+                     min_visibility: float = 0.3, world: bool = True) -> KeypointTargets:
+    """The body fit's targets from ``person``: the :data:`CORRESPONDENCES` landmarks' pixels mapped by
+    ``to_uv`` (``(N, 2)`` pixels of the image MediaPipe ran on -> ``(N, 2)`` normalised image coordinates
+    of the fit camera, e.g. through the framing), weight = visibility x the correspondence weight (0 below
+    ``min_visibility``), and with ``world`` the 3D landmarks in our axes (:attr:`PhotoPerson.
+    world_landmarks_ours`)."""
+    from refu.inputs.body_fit import KeypointTargets
+
+    if not 0.0 <= min_visibility <= 1.0:
+        raise ValueError(f"min_visibility must lie in [0, 1], got {min_visibility!r}")
+    rows = [LANDMARK_NAMES.index(ours) for ours, _, _ in CORRESPONDENCES]
+    uv = np.asarray(to_uv(person.keypoints[rows]), dtype=np.float64)
+    if uv.shape != (len(rows), 2):
+        raise ValueError(f"to_uv must map ({len(rows)}, 2) pixels to ({len(rows)}, 2), got {uv.shape}")
+    visibility = person.visibility[rows]
+    weight = np.where(visibility >= min_visibility, visibility, 0.0) * np.array([w for _, _, w in CORRESPONDENCES])
+    return KeypointTargets(names=tuple(theirs for _, theirs, _ in CORRESPONDENCES), uv=uv, weight=weight,
+                           world=person.world_landmarks_ours[rows] if world else None,
+                           source=f"MediaPipe Pose ({person.note})")
 
 
 def mediapipe_available() -> bool:

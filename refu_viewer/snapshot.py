@@ -1,8 +1,9 @@
 """Screenshots of the viewer in headless Chromium, for the README and for checking what a browser shows.
 
-``python -m refu_viewer.snapshot --ckpt PATH --data DIR --out docs/viewer_screenshot.png`` starts the viewer
-on a free local port, opens it in Debian's Chromium through Playwright (never a downloaded browser:
-``--chromium`` names the executable), reconstructs the first sample, applies the requested view (meshes
+``python -m refu_viewer.snapshot [--ckpt PATH] [--data DIR] --out docs/viewer_screenshot.png`` starts the
+viewer on a free local port (default: the bundled checkpoint and the first bundled sample), opens it in
+Debian's Chromium through Playwright (never a downloaded browser: ``--chromium`` names the executable),
+reconstructs the sample, applies the requested view (meshes
 shown, colour mode, render mode, camera, folders toggled) and saves a PNG of the page once the exact
 full-resolution frame has arrived. Chromium renders WebGL in software here (SwiftShader), so the page
 shows a "Software WebGL" notice, which is closed before the picture is taken.
@@ -38,8 +39,9 @@ def wait_for(predicate, timeout: float, what: str, *, interval: float = 0.2) -> 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m refu_viewer.snapshot", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--ckpt", type=Path, required=True, help="checkpoint to load")
-    parser.add_argument("--data", type=Path, required=True, help="data folder whose first subject is reconstructed")
+    parser.add_argument("--ckpt", type=Path, default=None, help="checkpoint to load (default: the bundled demo)")
+    parser.add_argument("--data", type=Path, default=None, help="data folder whose --subject is reconstructed "
+                        "(default: the first bundled sample, assets/samples/)")
     parser.add_argument("--subject", type=int, default=0, help="which of its subjects (default 0)")
     parser.add_argument("--out", type=Path, required=True, help="PNG to write")
     parser.add_argument("--resolution", default="128", help="grid resolution (default 128)")
@@ -65,10 +67,19 @@ def main(argv: list[str] | None = None) -> int:
     from refu.pipeline import Reconstructor
     from refu_viewer.app import ViewerApp, ViewerConfig
     from refu_viewer.camera import view_of_camera
-    from refu_viewer.samples import dataset_samples
+    from refu_viewer.cli import SAMPLES
+    from refu_viewer.samples import bundled_samples, dataset_samples
 
-    reconstructor = Reconstructor.from_checkpoint(args.ckpt)
-    sample = dataset_samples(args.data, reconstructor.preset, count=args.subject + 1)[args.subject]
+    from refu_viewer.cli import DEMO_CHECKPOINT
+
+    reconstructor = Reconstructor.from_checkpoint(args.ckpt or DEMO_CHECKPOINT)
+    if args.data is not None:
+        sample = dataset_samples(args.data, reconstructor.preset, count=args.subject + 1)[args.subject]
+    else:
+        bundled = bundled_samples(SAMPLES)
+        if not bundled:
+            parser.error(f"no bundled samples in {SAMPLES}; pass --data")
+        sample = bundled[min(args.subject, len(bundled) - 1)]
     config = ViewerConfig(full_height=args.full_height, grid_resolution=str(args.resolution),
                           grid_resolutions=(str(args.resolution),))
     app = ViewerApp(reconstructor, samples=[sample], port=free_port(), config=config)

@@ -59,9 +59,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", default="1280x800", help="browser viewport WxH (default 1280x800)")
     parser.add_argument("--chromium", default=shutil.which("chromium") or "/usr/bin/chromium")
     parser.add_argument("--timeout", type=float, default=1200.0, help="seconds to wait for each step")
+    parser.add_argument("--url", default=None, help="photograph an already running refu-view at this URL instead "
+                        "(after --wait seconds), as a user's browser sees it")
+    parser.add_argument("--wait", type=float, default=120.0, help="seconds to wait with --url (default 120)")
     args = parser.parse_args(argv)
 
     from playwright.sync_api import sync_playwright
+
+    if args.url is not None:
+        width, height = (int(v) for v in args.size.split("x"))
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=args.chromium, args=CHROMIUM_ARGS)
+            page = browser.new_page(viewport={"width": width, "height": height})
+            page.goto(args.url)
+            page.wait_for_timeout(args.wait * 1000)
+            for close in page.locator("button.mantine-Notification-closeButton").all():
+                close.click()
+            page.wait_for_timeout(500)
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(args.out))
+            browser.close()
+        print(f"wrote {args.out}")
+        return 0
 
     from refu.cameras import Camera
     from refu.pipeline import Reconstructor

@@ -33,6 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--resolution", type=int, default=256, help="occupancy grid resolution, 32-512 (default 256)")
     p.add_argument("--threshold", type=float, default=0.5, help="occupancy threshold of the meshes (default 0.5)")
+    p.add_argument("--segmentation", choices=("auto", "mediapipe", "colour"), default="auto",
+                   help="mask method when no mask or alpha is given: MediaPipe (the photo extra), the colour model, "
+                   "or auto (MediaPipe unless the background is a clean backdrop or the extra is missing)")
+    p.add_argument("--no-keypoints", action="store_true", help="do not use MediaPipe's keypoints in the body fit")
     p.add_argument("--obj", action="store_true", help="also write OBJ meshes")
     p.add_argument("--device", default="cpu", help="cpu, cuda, ... (default cpu)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs in --out")
@@ -101,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         reconstructor = Reconstructor.from_checkpoint(ckpt, device=args.device)
-        options = ReconstructOptions(resolution=args.resolution, threshold=args.threshold)
+        options = ReconstructOptions(resolution=args.resolution, threshold=args.threshold,
+                                     segmentation=args.segmentation, keypoints="off" if args.no_keypoints else "auto")
         rec = reconstructor.reconstruct(args.image, args.mask, args.body, options=options, progress=progress)
     except (InputError, ReconstructionError, CheckpointError, ValueError) as err:
         bar.close()
@@ -150,6 +155,7 @@ def write_outputs(rec, out: Path, *, obj: bool, settings: dict) -> None:
         meshes[name] = {"vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces))}
     doc = {"format": "refu.recon/1", "settings": settings, "timings_s": {k: round(v, 3) for k, v in rec.timings.items()},
            "meshes": meshes, "notes": list(rec.notes), "missing": list(rec.missing),
+           "mask_source": rec.mask_source, "keypoints_used": rec.keypoints_used,
            "body": None if rec.body is None else rec.body.to_dict(), "body_estimated": None if rec.body_estimated is None else
            rec.body_estimated.to_dict()}
     (out / "recon.json").write_text(json.dumps(doc, indent=1))

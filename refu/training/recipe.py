@@ -21,7 +21,7 @@ Layout::
     OUT/initial/ OUT/refine/ OUT/fusion/ OUT/body/   the stage runs (log.csv, previews, checkpoints)
     OUT/checkpoint.safetensors                   initial + refine + fusion + body
     OUT/eval/ (OUT/eval_estimated/)              refu-eval results with ground-truth (estimated) bodies
-    ASSETS/demo.safetensors  ASSETS/samples/<subject>/{image.png, mask.png, body.json}
+    ASSETS/demo.safetensors  ASSETS/samples/heldout-<subject>/{image.png, mask.png, body.json}
 """
 
 from __future__ import annotations
@@ -153,8 +153,8 @@ def write_samples(config: RecipeConfig, folder: Path) -> list[Path]:
     written = []
     for i, subject in enumerate(dataset.subjects[:config.samples]):
         sample = dataset.assemble(i)
-        target = folder / subject.id
-        tmp = folder / f".{subject.id}.tmp"
+        target = folder / f"heldout-{subject.id}"  # not one of the training subject_* (another seed)
+        tmp = folder / f".{target.name}.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         rgb = (sample.image.permute(1, 2, 0).clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)

@@ -33,3 +33,34 @@ def test_help_lists_the_options(capsys):
     out = capsys.readouterr().out
     for option in ("--ckpt", "--image", "--mask", "--body", "--data", "--host", "--port"):
         assert option in out
+
+
+def test_no_arguments_serves_the_bundled_checkpoint_and_starts_on_the_first_bundled_sample(monkeypatch, capsys):
+    """``refu-view`` alone: the bundled demo checkpoint, the bundled samples offered, the first one submitted,
+    the served URL printed (the app is replaced by a recorder so no server or reconstruction runs)."""
+    import refu_viewer.app as app_module
+
+    seen = {}
+
+    class Recorder:
+        def __init__(self, reconstructor, *, samples, host, port, config):
+            seen.update(reconstructor=reconstructor, samples=samples, host=host)
+            self.port, self.url = port, f"http://{host}:{port}"
+
+        def submit(self, sample):
+            seen["submitted"] = sample
+
+        def close(self):
+            seen["closed"] = True
+
+    def interrupt(_seconds):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(app_module, "ViewerApp", Recorder)
+    monkeypatch.setattr(cli.time, "sleep", interrupt)
+    assert cli.main([]) == 0
+    assert seen["reconstructor"].checkpoint.path.resolve() == cli.DEMO_CHECKPOINT.resolve()
+    assert seen["host"] == "127.0.0.1" and seen["closed"]
+    names = [s.name for s in seen["samples"]]
+    assert len(names) >= 3 and seen["submitted"].name == names[0]
+    assert "http://127.0.0.1:8080" in capsys.readouterr().out

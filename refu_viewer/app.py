@@ -416,7 +416,7 @@ class ViewerApp:
         with self._lock:
             self._workers[client.client_id] = worker
         client.camera.on_update(lambda _: self._request(client))
-        self._camera_button(client, "front")
+        self._camera_button(client, "start")
 
     def _disconnect(self, client: Any) -> None:
         with self._lock:

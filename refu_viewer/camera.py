@@ -21,8 +21,10 @@ import viser.transforms as vtf
 
 from refu.cameras import Camera
 
-NamedView = Literal["front", "side", "back"]
-NAMED_YAWS: dict[str, float] = {"front": 0.0, "side": 90.0, "back": 180.0}
+NamedView = Literal["front", "side", "back", "start"]
+NAMED_YAWS: dict[str, float] = {"front": 0.0, "side": 90.0, "back": 180.0, "start": 35.0}
+"""Yaw of each named view from the source camera. ``start`` (a browser's first view) is turned 35 degrees so the
+meshes show beside the source camera's frustum and image instead of behind them."""
 """Yaw about +Y of each named view (refu's convention: 0 = source camera on +Z)."""
 
 

@@ -28,11 +28,12 @@ def main() -> None:
         from refu_viewer import snapshot
 
         common = ["--resolution", "256", "--size", "1280x800"]
-        for name, extra in (("viewer_fused.png", ["--meshes", "fused", "--render", "c'", "--camera", "front"]),
+        for name, extra in (("viewer_fused.png", ["--meshes", "fused", "--render", "c'", "--yaw", "35"]),
                             ("viewer_gamma.png", ["--meshes", "fused", "--colour", "gamma", "--render", "gamma",
                                                   "--yaw", "150"]),
                             ("viewer_warp.png", ["--meshes", "", "--render", "warp", "--warp-lines", "300",
-                                                 "--toggle", "Warp", "--camera", "side"])):
+                                                 "--toggle", "Warp,Meshes,Input", "--camera", "side",
+                                                 "--size", "1280x1000"])):
             snapshot.main(common + extra + ["--out", str(docs / name)])
         if args.only_viewer:
             return

@@ -1,6 +1,6 @@
 """Screenshots of the viewer in headless Chromium, for the README and for checking what a browser shows.
 
-``python -m refu_viewer.snapshot [--ckpt PATH] [--data DIR] --out docs/viewer_screenshot.png`` starts the
+``python -m refu_viewer.snapshot [--ckpt PATH] [--data DIR] --out docs/viewer.png`` starts the
 viewer on a free local port (default: the bundled checkpoint and the first bundled sample), opens it in
 Debian's Chromium through Playwright (never a downloaded browser: ``--chromium`` names the executable),
 reconstructs the sample, applies the requested view (meshes

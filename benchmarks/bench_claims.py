@@ -34,49 +34,29 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bench_refine import masked_scores, score_refiner  # noqa: E402  (the sibling benchmark, run as a script)
+
 PARTS = ("lvol_on", "lvol_off", "ablation_warped", "ablation_coarse_target", "ablation_adain", "report")
 
 
-def masked_scores(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> tuple[float, float]:
-    """(L1, PSNR) of ``pred`` vs ``gt`` (3, H, W) over ``mask`` (1, H, W) > 0.5."""
-    m = (mask > 0.5).expand_as(gt)
-    diff = (pred - gt)[m]
-    mse = float((diff ** 2).mean())
-    return float(diff.abs().mean()), (math.inf if mse == 0 else 10 * math.log10(1.0 / mse))
-
-
-def _steps_in(path: Path, stage: str) -> int:
-    from refu.checkpoint import load_checkpoint
-
-    if not path.is_file():
-        return 0
-    ckpt = load_checkpoint(path, stages=(stage,))
-    return int(ckpt.stages[stage].info.get("steps", 0)) if stage in ckpt.stages else 0
-
-
 def train_lvol(run: Path, data: Path, *, volume_loss: bool, steps: int) -> Path:
-    from refu.checkpoint import training_state_path
     from refu.configs import preset
     from refu.training.field import FieldRunConfig, train_field
+    from refu.training.recipe import train_or_resume
 
     out = run / "claims" / ("lvol_on" if volume_loss else "lvol_off")
-    ckpt = out / "initial.safetensors"
-    if _steps_in(ckpt, "initial") >= steps:
-        return ckpt
     config = FieldRunConfig(data=data / "train", out=out, preset=preset("demo"), steps=steps, volume_loss=volume_loss,
                             seed=0, workers=0, checkpoint_every=100, preview_every=0)
-    return train_field(config, resume=training_state_path(ckpt).is_file())
+    return train_or_resume(out.name, out, "initial", steps, lambda resume: train_field(config, resume=resume),
+                           say=print)
 
 
 def train_ablation(run: Path, data: Path, *, modulation: str, steps: int) -> Path:
-    from refu.checkpoint import training_state_path
     from refu.configs import preset
+    from refu.training.recipe import train_or_resume
     from refu.training.refine import RefineRunConfig, train_refine
 
     out = run / "claims" / f"refine_{modulation}"
-    ckpt = out / "refine.safetensors"
-    if _steps_in(ckpt, "refine") >= steps:
-        return ckpt
     if not (out / "cache").exists() and (run / "refine" / "cache").is_dir():
         out.mkdir(parents=True, exist_ok=True)
         shutil.copytree(run / "refine" / "cache", out / "cache")  # same views and initial field: same cache
@@ -84,7 +64,8 @@ def train_ablation(run: Path, data: Path, *, modulation: str, steps: int) -> Pat
     chosen = dataclasses.replace(demo, refine=dataclasses.replace(demo.refine, modulation=modulation))
     config = RefineRunConfig(data=data / "train", out=out, preset=chosen, init_from=run / "initial" / "initial.safetensors",
                              steps=steps, seed=0, checkpoint_every=100, preview_every=0)
-    return train_refine(config, resume=training_state_path(ckpt).is_file())
+    return train_or_resume(out.name, out, "refine", steps, lambda resume: train_refine(config, resume=resume),
+                           say=print)
 
 
 def _test_samples(data: Path, preset, views: int, stage: str):
@@ -136,41 +117,18 @@ def measure_initial(ckpt: Path, data: Path, views: int) -> dict[str, float]:
     return {k: float(np.mean(v)) for k, v in out.items()} | {"items": len(out["iou"])}
 
 
-@torch.no_grad()
-def measure_refiner(ckpt: Path, initial: Path, data: Path, views: int) -> dict[str, float]:
-    """Coarse and refined back views (L1, PSNR over the ground-truth back mask) on the test split, as at inference."""
-    from refu.checkpoint import config_from_dict, load_checkpoint, load_into
-    from refu.configs import Preset
-    from refu.refine.generator import RefineConfig, RefineGenerator
-    from refu.refine.warp import estimate_footprint, render_back_view
-    from refu.training.refine import load_initial_field
+def measure_refiner(ckpt: Path, data: Path, views: int) -> dict[str, float]:
+    """Coarse and refined back views (L1, PSNR over the ground-truth back mask) on the test split, as at
+    inference (``bench_refine.score_refiner``); ``ckpt`` holds the refiner and the initial stage it trained on."""
+    from refu.checkpoint import load_checkpoint
 
-    ck = load_checkpoint(ckpt)
-    preset = Preset.from_dict(ck.meta["preset_config"])
-    refine_config = config_from_dict(RefineConfig, ck.stages["refine"].config) if ck.stages["refine"].config \
-        else preset.refine
-    field, _ = load_initial_field(initial, preset, torch.device("cpu"))
-    gen = RefineGenerator(refine_config)
-    load_into(gen, ck.stages["refine"])
-    gen.eval()
-    renderer = preset.renderer.deterministic()
-    coarse_s, refined_s = [], []
-    for _, _, s in _test_samples(data, preset, views, "refine"):
-        cond = field.encode(s.image[None], s.body_volume[None], [s.source_camera])
-        q = field.query_fn(cond)
-        fp = estimate_footprint(q, s.source_camera, resolution=preset.image_size, config=renderer)
-        view = render_back_view(q, s.source_camera, config=renderer, footprint=fp)
-        coarse = view.coarse_back.clamp(0, 1)
-        refined = gen(s.image[None], coarse, view.warp, view.mask, noise_mode="const")[0].clamp(0, 1)
-        refined = refined * view.mask[0] + (1 - view.mask[0])
-        coarse_s.append(masked_scores(coarse[0], s.back_image, s.back_mask))
-        refined_s.append(masked_scores(refined, s.back_image, s.back_mask))
-    c, r = np.array(coarse_s), np.array(refined_s)
+    scored = [(c, r) for _, _, c, r, _ in score_refiner(ckpt, data / "test", split="test", views=views)]
+    c, r = np.array([x[0] for x in scored]), np.array([x[1] for x in scored])
+    stage = load_checkpoint(ckpt, stages=("refine",)).stages["refine"]
     return {"coarse_l1": float(c[:, 0].mean()), "coarse_psnr": float(c[:, 1].mean()),
             "refined_l1": float(r[:, 0].mean()), "refined_psnr": float(r[:, 1].mean()),
             "better_views": int(((r[:, 0] < c[:, 0]) & (r[:, 1] > c[:, 1])).sum()), "items": len(c),
-            "steps": int(ck.stages["refine"].info.get("steps", 0)),
-            "modulation": refine_config.modulation}
+            "steps": int(stage.info.get("steps", 0)), "modulation": stage.config.get("modulation", "warped")}
 
 
 def stage_means(path: Path) -> dict[str, dict[str, float]]:
@@ -188,6 +146,8 @@ def stage_means(path: Path) -> dict[str, dict[str, float]]:
 
 
 def report(args: argparse.Namespace) -> str:
+    from refu.training.recipe import stage_steps
+
     lines = ["# The paper's claims on held-out synthetic subjects", "",
              f"Regenerate: `python benchmarks/bench_claims.py --run {args.run} --data {args.data} "
              f"--lvol-steps {args.lvol_steps} --views {args.views}` (after `refu-train all`). Test subjects: "
@@ -202,13 +162,12 @@ def report(args: argparse.Namespace) -> str:
             lines.append(f"| {label} | not trained | | | | |")
             continue
         m = measure_initial(ckpt, args.data, args.views)
-        lines.append(f"| {label} | {_steps_in(ckpt, 'initial')} | {m['diffused_alpha']:.4f} | {m['iou']:.3f} | "
+        lines.append(f"| {label} | {stage_steps(ckpt, 'initial')} | {m['diffused_alpha']:.4f} | {m['iou']:.3f} | "
                      f"{m['back_psnr']:.2f} | {m['items']} |")
         print(lines[-1], flush=True)
     lines += ["", "## Refinement (Table 3's direction): coarse vs refined back view", "",
               "| refiner | modulation | steps | coarse L1 / PSNR | refined L1 / PSNR | views better on both | views |",
               "|---|---|---|---|---|---|---|"]
-    initial = args.run / "initial" / "initial.safetensors"
     candidates = [("demo run", args.run / "refine" / "refine.safetensors")]
     candidates += [(f"ablation run ({m})", args.run / "claims" / f"refine_{m}" / "refine.safetensors")
                    for m in ("warped", "coarse_target", "adain")]
@@ -217,7 +176,7 @@ def report(args: argparse.Namespace) -> str:
             if label.startswith("ablation"):
                 lines.append(f"| {label} | | not trained | | | | |")
             continue
-        m = measure_refiner(ckpt, initial, args.data, args.views)
+        m = measure_refiner(ckpt, args.data, args.views)
         lines.append(f"| {label} | {m['modulation']} | {m['steps']} | {m['coarse_l1']:.4f} / {m['coarse_psnr']:.2f} | "
                      f"{m['refined_l1']:.4f} / {m['refined_psnr']:.2f} | {m['better_views']} | {m['items']} |")
         print(lines[-1], flush=True)

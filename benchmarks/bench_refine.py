@@ -30,6 +30,42 @@ def masked_scores(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> t
 
 
 @torch.no_grad()
+def score_refiner(ckpt: Path, data: Path, *, split: str = "test", views: int = 4):
+    """Per source view of ``split`` (yaws 360 / views apart, subjects inner): ``(subject_id, yaw, (coarse L1,
+    PSNR), (refined L1, PSNR), sheet row)``; the row is source | coarse | refined | ground truth ``(3, S, 4S)``.
+    The initial field and the generator (with the architecture its stage recorded) come from ``ckpt``."""
+    from refu.checkpoint import config_from_dict, load_checkpoint, load_into
+    from refu.configs import Preset
+    from refu.data.dataset import RefuDataset
+    from refu.refine.generator import RefineConfig, RefineGenerator
+    from refu.refine.warp import estimate_footprint, render_back_view
+    from refu.training.refine import load_initial_field
+
+    loaded = load_checkpoint(ckpt)
+    preset = Preset.from_dict(loaded.meta["preset_config"])
+    field, _ = load_initial_field(ckpt, preset, torch.device("cpu"))
+    stage = loaded.stages["refine"]
+    gen = RefineGenerator(config_from_dict(RefineConfig, stage.config) if stage.config else preset.refine)
+    load_into(gen, stage)
+    gen.eval()
+    renderer = preset.renderer.deterministic()
+    for yaw in (float(360 * k / views) for k in range(views)):
+        cfg = dataclasses.replace(preset.sample_config("refine"), source_yaws=(yaw,))
+        ds = RefuDataset(data, split=split, config=cfg, seed=0)
+        for i in range(len(ds)):
+            s = ds.assemble(i)
+            cond = field.encode(s.image[None], s.body_volume[None], [s.source_camera])
+            q = field.query_fn(cond)
+            fp = estimate_footprint(q, s.source_camera, resolution=preset.image_size, config=renderer)
+            view = render_back_view(q, s.source_camera, config=renderer, footprint=fp)
+            coarse = view.coarse_back.clamp(0, 1)
+            refined = gen(s.image[None], coarse, view.warp, view.mask, noise_mode="const")[0].clamp(0, 1)
+            refined = refined * view.mask[0] + (1 - view.mask[0])  # over the white background
+            yield (s.subject_id, yaw, masked_scores(coarse[0], s.back_image, s.back_mask),
+                   masked_scores(refined, s.back_image, s.back_mask),
+                   torch.cat([s.image, coarse[0], refined, s.back_image], dim=2))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--ckpt", type=Path, required=True, help="checkpoint with initial and refine stages")
@@ -40,41 +76,12 @@ def main() -> None:
     args = p.parse_args()
     import cv2
 
-    from refu.checkpoint import load_checkpoint, load_into
-    from refu.configs import Preset
-    from refu.data.dataset import RefuDataset
-    from refu.refine.generator import RefineGenerator
-    from refu.refine.warp import estimate_footprint, render_back_view
-    from refu.training.refine import load_initial_field
-
-    ckpt = load_checkpoint(args.ckpt)
-    preset = Preset.from_dict(ckpt.meta["preset_config"])
-    field, _ = load_initial_field(args.ckpt, preset, torch.device("cpu"))
-    gen = RefineGenerator(preset.refine)
-    load_into(gen, ckpt.stages["refine"])
-    gen.eval()
-    yaws = tuple(float(360 * k / args.views) for k in range(args.views))
     rows, scores = [], []
-    renderer = preset.renderer.deterministic()
-    S = preset.image_size
-    for yaw in yaws:
-        cfg = dataclasses.replace(preset.sample_config("refine"), source_yaws=(yaw,))
-        ds = RefuDataset(args.data, split=args.split, config=cfg, seed=0)
-        for i in range(len(ds)):
-            s = ds.assemble(i)
-            cond = field.encode(s.image[None], s.body_volume[None], [s.source_camera])
-            q = field.query_fn(cond)
-            fp = estimate_footprint(q, s.source_camera, resolution=S, config=renderer)
-            view = render_back_view(q, s.source_camera, config=renderer, footprint=fp)
-            coarse = view.coarse_back.clamp(0, 1)
-            refined = gen(s.image[None], coarse, view.warp, view.mask, noise_mode="const")[0].clamp(0, 1)
-            refined = refined * view.mask[0] + (1 - view.mask[0])  # over the white background
-            c = masked_scores(coarse[0], s.back_image, s.back_mask)
-            r = masked_scores(refined, s.back_image, s.back_mask)
-            scores.append((c, r))
-            print(f"{s.subject_id} yaw {yaw:5.1f}: coarse L1 {c[0]:.4f} PSNR {c[1]:.2f} dB | refined L1 {r[0]:.4f} "
-                  f"PSNR {r[1]:.2f} dB")
-            rows.append(torch.cat([s.image, coarse[0], refined, s.back_image], dim=2))
+    for subject, yaw, c, r, row in score_refiner(args.ckpt, args.data, split=args.split, views=args.views):
+        scores.append((c, r))
+        print(f"{subject} yaw {yaw:5.1f}: coarse L1 {c[0]:.4f} PSNR {c[1]:.2f} dB | refined L1 {r[0]:.4f} "
+              f"PSNR {r[1]:.2f} dB")
+        rows.append(row)
     c = np.array([x[0] for x in scores])
     r = np.array([x[1] for x in scores])
     print(f"mean over {len(scores)} views of split {args.split!r}: coarse L1 {c[:, 0].mean():.4f} PSNR "

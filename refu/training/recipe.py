@@ -95,7 +95,7 @@ def _say(message: str) -> None:
     print(f"[refu-train all] {message}", flush=True)
 
 
-def _stage_steps(path: Path, stage: str) -> int | None:
+def stage_steps(path: Path, stage: str) -> int | None:
     """Steps recorded for ``stage`` in the checkpoint at ``path`` (None: no such file or stage)."""
     from refu.checkpoint import load_checkpoint
 
@@ -108,20 +108,23 @@ def _stage_steps(path: Path, stage: str) -> int | None:
     return None if steps is None else int(steps)
 
 
-def _train_step(name: str, folder: Path, stage: str, target: int, train: Callable[[bool], Path]) -> Path:
-    """Run (or resume, or skip) one training step whose checkpoint is ``folder/<stage>.safetensors``."""
+def train_or_resume(name: str, folder: Path, stage: str, target: int, train: Callable[[bool], Path], *,
+                    say: Callable[[str], None] = _say) -> Path:
+    """Run one training step whose checkpoint is ``folder/<stage>.safetensors``: skipped when that holds
+    ``target`` steps, ``train(True)`` (resume) when its training state exists, else ``train(False)``; ``say``
+    reports which."""
     from refu.checkpoint import training_state_path
 
     ckpt = folder / f"{stage}.safetensors"
-    done = _stage_steps(ckpt, stage)
+    done = stage_steps(ckpt, stage)
     if done is not None and done >= target:
-        _say(f"{name}: done ({done} steps in {ckpt}), skipped")
+        say(f"{name}: done ({done} steps in {ckpt}), skipped")
         return ckpt
     resume = training_state_path(ckpt).is_file()
-    _say(f"{name}: {'resuming at step ' + str(done) if resume else 'starting'}, {target} steps -> {ckpt}")
+    say(f"{name}: {'resuming at step ' + str(done) if resume else 'starting'}, {target} steps -> {ckpt}")
     t0 = time.perf_counter()
     path = train(resume)
-    _say(f"{name}: finished in {(time.perf_counter() - t0) / 60:.1f} min")
+    say(f"{name}: finished in {(time.perf_counter() - t0) / 60:.1f} min")
     return path
 
 
@@ -191,27 +194,27 @@ def run_recipe(config: RecipeConfig, *, only: Sequence[str] | None = None, progr
         if step == "data":
             make_data(config)
         elif step == "initial":
-            _train_step("initial", out / "initial", "initial", preset.initial.iterations,
+            train_or_resume("initial", out / "initial", "initial", preset.initial.iterations,
                         lambda resume: train_field(FieldRunConfig(
                             data=config.train_data, out=out / "initial", preset=preset, seed=config.seed,
                             workers=config.workers, device=config.device, stage="initial", checkpoint_every=100,
                             preview_every=500), resume=resume, progress=progress))
         elif step == "refine":
-            _train_step("refine", out / "refine", "refine", preset.refine_training.iterations,
+            train_or_resume("refine", out / "refine", "refine", preset.refine_training.iterations,
                         lambda resume: train_refine(RefineRunConfig(
                             data=config.train_data, out=out / "refine", preset=preset,
                             init_from=out / "initial" / "initial.safetensors", seed=config.seed,
                             device=config.device, checkpoint_every=100, preview_every=500),
                             resume=resume, progress=progress))
         elif step == "fusion":
-            _train_step("fusion", out / "fusion", "fusion", preset.fusion.iterations,
+            train_or_resume("fusion", out / "fusion", "fusion", preset.fusion.iterations,
                         lambda resume: train_field(FieldRunConfig(
                             data=config.train_data, out=out / "fusion", preset=preset, seed=config.seed,
                             workers=config.workers, device=config.device, stage="fusion", checkpoint_every=100,
                             preview_every=500, init_from=out / "initial" / "initial.safetensors"),
                             resume=resume, progress=progress))
         elif step == "body":
-            _train_step("body", out / "body", "body", BodyTrainingConfig.for_preset(config.preset).iterations,
+            train_or_resume("body", out / "body", "body", BodyTrainingConfig.for_preset(config.preset).iterations,
                         lambda resume: train_body(BodyRunConfig(
                             data=config.train_data, out=out / "body", preset=config.preset, seed=config.seed,
                             device=config.device), resume=resume, progress=progress))

@@ -37,6 +37,21 @@ def wait_for(predicate, timeout: float, what: str, *, interval: float = 0.2) -> 
     raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
+def save_page(page, out: Path) -> None:
+    """Close the page's notifications (the software-WebGL notice among them) and save it as PNG ``out``.
+    A notification may close itself between being listed and being clicked; that one is skipped."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    for close in page.locator("button.mantine-Notification-closeButton").all():
+        try:
+            close.click(timeout=2000)
+        except PlaywrightTimeout:
+            pass
+    page.wait_for_timeout(500)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(out))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m refu_viewer.snapshot", description=__doc__.split("\n\n")[0])
     parser.add_argument("--ckpt", type=Path, default=None, help="checkpoint to load (default: the bundled demo)")
@@ -73,11 +88,7 @@ def main(argv: list[str] | None = None) -> int:
             page = browser.new_page(viewport={"width": width, "height": height})
             page.goto(args.url)
             page.wait_for_timeout(args.wait * 1000)
-            for close in page.locator("button.mantine-Notification-closeButton").all():
-                close.click()
-            page.wait_for_timeout(500)
-            args.out.parent.mkdir(parents=True, exist_ok=True)
-            page.screenshot(path=str(args.out))
+            save_page(page, args.out)
             browser.close()
         print(f"wrote {args.out}")
         return 0
@@ -143,11 +154,7 @@ def main(argv: list[str] | None = None) -> int:
                 wait_for(lambda: any(f.rgb.shape[0] == args.full_height for f in app.last_frames.values()),
                          args.timeout, "the full-resolution frame")
             page.wait_for_timeout(2000)
-            for close in page.locator("button.mantine-Notification-closeButton").all():
-                close.click()
-            page.wait_for_timeout(500)
-            args.out.parent.mkdir(parents=True, exist_ok=True)
-            page.screenshot(path=str(args.out))
+            save_page(page, args.out)
             browser.close()
     finally:
         app.close()

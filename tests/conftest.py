@@ -10,6 +10,19 @@ def anny_body():
     return AnnyBody(verbose=True)
 
 
+@pytest.fixture
+def one_torch_thread():
+    """One torch thread for the test (modules opt in with ``pytestmark``): on a shared 2-core machine small
+    kernels ran up to 10x slower with two OpenMP threads (see ``BodyRunConfig.threads``); results do not
+    depend on it."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="session")
 def trained_test_checkpoints(tmp_path_factory):
     """A 2-subject synthetic folder (one train, one test subject) and test-preset checkpoints trained for a

@@ -15,14 +15,7 @@ from refu.inputs.body_estimator import (POSED_JOINTS, BodyEstimator, BodyEstimat
                                         canonical_params, posed_vertices, rotation_y, yaw_bin, yaw_of)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: on a shared 2-core machine these small kernels ran up to 10x slower with two OpenMP
-    threads (see ``BodyRunConfig.threads``); results do not depend on it."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _inputs(config, batch=2, seed=0):

@@ -23,12 +23,7 @@ from refu.pipeline import ReconstructOptions
 HAVE_MEDIAPIPE = importlib.util.find_spec("mediapipe") is not None
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -62,8 +62,9 @@ def train_ablation(run: Path, data: Path, *, modulation: str, steps: int) -> Pat
         shutil.copytree(run / "refine" / "cache", out / "cache")  # same views and initial field: same cache
     demo = preset("demo")
     chosen = dataclasses.replace(demo, refine=dataclasses.replace(demo.refine, modulation=modulation))
-    config = RefineRunConfig(data=data / "train", out=out, preset=chosen, init_from=run / "initial" / "initial.safetensors",
-                             steps=steps, seed=0, checkpoint_every=100, preview_every=0)
+    config = RefineRunConfig(data=data / "train", out=out, preset=chosen,
+                             init_from=run / "initial" / "initial.safetensors", steps=steps, seed=0,
+                             checkpoint_every=100, preview_every=0)
     return train_or_resume(out.name, out, "refine", steps, lambda resume: train_refine(config, resume=resume),
                            say=print)
 
@@ -153,10 +154,12 @@ def report(args: argparse.Namespace) -> str:
              f"--lvol-steps {args.lvol_steps} --views {args.views}` (after `refu-train all`). Test subjects: "
              f"`{args.data}/test` (another seed than the training subjects).", ""]
     lines += ["## Volume-rendering loss (Fig. 2): diffused occupancy with vs without L_vol", "",
-              "| initial stage | steps | mean alpha 2-8 cm outside (lower = less diffused) | occupancy IoU | back-view PSNR (dB, c') | views |",
+              "| initial stage | steps | mean alpha 2-8 cm outside (lower = less diffused) | occupancy IoU "
+              "| back-view PSNR (dB, c') | views |",
               "|---|---|---|---|---|---|"]
-    for label, ckpt in ((f"with L_vol ({args.lvol_steps} steps)", args.run / "claims" / "lvol_on" / "initial.safetensors"),
-                        (f"without L_vol ({args.lvol_steps} steps)", args.run / "claims" / "lvol_off" / "initial.safetensors"),
+    claims = args.run / "claims"
+    for label, ckpt in ((f"with L_vol ({args.lvol_steps} steps)", claims / "lvol_on" / "initial.safetensors"),
+                        (f"without L_vol ({args.lvol_steps} steps)", claims / "lvol_off" / "initial.safetensors"),
                         ("demo run, with L_vol", args.run / "initial" / "initial.safetensors")):
         if not ckpt.is_file():
             lines.append(f"| {label} | not trained | | | | |")
@@ -180,7 +183,8 @@ def report(args: argparse.Namespace) -> str:
         lines.append(f"| {label} | {m['modulation']} | {m['steps']} | {m['coarse_l1']:.4f} / {m['coarse_psnr']:.2f} | "
                      f"{m['refined_l1']:.4f} / {m['refined_psnr']:.2f} | {m['better_views']} | {m['items']} |")
         print(lines[-1], flush=True)
-    lines += ["", "## Refine and fuse (Tables 1-2's direction): per stage, `refu-eval` with 4 views per test subject", "",
+    lines += ["", "## Refine and fuse (Tables 1-2's direction): per stage, `refu-eval` with 4 views per test subject",
+              "",
               "| body | stage | P2S (cm) | Chamfer (cm) | NC | back PSNR (dB) | back SSIM | items |",
               "|---|---|---|---|---|---|---|---|"]
     for body, folder in (("ground truth", "eval"), ("estimated + optimised", "eval_estimated")):

@@ -199,8 +199,9 @@ class _Inputs:
     person: Any = None
     """The ``PhotoPerson`` MediaPipe found for the mask, if it did."""
     mediapipe_tried: bool = False
-    detect_rgb: np.ndarray | None = None
-    """(H, W, 3) float sRGB image a keypoint detection would run on (pixels that ``to_uv`` maps)."""
+    detect_rgb: Callable[[], np.ndarray] | None = None
+    """Makes the (H, W, 3) float sRGB image a keypoint detection would run on (pixels that ``to_uv`` maps);
+    called only when a detection runs (compositing a large RGBA input costs)."""
     to_uv: Callable[[np.ndarray], np.ndarray] | None = None
     """(N, 2) pixels of ``detect_rgb`` -> (N, 2) normalised coordinates of the framed source view."""
 
@@ -379,7 +380,7 @@ class Reconstructor:
                 raise ReconstructionError("the mask is empty: no person to reconstruct")
             img = img.clamp(0, 1)
             return _Inputs(image=img, mask=(m > 0.5).float(), framing=None, notes=[], mask_source="given",
-                           detect_rgb=img.permute(1, 2, 0).cpu().numpy(), to_uv=lambda px: pixels_to_uv(px, S))
+                           detect_rgb=lambda: img.permute(1, 2, 0).cpu().numpy(), to_uv=lambda px: pixels_to_uv(px, S))
         from refu.inputs.image import from_array, load_image
         from refu.inputs.mask import foreground_mask
 
@@ -394,7 +395,7 @@ class Reconstructor:
         if loaded.downscaled_from is not None:
             notes.append(f"image downscaled from {loaded.downscaled_from[1]}x{loaded.downscaled_from[0]} first")
         return _Inputs(image=img, mask=msk, framing=framed, notes=notes, mask_source=found.source,
-                       person=found.person, mediapipe_tried=found.mediapipe_tried, detect_rgb=loaded.composited(),
+                       person=found.person, mediapipe_tried=found.mediapipe_tried, detect_rgb=loaded.composited,
                        to_uv=lambda px: pixels_to_uv(framed.to_framed(px), S))
 
     def _keypoints(self, inputs: _Inputs, options: ReconstructOptions, notes: list[str]):
@@ -408,7 +409,7 @@ class Reconstructor:
         if person is None:
             if inputs.mediapipe_tried or not mediapipe_available():
                 return None
-            person = detect_person(inputs.detect_rgb)
+            person = detect_person(inputs.detect_rgb())
             if person is None:
                 notes.append("keypoints: MediaPipe found no person, the body fit used none")
                 return None

@@ -3,9 +3,9 @@
 One seeded command makes the synthetic data (a training folder and a held-out test folder of other subjects,
 generated from another seed, so the split is by subject), trains the initial stage, the refiner on the
 initial stage's cached coarse back views, the fusion stage (on ground-truth back views as the paper, its
-encoders started from the initial stage's, so it does not wait for the refiner) and the body estimator, merges them into ``OUT/checkpoint.safetensors``, evaluates
-it on the test subjects (``OUT/eval/summary.md``) and, with ``assets``, copies the checkpoint and a few test
-inputs into the repository's ``assets/`` folder.
+encoders started from the initial stage's, so it does not wait for the refiner) and the body estimator,
+merges them into ``OUT/checkpoint.safetensors``, evaluates it on the test subjects (``OUT/eval/summary.md``)
+and, with ``assets``, copies the checkpoint and a few test inputs into the repository's ``assets/`` folder.
 
 ``--only refine`` and ``--only fusion`` may run at the same time in two processes (each depends on the
 initial stage only), which is how the bundled checkpoint was made on a 2-core machine.

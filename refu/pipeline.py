@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from refu.body.model import BodyMesh, BodyParams
+from refu.body.smpl_params import is_smpl_body, prepare_smpl_body
 from refu.body.voxelize import voxelize
 from refu.cameras import Camera
 from refu.checkpoint import Checkpoint, config_from_dict, load_checkpoint, load_into
@@ -179,12 +180,19 @@ class ReconstructOptions:
     """``auto``: when the body is estimated and the ``photo`` extra is installed, MediaPipe's keypoints (from
     the segmentation's detection, else a detection run for them) join body reference optimisation;
     ``off``: never."""
+    smpl_dir: str | Path | None = None
+    """Folder of the licensed SMPL / SMPL-X model files for SMPL bodies (None: ``$REFU_SMPL_DIR``, else
+    ``~/.cache/refu/smpl``; see ``refu.body.smpl_backend``)."""
+    smpl_gender: Literal["auto", "neutral", "male", "female"] = "auto"
+    """Which SMPL / SMPL-X model poses an SMPL body: ``auto`` = the file's gender, else neutral."""
 
     def __post_init__(self) -> None:
         if self.segmentation not in ("auto", "mediapipe", "colour"):
             raise ValueError(f"segmentation must be 'auto', 'mediapipe' or 'colour', got {self.segmentation!r}")
         if self.keypoints not in ("auto", "off"):
             raise ValueError(f"keypoints must be 'auto' or 'off', got {self.keypoints!r}")
+        if self.smpl_gender not in ("auto", "neutral", "male", "female"):
+            raise ValueError(f"smpl_gender must be 'auto', 'neutral', 'male' or 'female', got {self.smpl_gender!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -228,6 +236,7 @@ class Reconstructor:
             load_into(self.generator, checkpoint.stages["refine"], name=f"{checkpoint.path} refine stage")
             self.generator.to(self.device).eval()
         self._body_model = None
+        self._smpl_models: dict = {}
         self.estimator = None
         if checkpoint.has("body"):
             from refu.inputs.body_estimator import BodyEstimator, BodyEstimatorConfig
@@ -275,9 +284,10 @@ class Reconstructor:
             image: a path, encoded bytes, an ``(H, W, 3|4)`` array, or a ``(3, S, S)`` tensor already framed
                 at the checkpoint's size S (then ``mask`` must be given as ``(1, S, S)`` or ``(S, S)``).
             mask: a path, bytes or array (optional: the alpha channel or segmentation otherwise).
-            body: body parameters (``BodyParams`` or a ``refu.body/1`` JSON path) in the framed world, or an
-                already posed ``BodyMesh`` there (evaluation with ground-truth bodies); None estimates them
-                with the checkpoint's body estimator.
+            body: body parameters (``BodyParams`` or a ``refu.body/1`` JSON path) in the framed world, an SMPL /
+                SMPL-X body (``BodyParams`` of that backend or a parameter file, see ``refu.body.smpl_params``;
+                needs the smplx package and the licensed model files), or an already posed ``BodyMesh`` there
+                (evaluation with ground-truth bodies); None estimates them with the checkpoint's body estimator.
             options: grid resolution, threshold, body-fit steps (:class:`ReconstructOptions`).
             progress: called with (stage name, fraction of the stage done), stage names in ``STAGES``.
             cancel: polled between stages; returning True raises :class:`Cancelled`.
@@ -299,6 +309,8 @@ class Reconstructor:
         keypoints = None
         if isinstance(body, BodyMesh):
             body_params, estimated, posed = None, None, body
+        elif is_smpl_body(body):
+            (body_params, posed), estimated = self._smpl_body(body, options, notes), None
         else:
             body_params, estimated, keypoints = self._body(body, inputs, notes, cam, options)
             posed = self.body_model().pose(body_params)
@@ -438,6 +450,16 @@ class Reconstructor:
         keypoints = self._keypoints(inputs, options, notes) if options.body_fit_steps > 0 else None
         fitted, estimated = self._estimate_body(inputs.image, inputs.mask, notes, cam, options, keypoints)
         return fitted, estimated, keypoints
+
+    def _smpl_body(self, body, options: ReconstructOptions, notes: list[str]) -> tuple[BodyParams, BodyMesh]:
+        """An SMPL / SMPL-X body posed by its model (built once per backend, gender and model folder)."""
+        try:
+            params, model, said = prepare_smpl_body(body, model_dir=options.smpl_dir, gender=options.smpl_gender,
+                                                    models=self._smpl_models)
+        except (ImportError, OSError, ValueError) as err:
+            raise ReconstructionError(str(err)) from err
+        notes += said
+        return params, model.pose(params)
 
     def _estimate_body(self, img: torch.Tensor, msk: torch.Tensor, notes: list[str], cam: Camera,
                        options: ReconstructOptions, keypoints=None) -> tuple[BodyParams, BodyParams]:

@@ -14,6 +14,8 @@ a consistent reconstruction even while a new one lands.
 from __future__ import annotations
 
 import dataclasses
+import shutil
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -59,6 +61,8 @@ class ViewerConfig:
     """Occupancy-grid sizes offered in the panel."""
     grid_resolution: str = "128"
     """The one selected at start."""
+    smpl_dir: str | None = None
+    """Folder of the licensed SMPL / SMPL-X model files for SMPL bodies (None: the pipeline's default)."""
 
 
 @dataclass(frozen=True)
@@ -113,6 +117,8 @@ class ViewerApp:
         self._workers: dict[int, RenderWorker] = {}
         self._loading: dict[int, Any] = {}
         self._uploads: dict[str, bytes] = {}
+        self._upload_names: dict[str, str] = {}
+        self._upload_dir = tempfile.mkdtemp(prefix="refu-view-uploads-")
         self.last_frames: dict[int, Frame] = {}
         self.last_threshold_seconds: float | None = None
         self.jobs = ReconstructionJobs(reconstructor.reconstruct, on_progress=self._on_progress,
@@ -147,7 +153,7 @@ class ViewerApp:
         lo, hi = ReconstructOptions().band
         # The kept grids cover the slider's whole range around tau, so scrubbing needs no new query.
         options = ReconstructOptions(resolution=int(self.panels.resolution.value), threshold=tau,
-                                     band=(min(lo, tau), max(hi, tau)))
+                                     band=(min(lo, tau), max(hi, tau)), smpl_dir=self.config.smpl_dir)
         job = self.jobs.submit(sample, options)
         self.panels.status.content = f"Queued **{sample.name}** (job {job.number})."
         for client in self.server.get_clients().values():
@@ -177,6 +183,7 @@ class ViewerApp:
         for w in workers:
             w.close()
         self.server.stop()
+        shutil.rmtree(self._upload_dir, ignore_errors=True)  # our copies of uploaded SMPL fits only
 
     # ------------------------------------------------------------------------------ wiring
     def _wire(self) -> None:
@@ -205,6 +212,7 @@ class ViewerApp:
 
     def _stash_upload(self, what: str, uploaded: Any) -> None:
         self._uploads[what] = uploaded.content
+        self._upload_names[what] = str(getattr(uploaded, "name", "") or f"{what}.json")
         kept = ", ".join(f"{k} ({len(v):,} bytes)" for k, v in self._uploads.items())
         self.panels.upload_state.content = f"Kept for the next image: {kept}."
 
@@ -212,7 +220,9 @@ class ViewerApp:
         """An uploaded image (with any mask/body uploaded before it): reconstruct it."""
         try:
             sample = uploaded_sample(name, content, mask=self._uploads.pop("mask", None),
-                                     body=self._uploads.pop("body", None))
+                                     body=self._uploads.pop("body", None),
+                                     body_name=self._upload_names.pop("body", "body.json"),
+                                     upload_dir=self._upload_dir)
         except ValueError as err:
             self.notify("Upload rejected", describe_error(err), "red", auto_close=None)
             return None

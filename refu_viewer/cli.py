@@ -34,7 +34,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"checkpoint (.safetensors) to load; default: the bundled {DEMO_CHECKPOINT.name}")
     parser.add_argument("--image", type=Path, default=None, help="an image to reconstruct (PNG/JPEG/WebP)")
     parser.add_argument("--mask", type=Path, default=None, help="its foreground mask (default: alpha or segmentation)")
-    parser.add_argument("--body", type=Path, default=None, help="its body parameters (refu.body/1 JSON)")
+    parser.add_argument("--body", type=Path, default=None,
+                        help="its body parameters (refu.body/1 JSON, or an SMPL/SMPL-X fit .npz/.pkl/.json)")
+    parser.add_argument("--smpl-dir", type=Path, default=None,
+                        help="folder of the licensed SMPL/SMPL-X model files (default: $REFU_SMPL_DIR, else "
+                             "~/.cache/refu/smpl)")
     parser.add_argument("--data", type=Path, default=None,
                         help="a refu-synth/scan data folder: its first subjects join the samples (source view)")
     parser.add_argument("--data-count", type=int, default=4, help="how many subjects of --data to offer (default 4)")
@@ -89,8 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.host == "0.0.0.0":
         print("refu-view: WARNING: --host 0.0.0.0 serves the viewer to every network this machine is on; "
               "anyone who can reach it can upload images and download meshes", file=sys.stderr)
+    if args.smpl_dir is not None and not args.smpl_dir.is_dir():
+        print(f"refu-view: --smpl-dir {args.smpl_dir}: no such folder", file=sys.stderr)
+        return 2
     config = ViewerConfig(preview_height=args.preview_height, full_height=args.full_height,
-                          grid_resolution=args.resolution)
+                          grid_resolution=args.resolution,
+                          smpl_dir=None if args.smpl_dir is None else str(args.smpl_dir))
     app = ViewerApp(reconstructor, samples=samples, host=args.host, port=args.port, config=config)
     if app.port != args.port:
         print(f"refu-view: port {args.port} is taken; serving on {app.port}")

@@ -80,8 +80,8 @@ def build_panels(gui: Any, *, checkpoint_text: str, sample_names: list[str],
                                       hint="Occupancy-grid resolution of the meshes (cells per side)")
         reconstruct = gui.add_button("Reconstruct sample", disabled=not sample_names, icon="player-play")
         upload_mask = gui.add_upload_button("Upload mask (optional, first)", mime_type="image/*", icon="upload")
-        upload_body = gui.add_upload_button("Upload body JSON (optional, first)", mime_type="application/json",
-                                            icon="upload")
+        upload_body = gui.add_upload_button("Upload body: JSON, SMPL(-X) .npz/.pkl (optional, first)",
+                                            mime_type="application/json,.json,.npz,.pkl", icon="upload")
         upload_image = gui.add_upload_button("Upload image (starts)", mime_type="image/png,image/jpeg,image/webp",
                                              icon="upload")
         upload_state = gui.add_markdown("No upload yet.")

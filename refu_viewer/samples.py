@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from refu.body.model import BodyParams
+from refu.body.model import BODY_FORMAT, BodyParams
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp")
 
@@ -32,7 +32,8 @@ class Sample:
     mask: Any = None
     """A path, bytes, a ``(1, S, S)`` tensor, or None (alpha channel or segmentation)."""
     body: Any = None
-    """``BodyParams``, a ``refu.body/1`` JSON path, a posed ``BodyMesh``, or None (estimated)."""
+    """``BodyParams``, a ``refu.body/1`` JSON path, an SMPL / SMPL-X parameter file, a posed ``BodyMesh``, or
+    None (estimated)."""
 
 
 def bundled_samples(folder: str | Path) -> list[Sample]:
@@ -76,14 +77,34 @@ def dataset_samples(root: str | Path, preset: Any, *, count: int = 4) -> list[Sa
     return out
 
 
-def uploaded_sample(name: str, image: bytes, *, mask: bytes | None = None, body: bytes | None = None) -> Sample:
-    """A browser upload: encoded image bytes, optional mask bytes and ``refu.body/1`` JSON bytes."""
+def uploaded_sample(name: str, image: bytes, *, mask: bytes | None = None, body: bytes | None = None,
+                    body_name: str = "body.json", upload_dir: str | Path | None = None) -> Sample:
+    """A browser upload: encoded image bytes, optional mask bytes and body-parameter bytes. A ``refu.body/1``
+    JSON for Anny is parsed here; SMPL / SMPL-X fits (``.npz``, ``.pkl``, or JSON of another backend or with
+    raw-fit keys, named by ``body_name``) are written under ``upload_dir`` (a new file, never one the user
+    has) and handed to the pipeline by path, which reads them with the smpl extra."""
     if not image:
         raise ValueError(f"{name}: the uploaded image is empty")
     params = None
     if body is not None:
-        try:
-            params = BodyParams.from_dict(json.loads(body.decode("utf-8")))
-        except (UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise ValueError(f"the uploaded body parameters are not refu.body/1 JSON ({err})") from err
+        suffix = Path(body_name).suffix.lower()
+        if suffix not in (".json", ".npz", ".pkl", ".pickle"):
+            raise ValueError(f"the uploaded body parameters {body_name!r} are not .json, .npz or .pkl")
+        data = None
+        if suffix == ".json":
+            try:
+                data = json.loads(body.decode("utf-8"))
+            except (UnicodeDecodeError, json.JSONDecodeError) as err:
+                raise ValueError(f"the uploaded body parameters are not JSON ({err})") from err
+        if isinstance(data, dict) and data.get("format") == BODY_FORMAT and data.get("backend", "anny") == "anny":
+            params = BodyParams.from_dict(data)
+        else:  # an SMPL / SMPL-X fit (or something the pipeline will refuse with its own message)
+            if upload_dir is None:
+                raise ValueError("SMPL / SMPL-X body uploads need a folder to keep them in (upload_dir)")
+            import tempfile
+
+            Path(upload_dir).mkdir(parents=True, exist_ok=True)
+            with tempfile.NamedTemporaryFile(dir=upload_dir, prefix="body-", suffix=suffix, delete=False) as f:
+                f.write(bytes(body))
+            params = Path(f.name)
     return Sample(name=name, image=bytes(image), mask=None if mask is None else bytes(mask), body=params)

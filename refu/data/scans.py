@@ -39,7 +39,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import pickle
 import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -447,45 +446,13 @@ def _smplx_fit_to_body(fit: dict, path: Path, frame: ScanFrame, norm: Normalisat
     return validate_body_params(body, source=str(path))
 
 
-_PICKLE_ALLOWED = {
-    ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
-    ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
-    ("numpy.core.numeric", "_frombuffer"), ("numpy._core.numeric", "_frombuffer"),
-    ("numpy", "ndarray"), ("numpy", "dtype"), ("collections", "OrderedDict"),
-    *((m, n) for m in ("builtins", "__builtin__") for n in ("dict", "list", "tuple", "float", "int")),
-}
-
-
-def _latin1_encode(text: str, encoding: str = "latin1") -> bytes:
-    """The only use of ``_codecs.encode`` in numpy pickles (protocol <= 2 array buffers)."""
-    if encoding.replace("-", "").lower() != "latin1":
-        raise pickle.UnpicklingError(f"_codecs.encode with encoding {encoding!r} refused")
-    return text.encode("latin1")
-
-
-class _NumpyOnlyUnpickler(pickle.Unpickler):
-    """Unpickles plain containers of numpy arrays; refuses every other class or function."""
-
-    def find_class(self, module: str, name: str):
-        if (module, name) == ("_codecs", "encode"):
-            return _latin1_encode
-        if (module, name) in _PICKLE_ALLOWED:
-            return super().find_class(module, name)
-        raise pickle.UnpicklingError(f"refusing to load {module}.{name}: only numpy arrays, numbers and plain "
-                                     f"containers are allowed in parameter pickles")
-
-
 def load_smplx_pickle(path: str | Path) -> dict[str, np.ndarray | str]:
-    """A pickled dict of numpy arrays (e.g. THUman2.0 ``smplx_param.pkl``), read with an unpickler that
-    refuses any object but numpy arrays, numbers and plain containers. Values are float64 arrays."""
+    """A pickled dict of numpy arrays (e.g. THUman2.0 ``smplx_param.pkl``), read with the SMPL backend's
+    restricted unpickler (numpy arrays, numbers and plain containers only). Values are float64 arrays."""
+    from refu.body.smpl_backend import restricted_unpickle
+
     path = Path(path)
-    try:
-        with open(path, "rb") as f:
-            data = _NumpyOnlyUnpickler(f, encoding="latin1").load()
-    except pickle.UnpicklingError as e:
-        raise ValueError(f"{path}: {e}") from None
-    except (EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError) as e:
-        raise ValueError(f"{path}: not a readable parameter pickle ({e!r}); truncated or corrupt") from None
+    data = restricted_unpickle(path)  # ValueError naming the file for refused objects or a broken pickle
     if not isinstance(data, dict) or not all(isinstance(k, str) for k in data):
         raise ValueError(f"{path}: expected a dict of named arrays, got {type(data).__name__}")
     out: dict[str, np.ndarray | str] = {}

@@ -27,8 +27,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("image", type=Path, help="PNG, JPEG or WebP image of one person")
     p.add_argument("--mask", type=Path, default=None, help="foreground mask image (default: the image's alpha "
                    "channel, else automatic segmentation)")
-    p.add_argument("--body", type=Path, default=None, help="body parameters (refu.body/1 JSON) in the framed "
-                   "world (default: estimate with the checkpoint's body estimator)")
+    p.add_argument("--body", type=Path, default=None, help="body parameters: refu.body/1 JSON in the framed world "
+                   "(Anny, SMPL or SMPL-X), or an SMPL/SMPL-X fit (.npz, .pkl or .json with betas, global_orient, "
+                   "body_pose, ...), framed alone and facing the camera; SMPL needs the smpl extra and the licensed "
+                   "model files (default: estimate with the checkpoint's body estimator)")
+    p.add_argument("--smpl-dir", type=Path, default=None, help="folder of the licensed SMPL/SMPL-X model files "
+                   "(SMPLX_NEUTRAL.npz, SMPL_NEUTRAL.pkl, ... or the official smplx/ and smpl/ sub-folders; default: "
+                   "$REFU_SMPL_DIR, else ~/.cache/refu/smpl)")
+    p.add_argument("--smpl-gender", choices=("auto", "neutral", "male", "female"), default="auto",
+                   help="SMPL/SMPL-X model for an SMPL body (default auto: the file's gender, else neutral)")
     p.add_argument("--ckpt", type=Path, default=None, help=f"checkpoint (default: the bundled demo, {DEFAULT_CKPT})")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--resolution", type=int, default=256, help="occupancy grid resolution, 32-512 (default 256)")
@@ -82,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     for name, path in (("image", args.image), ("--mask", args.mask), ("--body", args.body)):
         if path is not None and not path.is_file():
             return _fail(f"{name} {path}: no such file")
+    if args.smpl_dir is not None and not args.smpl_dir.is_dir():
+        return _fail(f"--smpl-dir {args.smpl_dir}: no such folder")
     existing = [n for n in output_names(args.obj) if (args.out / n).exists()]
     if existing and not args.overwrite:
         return _fail(f"{args.out} already holds {', '.join(existing[:4])}{' ...' if len(existing) > 4 else ''}; "
@@ -106,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         reconstructor = Reconstructor.from_checkpoint(ckpt, device=args.device)
         options = ReconstructOptions(resolution=args.resolution, threshold=args.threshold,
-                                     segmentation=args.segmentation, keypoints="off" if args.no_keypoints else "auto")
+                                     segmentation=args.segmentation, keypoints="off" if args.no_keypoints else "auto",
+                                     smpl_dir=args.smpl_dir, smpl_gender=args.smpl_gender)
         rec = reconstructor.reconstruct(args.image, args.mask, args.body, options=options, progress=progress)
     except (InputError, ReconstructionError, CheckpointError, ValueError) as err:
         bar.close()
@@ -115,7 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     write_outputs(rec, args.out, obj=args.obj, settings={
         "image": str(args.image), "mask": None if args.mask is None else str(args.mask),
         "body": None if args.body is None else str(args.body), "checkpoint": str(ckpt),
-        "resolution": args.resolution, "threshold": args.threshold, "device": args.device})
+        "resolution": args.resolution, "threshold": args.threshold, "device": args.device,
+        "smpl_dir": None if args.smpl_dir is None else str(args.smpl_dir), "smpl_gender": args.smpl_gender})
     for note in rec.notes:
         print(f"note: {note}")
     for item in rec.missing:

@@ -114,6 +114,34 @@ def test_uploads_reject_bad_body_files_and_reconstruct_images(landed):
     assert app.jobs.running is None
 
 
+def _png_bytes() -> bytes:
+    """A 64^2 RGBA image whose alpha holds a person-sized box (decodes and frames)."""
+    import cv2
+    import numpy as np
+
+    img = np.full((64, 64, 4), 255, np.uint8)
+    img[..., 3] = 0
+    img[8:60, 24:40, 3] = 255
+    return cv2.imencode(".png", img)[1].tobytes()
+
+
+def test_an_smpl_upload_without_model_files_is_reported(landed, tmp_path, monkeypatch):
+    import io
+
+    import numpy as np
+
+    monkeypatch.setenv("REFU_SMPL_DIR", str(tmp_path / "no-models"))
+    buf = io.BytesIO()
+    np.savez(buf, betas=np.zeros(10), global_orient=np.zeros(3), body_pose=np.zeros(63))
+    landed._stash_upload("body", type("Upload", (), {"content": buf.getvalue(), "name": "fit.npz"})())
+    before = landed.current
+    job = landed.upload("photo.png", _png_bytes())
+    assert job is not None and landed.jobs.wait(job, 60)
+    assert "SMPL" in landed.panels.status.content, landed.panels.status.content
+    assert landed.current is before  # the reconstruction on screen stays
+    assert landed.jobs.running is None
+
+
 def test_exports_hold_the_shown_meshes(landed):
     import io
     import zipfile

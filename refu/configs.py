@@ -177,8 +177,17 @@ class RefineTrainingConfig:
     mirror: bool = False
     """Mirror half the training views left-right (images, masks and warp together; our addition for small
     data sets, the paper does not augment)."""
+    ema_half_life: float = 10_000.0
+    """Images over which the exported generator's running average of the trained weights halves its
+    memory (StyleGAN2's G_ema, 10 kimg; 0 exports the trained weights themselves)."""
+    ema_rampup: float | None = 0.05
+    """Cap the half-life at this fraction of the images seen so far (StyleGAN2-ADA's ramp-up, so a short
+    run's average does not hold on to its untrained start); None: no cap."""
 
     def __post_init__(self) -> None:
+        if not self.ema_half_life >= 0 or (self.ema_rampup is not None and not self.ema_rampup > 0):
+            raise ValueError(f"ema_half_life must be >= 0 and ema_rampup positive or None, got "
+                             f"{self.ema_half_life!r}, {self.ema_rampup!r}")
         for name in ("batch_size", "iterations", "views_per_subject"):
             if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
@@ -189,6 +198,14 @@ class RefineTrainingConfig:
         """(learning rate, betas) of ``network``: lr * ratio, (0, 0.99 ** ratio)."""
         ratio = self.generator_ratio if network == "generator" else self.discriminator_ratio
         return self.lr * ratio, (0.0, 0.99 ** ratio)
+
+    def ema_beta(self, images_seen: int, batch_images: int) -> float:
+        """Weight kept by the running average after a step of ``batch_images`` images that brings the count to
+        ``images_seen``: ``0.5 ** (batch_images / half_life)`` with the half-life capped by the ramp-up."""
+        half_life = self.ema_half_life
+        if self.ema_rampup is not None:
+            half_life = min(half_life, images_seen * self.ema_rampup)
+        return 0.5 ** (batch_images / half_life) if half_life > 0 else 0.0
 
 
 @dataclass(frozen=True)

@@ -67,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(a) coarse_target: features of the coarse back view, (b) adain: a pooled source style vector")
     q.add_argument("--views-per-subject", type=int, default=None,
                    help="source views per subject rendered into the cache (default: the preset's)")
+    q.add_argument("--extra-data", type=Path, action="append", default=None, metavar="DIR",
+                   help="another refu-synth folder whose training split joins --data's (repeatable); best made of "
+                        "subjects the initial stage never saw, so the coarse views carry its test-time errors")
     q.add_argument("--preview-every", type=int, default=250, help="steps between preview images, 0 = never")
     q = sub.add_parser("all", help="the recipe: data, every stage, merge, evaluation, bundled assets",
                        description="Generate the synthetic data (train and held-out test folders), train the "
@@ -80,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0, help="training subjects' and stages' seed (test: seed + 1)")
     q.add_argument("--train-subjects", type=int, default=40)
     q.add_argument("--test-subjects", type=int, default=6)
+    q.add_argument("--refine-subjects", type=int, default=80,
+                   help="subjects (seed + 2, in DATA/refine) only the refiner trains on, beside the training "
+                        "folder's (0: none; default: 80)")
     q.add_argument("--synth-workers", type=int, default=2, help="processes building subjects (default: 2)")
     q.add_argument("--eval-views", type=int, default=4, help="source views per test subject (default: 4)")
     q.add_argument("--eval-resolution", type=int, default=256, help="occupancy grid of the evaluation (default 256)")
@@ -194,6 +200,7 @@ def _train_refine(args: argparse.Namespace) -> int:
     chosen = preset(args.preset)
     chosen = dataclasses.replace(chosen, refine=dataclasses.replace(chosen.refine, modulation=args.modulation))
     run = RefineRunConfig(data=args.data, out=args.out, preset=chosen, init_from=args.init_from,
+                          extra_data=tuple(args.extra_data or ()),
                           steps=args.steps, views_per_subject=args.views_per_subject, vgg_weights=args.vgg_weights,
                           seed=args.seed,
                           checkpoint_every=args.checkpoint_every, preview_every=args.preview_every,
@@ -216,8 +223,11 @@ def _train_all(args: argparse.Namespace) -> int:
     for key in ("train_subjects", "test_subjects", "eval_views", "synth_workers"):
         if getattr(args, key) < 1:
             return _fail(f"--{key.replace('_', '-')} must be at least 1")
+    if args.refine_subjects < 0:
+        return _fail("--refine-subjects must be 0 or more")
     config = RecipeConfig(out=args.out, data=args.data, preset=args.preset, seed=args.seed,
                           train_subjects=args.train_subjects, test_subjects=args.test_subjects,
+                          refine_subjects=args.refine_subjects,
                           synth_workers=args.synth_workers, eval_views=args.eval_views,
                           eval_resolution=args.eval_resolution, eval_estimated=not args.no_eval_estimated,
                           assets=args.assets, samples=args.samples, device=args.device, workers=args.workers)

@@ -17,7 +17,7 @@ so running the same command again after an interruption finishes the job. Nothin
 
 Layout::
 
-    DATA/train/  DATA/test/                      refu-synth folders (seed, seed + 1)
+    DATA/train/  DATA/test/  DATA/refine/        refu-synth folders (seed, seed + 1, seed + 2)
     OUT/initial/ OUT/refine/ OUT/fusion/ OUT/body/   the stage runs (log.csv, previews, checkpoints)
     OUT/checkpoint.safetensors                   initial + refine + fusion + body
     OUT/eval/ (OUT/eval_estimated/)              refu-eval results with ground-truth (estimated) bodies
@@ -59,6 +59,9 @@ class RecipeConfig:
     """Subjects of the training folder (its own 10 % test split is left out of training too)."""
     test_subjects: int = 6
     """Held-out subjects for the evaluation and the samples."""
+    refine_subjects: int = 80
+    """Subjects (seed + 2) that only the refiner trains on, beside the training folder's: the initial stage
+    never saw them, so their coarse back views have the errors it makes at test time (0: none)."""
     synth_workers: int = 2
     """Processes building synthetic subjects."""
     voxel_size: float = 0.006
@@ -85,6 +88,10 @@ class RecipeConfig:
     @property
     def test_data(self) -> Path:
         return self.data / "test"
+
+    @property
+    def refine_data(self) -> Path:
+        return self.data / "refine"
 
     @property
     def checkpoint(self) -> Path:
@@ -132,8 +139,11 @@ def make_data(config: RecipeConfig) -> None:
     """The training and test folders (each completed if it exists)."""
     from refu.data.synth.folder import synthesise
 
-    for folder, count, seed, fraction in ((config.train_data, config.train_subjects, config.seed, 0.1),
-                                          (config.test_data, config.test_subjects, config.seed + 1, 1.0)):
+    folders = [(config.train_data, config.train_subjects, config.seed, 0.1),
+               (config.test_data, config.test_subjects, config.seed + 1, 1.0)]
+    if config.refine_subjects:
+        folders.append((config.refine_data, config.refine_subjects, config.seed + 2, 0.0))
+    for folder, count, seed, fraction in folders:
         _say(f"data: {count} subjects in {folder} (seed {seed})")
         result = synthesise(folder, subjects=count, seed=seed, workers=config.synth_workers, test_fraction=fraction,
                             voxel_size=config.voxel_size)
@@ -203,6 +213,7 @@ def run_recipe(config: RecipeConfig, *, only: Sequence[str] | None = None, progr
             train_or_resume("refine", out / "refine", "refine", preset.refine_training.iterations,
                         lambda resume: train_refine(RefineRunConfig(
                             data=config.train_data, out=out / "refine", preset=preset,
+                            extra_data=(config.refine_data,) if config.refine_subjects else (),
                             init_from=out / "initial" / "initial.safetensors", seed=config.seed,
                             device=config.device, checkpoint_every=100, preview_every=500),
                             resume=resume, progress=progress))

@@ -11,6 +11,17 @@ trains; the cost is that the refiner sees ``views_per_subject`` source yaws per 
 Rendering skips pixels outside the ground-truth back mask dilated by ``footprint_dilation`` pixels;
 floaters of the initial field further out than that are not in the training inputs.
 
+Training subjects. ``data``'s training split, plus that of every ``extra_data`` folder (the recipe adds
+``DATA/refine``, 80 subjects of another seed). The initial stage trained on ``data``'s subjects and renders
+their coarse back views better than anyone else's (demo: cached L1 0.078 against 0.088 on held-out
+subjects), so a refiner that only sees those learns corrections for errors smaller than the ones it meets
+at test time; subjects the initial stage never saw give coarse views with its test-time errors (our
+addition for small data sets; the paper trains every stage on THUman2.0's training scans).
+
+Exported weights. The checkpoint's ``refine`` stage holds a running average of the generator's weights,
+as StyleGAN2 evaluates and ships G_ema (half-life ``ema_half_life`` images, capped by StyleGAN2-ADA's
+ramp-up at ``ema_rampup`` of the images seen); the training state keeps the trained weights beside it.
+
 One step: the discriminator on the ground-truth back view (real) and the generator's refined view
 (fake), both composited over the background with the ground-truth target mask M_trg (the paper uses the
 ground-truth mask in training and the rendered one at inference) and conditioned on I'_trg, with lazy R1
@@ -28,6 +39,7 @@ gradients are averaged across ranks.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import os
@@ -70,6 +82,9 @@ class RefineRunConfig:
     """Architecture and training numbers (``preset.refine``, ``preset.refine_training``)."""
     init_from: Path
     """Checkpoint holding the trained initial stage (same preset); its stages are carried into ours."""
+    extra_data: tuple[Path, ...] = ()
+    """More refu-layout folders whose training split joins ``data``'s (module docstring: subjects the initial
+    stage never saw give coarse views with its test-time errors)."""
     steps: int | None = None
     """Steps in all (None: the preset's ``refine_training.iterations``)."""
     vgg_weights: Path | None = None
@@ -157,6 +172,34 @@ class BackViewCache:
         return {k: data[k].float() for k in INPUT_KEYS}
 
 
+class ConcatViews:
+    """Several :class:`~refu.data.dataset.RefuDataset` as one list of views: index ``i`` runs through the
+    first part's views, then the next part's (so a cache of the first part alone keeps its indices)."""
+
+    def __init__(self, parts: list[RefuDataset]) -> None:
+        if not parts:
+            raise ValueError("ConcatViews needs at least one dataset")
+        self.parts = tuple(parts)
+        self.starts = np.cumsum([0] + [len(p) for p in parts])
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    @property
+    def subjects(self) -> tuple:
+        return tuple(s for p in self.parts for s in p.subjects)
+
+    def set_epoch(self, epoch: int) -> None:
+        for part in self.parts:
+            part.set_epoch(epoch)
+
+    def assemble(self, index: int):
+        if not 0 <= index < len(self):
+            raise IndexError(f"view {index} out of range for {len(self)} views")
+        k = int(np.searchsorted(self.starts, index, side="right")) - 1
+        return self.parts[k].assemble(index - int(self.starts[k]))
+
+
 # ----------------------------------------------------------------------------------------- trainer
 def mirror_views(batch: dict[str, torch.Tensor], flips: torch.Tensor) -> dict[str, torch.Tensor]:
     """The items of ``batch`` where ``flips`` ``(B,)`` is True mirrored left-right: every image and mask
@@ -193,6 +236,7 @@ class RefineTrainer:
         torch.manual_seed(run.seed)
         self.generator = RefineGenerator(preset.refine).to(self.device)
         self.discriminator = Discriminator(preset.refine.discriminator).to(self.device)
+        self.generator_ema = copy.deepcopy(self.generator).eval().requires_grad_(False)
         lr_g, betas_g = self.train.adam("generator")
         lr_d, betas_d = self.train.adam("discriminator")
         self.opt_g = torch.optim.Adam(self.generator.parameters(), lr=lr_g, betas=betas_g)
@@ -203,8 +247,9 @@ class RefineTrainer:
         self.weights = self.train.losses if self.perceptual is not None else self.train.losses.without_perceptual()
         config = dataclasses.replace(preset.sample_config("refine"), source_yaws=None)
         self.views_per_subject = int(run.views_per_subject or self.train.views_per_subject)
-        self.dataset = RefuDataset(run.data, split="train", config=config, seed=run.seed,
-                                   views_per_subject=self.views_per_subject)
+        self.dataset = ConcatViews([RefuDataset(folder, split="train", config=config, seed=run.seed,
+                                                views_per_subject=self.views_per_subject)
+                                    for folder in (run.data, *run.extra_data)])
         self.cache = BackViewCache(run.out / "cache", len(self.dataset))
         self._check_cache_manifest()
         self.build_cache(progress=progress)
@@ -245,6 +290,9 @@ class RefineTrainer:
                     "views_per_subject": self.views_per_subject, "subjects": [s.id for s in self.dataset.subjects],
                     "initial_weights_sha1": digest.hexdigest(), "footprint_dilation": self.run.footprint_dilation,
                     "preset": self.run.preset.name}
+        if self.run.extra_data:  # only then, so caches made before extra_data existed stay valid
+            manifest["extra_data"] = [str(Path(p).resolve()) for p in self.run.extra_data]
+            manifest["subjects"] = [f"{k}/{s.id}" for k, ds in enumerate(self.dataset.parts) for s in ds.subjects]
         path = self.cache.folder / "manifest.json"
         if path.is_file():
             old = json.loads(path.read_text())
@@ -326,12 +374,23 @@ class RefineTrainer:
         dist_utils.average_gradients(self.generator)
         self.opt_g.step()
         self.step_index += 1
+        self._update_ema()
         out = {"g_total": terms["total"], "l1": terms["l1"], "adv": terms["adv"], "d_adv": d_adv}
         if vgg is not None:
             out["vgg"] = vgg
         if r1 is not None:
             out["r1"] = r1
         return {k: float(v.detach()) for k, v in out.items()}
+
+    @torch.no_grad()
+    def _update_ema(self) -> None:
+        """generator_ema <- beta * generator_ema + (1 - beta) * generator (buffers copied)."""
+        images = self.train.batch_size * self.world
+        beta = self.train.ema_beta(self.step_index * images, images)
+        for avg, live in zip(self.generator_ema.parameters(), self.generator.parameters()):
+            avg.lerp_(live.detach(), 1.0 - beta)
+        for avg, live in zip(self.generator_ema.buffers(), self.generator.buffers()):
+            avg.copy_(live)
 
     # ------------------------------------------------------------------------------- save/load
     @property
@@ -343,18 +402,20 @@ class RefineTrainer:
         dist_utils.assert_in_sync(self.generator)
         if self.rank != 0:
             return
-        info = {"steps": self.step_index, "perceptual": self.perceptual is not None,
+        info = {"steps": self.step_index, "weights": "running average (ema_half_life "
+                f"{self.train.ema_half_life:g} images, ramp-up {self.train.ema_rampup})", "perceptual": self.perceptual is not None,
                 "perceptual_message": self.perceptual_message, "metrics": metrics or {},
                 "views_per_subject": self.views_per_subject, "init_from": str(self.run.init_from)}
         meta = {"preset": self.run.preset.name, "preset_config": dataclasses.asdict(self.run.preset),
                 "provenance": provenance(data=str(self.run.data), metrics=metrics or {}, steps=self.step_index,
                                          seed=self.run.seed)}
-        stages = {**self.carried, "refine": StageState.from_module(self.generator, config=self.run.preset.refine,
+        stages = {**self.carried, "refine": StageState.from_module(self.generator_ema, config=self.run.preset.refine,
                                                                    info=info)}
         save_checkpoint(self.checkpoint_path, stages=stages, meta=meta)
         save_training_state(training_state_path(self.checkpoint_path), step=self.step_index,
                             optimizers={"generator": self.opt_g, "discriminator": self.opt_d},
-                            models={"generator": self.generator, "discriminator": self.discriminator},
+                            models={"generator": self.generator, "generator_ema": self.generator_ema,
+                                    "discriminator": self.discriminator},
                             rng=capture_rng(), extra={"epoch": self.epoch, "offset": self.offset,
                                                       "noise": self.noise.get_state()})
 
@@ -365,6 +426,8 @@ class RefineTrainer:
         state = load_training_state(path, map_location=self.device)
         self.generator.load_state_dict(state.models["generator"])
         self.discriminator.load_state_dict(state.models["discriminator"])
+        # A run saved before the average existed starts it from its trained weights.
+        self.generator_ema.load_state_dict(state.models.get("generator_ema", state.models["generator"]))
         self.opt_g.load_state_dict(state.optimizers["generator"])
         self.opt_d.load_state_dict(state.optimizers["discriminator"])
         restore_rng(state.rng)
@@ -378,10 +441,9 @@ class RefineTrainer:
         import cv2
 
         item = {k: v[None].to(self.device) for k, v in self.cache.read(index).items()}
-        self.generator.eval()
-        refined = self._composite(self.refine(item, item["target_mask"], noise_mode="const").clamp(0, 1),
-                                  item["target_mask"])
-        self.generator.train()
+        refined = self.generator_ema(item["source"], item["coarse"], item["warp"], item["target_mask"],
+                                     noise_mode="const")
+        refined = self._composite(refined.clamp(0, 1), item["target_mask"])
         tiles = [item["source"], item["coarse"], refined, item["target"]]
         strip = torch.cat([t[0] for t in tiles], dim=2).permute(1, 2, 0).clamp(0, 1).cpu().numpy()
         path.parent.mkdir(parents=True, exist_ok=True)

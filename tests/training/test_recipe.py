@@ -14,7 +14,7 @@ from refu.training.recipe import RecipeConfig, run_recipe
 def recipe_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("recipe")
     config = RecipeConfig(out=root / "run", data=root / "data", preset="test", train_subjects=1, test_subjects=1,
-                          synth_workers=1, voxel_size=0.012, eval_views=1, eval_resolution=32, assets=root / "assets",
+                          refine_subjects=1, synth_workers=1, voxel_size=0.012, eval_views=1, eval_resolution=32, assets=root / "assets",
                           samples=1)
     # An interrupted initial stage (2 of the preset's 4 steps) that the recipe must continue, not restart.
     run_recipe(config, only=["data"], progress=False)
@@ -31,6 +31,12 @@ def test_recipe_makes_a_split_by_subject(recipe_run):
     assert test["seed"] == train["seed"] + 1
     assert test["splits"] == {"train": [], "test": test["subjects"]} and len(test["subjects"]) == 1
     assert train["splits"]["train"] == train["subjects"]
+    # The refiner's own subjects: a third seed, all in the training split, and they joined its cache.
+    extra = json.loads((recipe_run.refine_data / "index.json").read_text())
+    assert extra["seed"] == train["seed"] + 2 and extra["splits"]["train"] == extra["subjects"]
+    manifest = json.loads((recipe_run.out / "refine" / "cache" / "manifest.json").read_text())
+    assert manifest["extra_data"] == [str(recipe_run.refine_data.resolve())]
+    assert len(manifest["subjects"]) == len(train["subjects"]) + len(extra["subjects"])
 
 
 def test_recipe_checkpoint_holds_every_stage_at_the_preset_steps(recipe_run):

@@ -121,3 +121,61 @@ def test_mirror_views_keeps_the_warp_pointing_at_the_same_mirrored_pixel():
     assert mirror_views(batch, torch.tensor([False, False])) is batch
     with pytest.raises(ValueError, match="flips"):
         mirror_views(batch, torch.tensor([True]))
+
+
+def test_ema_half_life_ramps_up_then_holds():
+    from refu.configs import RefineTrainingConfig
+
+    cfg = RefineTrainingConfig()  # 10,000 images, ramp-up 0.05
+    assert cfg.ema_beta(1000, 1) == pytest.approx(0.5 ** (1 / 50))  # capped at 5 % of the images seen
+    assert cfg.ema_beta(10**6, 1) == pytest.approx(0.5 ** (1 / 10_000))
+    assert RefineTrainingConfig(ema_rampup=None).ema_beta(1000, 1) == pytest.approx(0.5 ** (1 / 10_000))
+    assert RefineTrainingConfig(ema_half_life=0).ema_beta(1000, 1) == 0.0
+    with pytest.raises(ValueError, match="ema"):
+        RefineTrainingConfig(ema_half_life=-1)
+
+
+def test_the_exported_generator_is_the_running_average(initial, tmp_path):
+    data, ckpt = initial
+    trainer = RefineTrainer(_run(data, ckpt, tmp_path / "e", steps=1))
+    with torch.no_grad():
+        for p in trainer.generator.parameters():
+            p.fill_(1.0)
+        for p in trainer.generator_ema.parameters():
+            p.zero_()
+    trainer.step_index = 100
+    trainer._update_ema()
+    beta = trainer.train.ema_beta(100, 1)
+    assert 0 < beta < 1
+    for p in trainer.generator_ema.parameters():
+        assert torch.allclose(p, torch.full_like(p, 1 - beta))
+    trainer.save()
+    saved = load_checkpoint(trainer.checkpoint_path).stages["refine"]
+    live = dict(trainer.generator.state_dict())
+    ema = trainer.generator_ema.state_dict()
+    assert all(torch.equal(saved.state_dict[k], ema[k]) for k in ema)
+    assert not torch.equal(saved.state_dict["residual_gain"], live["residual_gain"])
+    assert "running average" in saved.info["weights"]
+
+
+def test_extra_data_joins_the_cache_after_the_first_folders_views(initial, tmp_path):
+    import json
+
+    from refu.data.synth.folder import synthesise
+
+    data, ckpt = initial
+    extra = tmp_path / "extra"
+    synthesise(extra, subjects=1, seed=4, workers=1, voxel_size=0.012, test_fraction=0.0)
+    plain = RefineTrainer(_run(data, ckpt, tmp_path / "p", steps=1))
+    both = RefineTrainer(_run(data, ckpt, tmp_path / "b", steps=1, extra_data=(extra,)))
+    per = preset("test").refine_training.views_per_subject
+    assert len(both.dataset) == len(plain.dataset) + per
+    for k in INPUT_KEYS:  # the first folder's views keep their indices
+        assert torch.equal(both.cache.read(0)[k], plain.cache.read(0)[k])
+    last = both.cache.read(len(both.dataset) - 1)
+    assert not torch.equal(last["source"], plain.cache.read(len(plain.dataset) - 1)["source"])
+    manifest = json.loads((tmp_path / "b" / "cache" / "manifest.json").read_text())
+    assert manifest["extra_data"] == [str(extra.resolve())] and manifest["subjects"][-1].startswith("1/")
+    assert "extra_data" not in json.loads((tmp_path / "p" / "cache" / "manifest.json").read_text())
+    with pytest.raises(IndexError):
+        both.dataset.assemble(len(both.dataset))

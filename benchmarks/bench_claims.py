@@ -62,7 +62,8 @@ def train_ablation(run: Path, data: Path, *, modulation: str, steps: int) -> Pat
         shutil.copytree(run / "refine" / "cache", out / "cache")  # same views and initial field: same cache
     demo = preset("demo")
     chosen = dataclasses.replace(demo, refine=dataclasses.replace(demo.refine, modulation=modulation))
-    config = RefineRunConfig(data=data / "train", out=out, preset=chosen,
+    extra = (data / "refine",) if (data / "refine").is_dir() else ()  # the recipe's refiner-only subjects
+    config = RefineRunConfig(data=data / "train", out=out, preset=chosen, extra_data=extra,
                              init_from=run / "initial" / "initial.safetensors", steps=steps, seed=0,
                              checkpoint_every=100, preview_every=0)
     return train_or_resume(out.name, out, "refine", steps, lambda resume: train_refine(config, resume=resume),

@@ -82,8 +82,11 @@ def test_cli_trains_and_refuses_what_it_cannot_use(initial, tmp_path, capsys):
     data, ckpt = initial
     out = tmp_path / "cli"
     assert main(["refine", "--data", str(data), "--out", str(out), "--preset", "test", "--from", str(ckpt),
-                 "--steps", "1", "--preview-every", "0"]) == 0
+                 "--steps", "1", "--preview-every", "0", "--extra-data", str(data)]) == 0
     assert load_checkpoint(out / "refine.safetensors").stages["refine"].info["steps"] == 1
+    import json
+
+    assert json.loads((out / "cache" / "manifest.json").read_text())["extra_data"] == [str(data.resolve())]
     assert "perceptual loss off" in capsys.readouterr().out
     assert main(["refine", "--data", str(data), "--out", str(tmp_path / "x"), "--preset", "test"]) == 2
     assert "--from" in capsys.readouterr().err

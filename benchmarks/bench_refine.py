@@ -37,7 +37,7 @@ def score_refiner(ckpt: Path, data: Path, *, split: str = "test", views: int = 4
     from refu.checkpoint import config_from_dict, load_checkpoint, load_into
     from refu.configs import Preset
     from refu.data.dataset import RefuDataset
-    from refu.refine.generator import RefineConfig, RefineGenerator
+    from refu.refine.generator import RefineConfig, RefineGenerator, composite_refined
     from refu.refine.warp import estimate_footprint, render_back_view
     from refu.training.refine import load_initial_field
 
@@ -60,7 +60,7 @@ def score_refiner(ckpt: Path, data: Path, *, split: str = "test", views: int = 4
             view = render_back_view(q, s.source_camera, config=renderer, footprint=fp)
             coarse = view.coarse_back.clamp(0, 1)
             refined = gen(s.image[None], coarse, view.warp, view.mask, noise_mode="const")[0].clamp(0, 1)
-            refined = refined * view.mask[0] + (1 - view.mask[0])  # over the white background
+            refined = composite_refined(refined, coarse[0], view.mask[0])  # as the pipeline shows it
             yield (s.subject_id, yaw, masked_scores(coarse[0], s.back_image, s.back_mask),
                    masked_scores(refined, s.back_image, s.back_mask),
                    torch.cat([s.image, coarse[0], refined, s.back_image], dim=2))

@@ -293,14 +293,16 @@ def demo() -> Preset:
 
 
 def demo_refine_training() -> RefineTrainingConfig:
-    """The demo's refinement numbers. Deviations from the paper's recipe, for a few thousand steps on ~40
-    subjects without VGG weights: the masked L1 weighs 10 (not 1) and the adversarial weight ramps in
-    over the first 500 generator steps; with the paper's weights the adversarial term (~0.7 with the
-    discriminator at chance) outweighed L1 (~0.05) and the refined back view came out worse than the
-    coarse one (issue 4); with the masked L1 alone the refiner fitted its 78 training views (-13% L1) and
-    did not generalise, so the demo mirrors half its views and caches 4 per subject."""
+    """The demo's refinement numbers. Deviations from the paper's recipe, for 1500 steps on ~120 subjects
+    without VGG weights: the masked L1 weighs 10 (not 1) and the adversarial term 0.1 (not 1), ramped in
+    over the first 500 generator steps, and half the views are mirrored. With the paper's weights the
+    adversarial term (~0.7 with the discriminator at chance) outweighed L1 (~0.05) and the refined back
+    view came out worse than the coarse one (issue 4); at weight 1 after the L1 change, sharp texture that
+    did not line up with the ground truth still cost more L1 than it saved (24 held-out views: L1 0.0924
+    against the coarse 0.0875); at 0.1 the refined view is better on both L1 and PSNR (0.0867 / 16.63 dB
+    against 0.0875 / 16.41; README, *Measured*)."""
     return RefineTrainingConfig(iterations=1500, views_per_subject=4, mirror=True,
-                                losses=RefineLossWeights(l1=10.0, adv_warmup=500))
+                                losses=RefineLossWeights(l1=10.0, adv=0.1, adv_warmup=500))
 
 
 def test() -> Preset:

@@ -48,7 +48,7 @@ from refu.extraction.grid import DEFAULT_BAND, OccupancyGrid, evaluate_coarse_to
 from refu.extraction.mesh import ExtractedMesh, extract_mesh
 from refu.extraction.views import colours_from_views
 from refu.fields import FieldConfig, FieldQuery, ImplicitField
-from refu.refine.generator import RefineConfig, RefineGenerator
+from refu.refine.generator import RefineConfig, RefineGenerator, composite_refined
 from refu.refine.warp import BackView, estimate_footprint, render_back_view
 
 MESH_NAMES = ("initial", "refined", "fused")
@@ -326,13 +326,11 @@ class Reconstructor:
         back = render_back_view(initial_query, cam, config=renderer, footprint=footprint)
         refined = None
         clock.start("refine")
-        bg = torch.as_tensor(self.preset.renderer.background or (1.0, 1.0, 1.0), dtype=torch.float32,
-                             device=dev).view(3, 1, 1)
         if self.generator is not None:
             gen = torch.Generator(device=dev).manual_seed(0)
             out = self.generator(img[None].to(dev), back.coarse_back.clamp(0, 1), back.warp, back.mask,
                                  noise_mode="const", generator=gen)[0].clamp(0, 1)
-            refined = out * back.mask[0] + bg * (1 - back.mask[0])
+            refined = composite_refined(out, back.coarse_back[0].clamp(0, 1), back.mask[0])
         else:
             missing.append("refined back view: the checkpoint has no refine stage")
         clock.start("fusion")

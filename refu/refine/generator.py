@@ -221,3 +221,19 @@ class RefineGenerator(nn.Module):
         if self.residual_gain is not None:
             return coarse_target + self.residual_gain * rgb * 0.5
         return (rgb + 1.0) * 0.5
+
+
+def composite_refined(refined: torch.Tensor, coarse: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The refined target view shown and scored at inference: the generator's output ``refined`` where the
+    rendered mask ``mask`` is on, the coarse view ``coarse`` (the volume renderer's own soft composite over
+    the background) elsewhere; all ``(..., C, H, W)`` with ``mask``'s C = 1.
+
+    The paper uses the rendered mask at inference. Compositing over the plain background there instead
+    turns every pixel the thresholded mask leaves out (edges the field renders half-transparent) into
+    background: the bundled demo refiner on 24 held-out views scored L1 0.0878 / PSNR 16.39 dB that way and
+    0.0867 / 16.63 dB this way, against the coarse view's 0.0875 / 16.41 (README, *Deviations*)."""
+    if refined.shape != coarse.shape or mask.shape[-2:] != refined.shape[-2:] or mask.shape[-3] != 1:
+        raise ValueError(f"refined {tuple(refined.shape)} and coarse {tuple(coarse.shape)} must match and mask "
+                         f"{tuple(mask.shape)} be their one-channel mask")
+    return refined * mask + coarse * (1 - mask)
+

@@ -208,3 +208,15 @@ def test_residual_generator_starts_as_the_coarse_view_and_learns_a_correction():
     out = gen(*args, noise_mode="const")
     (out - torch.rand_like(out)).abs().mean().backward()
     assert gen.residual_gain.grad is not None and gen.residual_gain.grad.abs() > 0
+
+
+def test_the_shown_refined_view_keeps_the_coarse_view_off_the_rendered_mask():
+    from refu.refine.generator import composite_refined
+
+    refined, coarse = torch.full((1, 3, 4, 4), 0.2), torch.full((1, 3, 4, 4), 0.9)
+    mask = torch.zeros(1, 1, 4, 4)
+    mask[..., :2, :] = 1
+    out = composite_refined(refined, coarse, mask)
+    assert torch.equal(out[..., :2, :], refined[..., :2, :]) and torch.equal(out[..., 2:, :], coarse[..., 2:, :])
+    with pytest.raises(ValueError, match="one-channel"):
+        composite_refined(refined, coarse, torch.zeros(1, 3, 4, 4))

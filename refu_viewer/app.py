@@ -116,8 +116,7 @@ class ViewerApp:
         self._current: Current | None = None
         self._workers: dict[int, RenderWorker] = {}
         self._loading: dict[int, Any] = {}
-        self._uploads: dict[str, bytes] = {}
-        self._upload_names: dict[str, str] = {}
+        self._uploads: dict[str, tuple[str, bytes]] = {}  # what -> (file name, content), kept for the next image
         self._upload_dir = tempfile.mkdtemp(prefix="refu-view-uploads-")
         self.last_frames: dict[int, Frame] = {}
         self.last_threshold_seconds: float | None = None
@@ -211,17 +210,16 @@ class ViewerApp:
             self.submit(self.samples[name])
 
     def _stash_upload(self, what: str, uploaded: Any) -> None:
-        self._uploads[what] = uploaded.content
-        self._upload_names[what] = str(getattr(uploaded, "name", "") or f"{what}.json")
-        kept = ", ".join(f"{k} ({len(v):,} bytes)" for k, v in self._uploads.items())
+        self._uploads[what] = (str(getattr(uploaded, "name", "") or f"{what}.json"), uploaded.content)
+        kept = ", ".join(f"{k} ({len(v):,} bytes)" for k, (_, v) in self._uploads.items())
         self.panels.upload_state.content = f"Kept for the next image: {kept}."
 
     def upload(self, name: str, content: bytes) -> Job | None:
         """An uploaded image (with any mask/body uploaded before it): reconstruct it."""
         try:
-            sample = uploaded_sample(name, content, mask=self._uploads.pop("mask", None),
-                                     body=self._uploads.pop("body", None),
-                                     body_name=self._upload_names.pop("body", "body.json"),
+            _, mask = self._uploads.pop("mask", (None, None))
+            body_name, body = self._uploads.pop("body", ("body.json", None))
+            sample = uploaded_sample(name, content, mask=mask, body=body, body_name=body_name,
                                      upload_dir=self._upload_dir)
         except ValueError as err:
             self.notify("Upload rejected", describe_error(err), "red", auto_close=None)

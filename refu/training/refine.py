@@ -402,8 +402,9 @@ class RefineTrainer:
         dist_utils.assert_in_sync(self.generator)
         if self.rank != 0:
             return
-        info = {"steps": self.step_index, "weights": "running average (ema_half_life "
-                f"{self.train.ema_half_life:g} images, ramp-up {self.train.ema_rampup})", "perceptual": self.perceptual is not None,
+        info = {"steps": self.step_index, "perceptual": self.perceptual is not None,
+                "weights": f"running average (ema_half_life {self.train.ema_half_life:g} images, "
+                           f"ramp-up {self.train.ema_rampup})",
                 "perceptual_message": self.perceptual_message, "metrics": metrics or {},
                 "views_per_subject": self.views_per_subject, "init_from": str(self.run.init_from)}
         meta = {"preset": self.run.preset.name, "preset_config": dataclasses.asdict(self.run.preset),

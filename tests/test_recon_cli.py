@@ -1,5 +1,6 @@
 """refu-recon from an image file: every output, no overwrite, and clear messages for bad inputs."""
 
+import contextlib
 import json
 
 import cv2
@@ -80,3 +81,142 @@ def test_a_16_bit_grey_png_is_accepted(inputs, tmp_path):
     path = _write(tmp_path / "grey16.png", grey)
     assert main([str(path), "--body", str(inputs["body"]), "--ckpt", str(inputs["ckpt"]), "--out", str(tmp_path / "o"),
                  "--resolution", "32"]) == 0
+
+
+# ------------------------------------------------------------------ all-or-nothing outputs (issue 21)
+def _args(inputs, out, *extra):
+    return [str(inputs["image"]), "--body", str(inputs["body"]), "--ckpt", str(inputs["ckpt"]), "--out", str(out),
+            "--resolution", "32", *extra]
+
+
+def _last_error_line(err):
+    return [x for x in err.replace("\r", "\n").splitlines() if x.strip()][-1]
+
+
+def _leftovers(folder):
+    return sorted(p.name for p in folder.iterdir() if p.name.endswith(".refu-tmp"))
+
+
+def test_unwritable_pngs_fail_and_leave_nothing(inputs, tmp_path, capsys, monkeypatch):
+    real = cv2.imencode
+    monkeypatch.setattr(cv2, "imencode", lambda ext, img: (False, None) if img.ndim == 2 else real(ext, img))
+    out = tmp_path / "out"
+    assert main(_args(inputs, out)) == 2  # the masks (single-channel PNGs) cannot be encoded
+    err = capsys.readouterr().err
+    last = _last_error_line(err)
+    assert last.startswith("refu-recon: could not write") and "Traceback" not in err and "wrote" not in err
+    assert not out.exists() and _leftovers(tmp_path) == []
+
+
+@contextlib.contextmanager
+def _tmpfs(options):
+    """A small tmpfs mounted for the test (root only): real ENOSPC and EROFS, which chmod cannot give root."""
+    import os
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    root = Path(tempfile.mkdtemp(prefix="refu-tmpfs-"))
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(root)], capture_output=True, text=True)
+    if r.returncode:
+        root.rmdir()
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+    try:
+        yield root
+    finally:
+        subprocess.run(["umount", str(root)], check=True)
+        root.rmdir()
+
+
+def test_a_really_full_disk_gives_one_line_and_leaves_nothing(inputs, capsys):
+    with _tmpfs("size=48k") as disk:
+        out = disk / "out"
+        assert main(_args(inputs, out)) == 2
+        err = capsys.readouterr().err
+        assert "disk is full" in _last_error_line(err) and "Traceback" not in err, err[-500:]
+        assert list(disk.iterdir()) == []
+
+
+def test_disk_full_keeps_the_previous_outputs_and_leaves_nothing_behind(inputs, tmp_path, capsys, monkeypatch):
+    import errno
+
+    out = tmp_path / "out"
+    assert main(_args(inputs, out)) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    import refu.scripts.recon
+
+    def full_disk(path, array):  # a truncated warp.npy, then the disk is full
+        path.write_bytes(b"\x93NUMPY" + bytes(100))
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(refu.scripts.recon, "checked_save_npy", full_disk)
+    capsys.readouterr()
+    assert main(_args(inputs, out, "--overwrite", "--threshold", "0.4")) == 2
+    err = capsys.readouterr().err
+    assert "disk is full" in _last_error_line(err) and "Traceback" not in err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # the previous run is whole
+    assert _leftovers(tmp_path) == []
+    monkeypatch.undo()
+    assert main(_args(inputs, out, "--overwrite", "--threshold", "0.4")) == 0  # no --overwrite trap either
+    assert json.loads((out / "recon.json").read_text())["settings"]["threshold"] == 0.4
+    assert _leftovers(tmp_path) == []
+
+
+@pytest.mark.parametrize("kind", ["file", "under_file", "foreign"])
+def test_a_bad_out_is_refused_before_any_work(inputs, tmp_path, capsys, monkeypatch, kind):
+    import refu.pipeline
+
+    def no_work(*a, **k):
+        raise AssertionError("the reconstruction ran before --out was checked")
+
+    monkeypatch.setattr(refu.pipeline.Reconstructor, "from_checkpoint", no_work)
+    (tmp_path / "f").write_text("a file")
+    out = {"file": tmp_path / "f", "under_file": tmp_path / "f" / "sub" / "out", "foreign": tmp_path}[kind]
+    assert main(_args(inputs, out, "--overwrite")) == 2
+    last = _last_error_line(capsys.readouterr().err)
+    assert last.startswith("refu-recon: --out") and {"file": "is a file", "under_file": "lies under",
+                                                      "foreign": "did not write"}[kind] in last, last
+    assert (tmp_path / "f").read_text() == "a file"
+
+
+def test_a_read_only_folder_is_refused_before_any_work(inputs, tmp_path, capsys, monkeypatch):
+    import os
+
+    import refu.pipeline
+
+    def no_work(*a, **k):
+        raise AssertionError("the reconstruction ran before --out was checked")
+
+    monkeypatch.setattr(refu.pipeline.Reconstructor, "from_checkpoint", no_work)
+    if os.geteuid() == 0:  # root writes through a chmod: a read-only mount really refuses
+        context = _tmpfs("size=64k,ro")
+    else:
+        context = contextlib.nullcontext(tmp_path / "ro")
+    with context as folder:
+        if os.geteuid() != 0:
+            folder.mkdir()
+            folder.chmod(0o555)
+        assert main(_args(inputs, folder / "sub" / "out")) == 2
+        last = _last_error_line(capsys.readouterr().err)
+        assert last.startswith("refu-recon: could not write into") and ("read-only" in last or "permission" in last)
+        assert list(folder.iterdir()) == []
+        if os.geteuid() != 0:
+            folder.chmod(0o755)
+
+
+@pytest.mark.parametrize("threshold", [0.1, 0.9])
+def test_any_threshold_works(inputs, tmp_path, threshold):
+    out = tmp_path / "out"
+    assert main(_args(inputs, out, "--threshold", str(threshold))) == 0
+    doc = json.loads((out / "recon.json").read_text())
+    assert doc["settings"]["threshold"] == threshold
+
+
+def test_stale_temporary_folders_of_killed_runs_are_removed(inputs, tmp_path):
+    stale = tmp_path / ".out.999999999.abcd1234.refu-tmp"
+    stale.mkdir()
+    (stale / "warp.npy").write_bytes(b"partial")
+    assert main(_args(inputs, tmp_path / "out")) == 0
+    assert _leftovers(tmp_path) == [] and (tmp_path / "out" / "recon.json").is_file()

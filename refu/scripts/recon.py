@@ -7,6 +7,11 @@ framed source view and its mask), ``coarse_back.png``, ``refined_back.png``, ``b
 coordinates, -2 off the mask), ``gamma_<mesh>_front.png`` / ``_back.png`` (meshes coloured by their
 gammas: red = predicted colour, green = source image, blue = back view) and ``recon.json`` (settings,
 timings, notes, what is missing). Existing outputs are never overwritten without ``--overwrite``.
+
+All or nothing: ``--out`` is checked before any work, every file is written (and each write checked) into a
+temporary sibling folder, which is renamed onto ``--out`` at the end (a previous ``--out`` is replaced only
+then), so a full disk or a read-only folder gives one line and leaves nothing behind (``refu.outputs``).
+Any ``--threshold`` in (0, 1) works: the grids' exact band is widened to include it.
 """
 
 from __future__ import annotations
@@ -17,6 +22,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+from refu.outputs import OutputError, checked_imwrite, checked_save_npy, describe_os_error, commit_folder, discard_folder, stage_folder
 
 DEFAULT_CKPT = Path(__file__).resolve().parents[2] / "assets" / "demo.safetensors"
 
@@ -64,7 +71,7 @@ def _write_png(path: Path, image) -> None:
     a = (a.clip(0, 1) * 255).round().astype(np.uint8)
     if a.ndim == 3 and a.shape[-1] == 3:
         a = cv2.cvtColor(a, cv2.COLOR_RGB2BGR)
-    cv2.imwrite(str(path), a.squeeze())
+    checked_imwrite(path, a.squeeze())
 
 
 def output_names(obj: bool) -> list[str]:
@@ -91,17 +98,54 @@ def main(argv: list[str] | None = None) -> int:
             return _fail(f"{name} {path}: no such file")
     if args.smpl_dir is not None and not args.smpl_dir.is_dir():
         return _fail(f"--smpl-dir {args.smpl_dir}: no such folder")
-    existing = [n for n in output_names(args.obj) if (args.out / n).exists()]
-    if existing and not args.overwrite:
-        return _fail(f"{args.out} already holds {', '.join(existing[:4])}{' ...' if len(existing) > 4 else ''}; "
-                     "pass --overwrite to replace them, or choose another --out")
+    try:  # before any work: a bad --out is found now, not after the reconstruction
+        staged = stage_folder(args.out, owned=output_names(True), overwrite=args.overwrite)
+    except OutputError as err:
+        return _fail(str(err))
+    try:
+        rec = _reconstruct(args, ckpt)
+        if isinstance(rec, str):
+            discard_folder(staged)
+            return _fail(rec)
+        write_outputs(rec, staged.tmp, obj=args.obj, settings=_settings(args, ckpt))
+        commit_folder(staged)
+    except OSError as err:
+        discard_folder(staged)
+        return _fail(f"{describe_os_error(err, err.filename or 'an output')} (nothing was written to {args.out})")
+    except OutputError as err:
+        return _fail(f"{err} (nothing was written to {args.out})")
+    except BaseException:
+        discard_folder(staged)
+        raise
+    for note in rec.notes:
+        print(f"note: {note}")
+    for item in rec.missing:
+        print(f"missing: {item}")
+    print(f"wrote {args.out} ({sum(rec.timings.values()):.1f} s)")
+    return 0
 
+
+def _settings(args: argparse.Namespace, ckpt: Path) -> dict:
+    return {"image": str(args.image), "mask": None if args.mask is None else str(args.mask),
+            "body": None if args.body is None else str(args.body), "checkpoint": str(ckpt),
+            "resolution": args.resolution, "threshold": args.threshold, "device": args.device,
+            "smpl_dir": None if args.smpl_dir is None else str(args.smpl_dir), "smpl_gender": args.smpl_gender}
+
+
+def exact_band(threshold: float) -> tuple[float, float]:
+    """The grids' exact band: the default one, widened to hold ``threshold`` (as the viewer does)."""
+    from refu.extraction.grid import DEFAULT_BAND
+
+    return (min(DEFAULT_BAND[0], threshold), max(DEFAULT_BAND[1], threshold))
+
+
+def _reconstruct(args: argparse.Namespace, ckpt: Path):
+    """The :class:`~refu.pipeline.Reconstruction`, or the one-line message of why there is none."""
     from tqdm import tqdm
 
     from refu.checkpoint import CheckpointError
-    from refu.pipeline import STAGES, ReconstructionError, Reconstructor, ReconstructOptions
-
     from refu.inputs.image import InputError
+    from refu.pipeline import STAGES, ReconstructionError, Reconstructor, ReconstructOptions
 
     bar = tqdm(total=len(STAGES), desc="reconstruct", unit="stage", leave=False)
     done: set[str] = set()
@@ -115,24 +159,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         reconstructor = Reconstructor.from_checkpoint(ckpt, device=args.device)
         options = ReconstructOptions(resolution=args.resolution, threshold=args.threshold,
-                                     segmentation=args.segmentation, keypoints="off" if args.no_keypoints else "auto",
+                                     band=exact_band(args.threshold), segmentation=args.segmentation,
+                                     keypoints="off" if args.no_keypoints else "auto",
                                      smpl_dir=args.smpl_dir, smpl_gender=args.smpl_gender)
-        rec = reconstructor.reconstruct(args.image, args.mask, args.body, options=options, progress=progress)
+        return reconstructor.reconstruct(args.image, args.mask, args.body, options=options, progress=progress)
     except (InputError, ReconstructionError, CheckpointError, ValueError) as err:
+        return str(err)
+    finally:
         bar.close()
-        return _fail(str(err))
-    bar.close()
-    write_outputs(rec, args.out, obj=args.obj, settings={
-        "image": str(args.image), "mask": None if args.mask is None else str(args.mask),
-        "body": None if args.body is None else str(args.body), "checkpoint": str(ckpt),
-        "resolution": args.resolution, "threshold": args.threshold, "device": args.device,
-        "smpl_dir": None if args.smpl_dir is None else str(args.smpl_dir), "smpl_gender": args.smpl_gender})
-    for note in rec.notes:
-        print(f"note: {note}")
-    for item in rec.missing:
-        print(f"missing: {item}")
-    print(f"wrote {args.out} ({sum(rec.timings.values()):.1f} s)")
-    return 0
 
 
 def write_outputs(rec, out: Path, *, obj: bool, settings: dict) -> None:
@@ -141,14 +175,14 @@ def write_outputs(rec, out: Path, *, obj: bool, settings: dict) -> None:
     from refu.pipeline import gamma_rgb
     from refu.refine.warp import warp_to_image
 
-    out.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)  # a fresh staging folder in refu-recon
     _write_png(out / "input.png", rec.image.numpy())
     _write_png(out / "mask.png", rec.mask.numpy())
     if rec.back_view is not None:
         _write_png(out / "coarse_back.png", rec.back_view.coarse_back[0].cpu().numpy())
         _write_png(out / "back_mask.png", rec.back_view.mask[0].cpu().numpy())
         _write_png(out / "warp.png", warp_to_image(rec.back_view.warp)[0].cpu().numpy())
-        np.save(out / "warp.npy", rec.back_view.warp[0].cpu().numpy().astype(np.float32))
+        checked_save_npy(out / "warp.npy", rec.back_view.warp[0].cpu().numpy().astype(np.float32))
     if rec.refined_back is not None:
         _write_png(out / "refined_back.png", rec.refined_back.cpu().numpy())
     meshes = {}

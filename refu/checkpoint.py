@@ -25,10 +25,10 @@ import os
 import random
 import re
 import subprocess
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -43,7 +43,7 @@ from refu.serialization import (
 
 __all__ = [
     "CHECKPOINT_FORMAT", "FORMAT_VERSION", "METADATA_KEY", "PIPELINE_STAGES", "TRAINING_STATE_FORMAT", "Checkpoint",
-    "CheckpointError", "LoadReport", "StageState", "TrainingState", "atomic_write", "capture_rng", "config_from_dict",
+    "CheckpointError", "LoadReport", "MAX_UNSTORED_VALUES", "build_checked", "StageState", "TrainingState", "atomic_write", "capture_rng", "config_from_dict",
     "config_to_dict", "flatten_state", "git_revision", "load_checkpoint", "load_into", "load_training_state", "merge_checkpoints",
     "provenance", "restore_rng", "save_checkpoint", "save_training_state", "training_state_path", "unflatten_state",
 ]
@@ -54,6 +54,7 @@ FORMAT_VERSION = 1
 METADATA_KEY = "refu"
 PIPELINE_STAGES = ("initial", "refine", "fusion")
 _STAGE_NAME = re.compile(r"[a-z][a-z0-9_]*")
+M = TypeVar("M", bound=nn.Module)
 
 
 # ------------------------------------------------------------------------------- safetensors files
@@ -317,6 +318,20 @@ class LoadReport:
     """Stage keys the module does not have (ignored)."""
 
 
+def _fit_problems(expected: Mapping[str, torch.Tensor], given: Mapping[str, torch.Tensor], *, strict: bool,
+                  built: str = "module", shown: int = 10) -> list[str]:
+    """What keeps ``given`` from loading into a module whose state dict is ``expected`` (shapes only)."""
+    missing = [k for k in expected if k not in given]
+    unexpected = [k for k in given if k not in expected]
+    mismatched = [f"{k}: stored {tuple(given[k].shape)}, {built} {tuple(expected[k].shape)}"
+                  for k in expected if k in given and given[k].shape != expected[k].shape]
+    problems = [(f"shape mismatches ({len(mismatched)})", mismatched)]
+    if strict:
+        problems += [(f"missing keys ({len(missing)})", missing), (f"unexpected keys ({len(unexpected)})", unexpected)]
+    return [f"{title}: {', '.join(keys[:shown])}{', ...' if len(keys) > shown else ''}" for title, keys in problems
+            if keys]
+
+
 def load_into(module: nn.Module, stage: StageState | Mapping[str, torch.Tensor], *, strict: bool = True,
               name: str = "stage") -> LoadReport:
     """Copy a stage's tensors into ``module`` (onto its parameters' device and dtype). Shape mismatches
@@ -324,18 +339,42 @@ def load_into(module: nn.Module, stage: StageState | Mapping[str, torch.Tensor],
     names the offending keys (the first 10 of each kind), mismatches with both shapes."""
     given = stage.state_dict if isinstance(stage, StageState) else stage
     expected = module.state_dict()
-    missing = tuple(k for k in expected if k not in given)
-    unexpected = tuple(k for k in given if k not in expected)
-    mismatched = [f"{k}: stored {tuple(given[k].shape)}, module {tuple(expected[k].shape)}"
-                  for k in expected if k in given and given[k].shape != expected[k].shape]
-    problems = [(f"shape mismatches ({len(mismatched)})", mismatched)]
-    if strict:
-        problems += [(f"missing keys ({len(missing)})", missing), (f"unexpected keys ({len(unexpected)})", unexpected)]
-    if any(keys for _, keys in problems):
-        raise CheckpointError(f"{name} does not match {type(module).__name__}: " + "; ".join(
-            f"{title}: {', '.join(keys[:10])}{', ...' if len(keys) > 10 else ''}" for title, keys in problems if keys))
+    if problems := _fit_problems(expected, given, strict=strict):
+        raise CheckpointError(f"{name} does not match {type(module).__name__}: " + "; ".join(problems))
     module.load_state_dict({k: v for k, v in given.items() if k in expected}, strict=False)
-    return LoadReport(missing=missing, unexpected=unexpected)
+    return LoadReport(missing=tuple(k for k in expected if k not in given),
+                      unexpected=tuple(k for k in given if k not in expected))
+
+
+MAX_UNSTORED_VALUES = 1 << 26
+"""Values (parameters and buffers) a module built from a checkpoint may hold beyond the tensors the file
+stores (256 MiB of float32: buffers recomputed at construction); more means the config asks for memory the
+file does not justify."""
+
+
+def build_checked(factory: Callable[[], M], stage: StageState, *, name: str) -> M:
+    """``factory()`` (the module a stage's recorded config describes) with the stage's tensors loaded, built
+    for real only once it is known to fit them: it is first built on the meta device (nothing allocated),
+    and every state-dict shape and the total size it implies are compared with the stored tensors. So a
+    checkpoint whose config sizes the networks beyond its tensors (an edited or damaged file) is refused
+    before it can ask for memory. Config values the module rejects become :class:`CheckpointError` too."""
+    try:
+        with torch.device("meta"):
+            probe = factory()
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"{name}: its recorded config is invalid ({e}); the file is damaged or was edited")
+    stored = sum(t.numel() for t in stage.state_dict.values())
+    implied = sum(t.numel() for t in probe.parameters()) + sum(t.numel() for t in probe.buffers())
+    problems = _fit_problems(probe.state_dict(), stage.state_dict, strict=True, built="config implies",
+                             shown=2)
+    if not problems and implied > stored + MAX_UNSTORED_VALUES:
+        problems = [f"the config implies {implied:,} values, the file stores {stored:,}"]
+    if problems:
+        raise CheckpointError(f"{name}: its recorded config does not fit its tensors (the file is damaged or was "
+                              f"edited; nothing was allocated): " + "; ".join(problems))
+    module = factory()
+    load_into(module, stage, name=name)
+    return module
 
 
 # ---------------------------------------------------------------------------------- training state

@@ -43,6 +43,12 @@ from refu.serialization import config_from_dict
 
 PresetName = Literal["paper", "demo", "test"]
 PRESET_NAMES: tuple[PresetName, ...] = ("paper", "demo", "test")
+MAX_IMAGE_SIZE = 2048
+"""Largest source-image side a preset may ask for (the paper's is 512)."""
+MAX_BODY_RESOLUTION = 512
+"""Largest body-volume side a preset may ask for (the paper's is 128)."""
+MAX_RAY_SAMPLES = 1024
+"""Most samples per ray (coarse + fine) a preset's renderer may take (the paper's 48)."""
 
 @dataclass(frozen=True)
 class FieldTrainingConfig:
@@ -234,6 +240,14 @@ class Preset:
     """Refinement-stage training numbers."""
 
     def __post_init__(self) -> None:
+        # Sizes that allocate at inference (framing, voxelisation, per-ray samples) stay within what any
+        # machine serves, so a damaged or edited checkpoint is refused here, not by the out-of-memory killer.
+        for name, value, limit in (("image_size", self.image_size, MAX_IMAGE_SIZE),
+                                   ("body_resolution", self.body_resolution, MAX_BODY_RESOLUTION),
+                                   ("renderer samples per ray", self.renderer.n_coarse + self.renderer.n_fine,
+                                    MAX_RAY_SAMPLES)):
+            if not 1 <= value <= limit:
+                raise ValueError(f"{name} must lie in [1, {limit}], got {value}")
         if self.refine.resolution != self.image_size:
             raise ValueError(f"refine.resolution {self.refine.resolution} must equal image_size {self.image_size}")
         if self.name not in PRESET_NAMES:

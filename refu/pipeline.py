@@ -42,7 +42,7 @@ from refu.body.model import BodyMesh, BodyParams
 from refu.body.smpl_params import is_smpl_body, prepare_smpl_body
 from refu.body.voxelize import voxelize
 from refu.cameras import Camera
-from refu.checkpoint import Checkpoint, config_from_dict, load_checkpoint, load_into
+from refu.checkpoint import Checkpoint, CheckpointError, build_checked, config_from_dict, load_checkpoint
 from refu.configs import Preset
 from refu.extraction.grid import DEFAULT_BAND, OccupancyGrid, evaluate_coarse_to_fine
 from refu.extraction.mesh import ExtractedMesh, extract_mesh
@@ -222,7 +222,11 @@ class Reconstructor:
         self.device = torch.device(device)
         if "preset_config" not in checkpoint.meta:
             raise ReconstructionError(f"{checkpoint.path} has no preset configuration; is it a refu checkpoint?")
-        self.preset = Preset.from_dict(checkpoint.meta["preset_config"])
+        try:
+            self.preset = Preset.from_dict(checkpoint.meta["preset_config"])
+        except ValueError as e:
+            raise CheckpointError(f"{checkpoint.path}: invalid preset configuration ({e}); the file is damaged "
+                                  "or was edited") from e
         if not checkpoint.has("initial"):
             raise ReconstructionError(f"{checkpoint.path} holds no initial stage (it has: "
                                       f"{', '.join(checkpoint.available) or 'nothing'}); nothing can be reconstructed")
@@ -231,9 +235,9 @@ class Reconstructor:
         self.generator = None
         if checkpoint.has("refine"):
             # Each stage's own recorded architecture (an ablation run may differ from the preset's default).
-            self.generator = RefineGenerator(_stage_config(RefineConfig, checkpoint.stages["refine"],
-                                                           self.preset.refine))
-            load_into(self.generator, checkpoint.stages["refine"], name=f"{checkpoint.path} refine stage")
+            config = _stage_config(RefineConfig, checkpoint, "refine", self.preset.refine)
+            self.generator = build_checked(lambda: RefineGenerator(config), checkpoint.stages["refine"],
+                                           name=f"{checkpoint.path} refine stage")
             self.generator.to(self.device).eval()
         self._body_model = None
         self._smpl_models: dict = {}
@@ -241,8 +245,9 @@ class Reconstructor:
         if checkpoint.has("body"):
             from refu.inputs.body_estimator import BodyEstimator, BodyEstimatorConfig
 
-            self.estimator = BodyEstimator(config_from_dict(BodyEstimatorConfig, checkpoint.stages["body"].config))
-            load_into(self.estimator, checkpoint.stages["body"], name=f"{checkpoint.path} body stage")
+            body_config = _stage_config(BodyEstimatorConfig, checkpoint, "body", None)
+            self.estimator = build_checked(lambda: BodyEstimator(body_config), checkpoint.stages["body"],
+                                           name=f"{checkpoint.path} body stage")
             self.estimator.to(self.device).eval()
 
     @classmethod
@@ -251,8 +256,9 @@ class Reconstructor:
         return cls(load_checkpoint(path), device=device)
 
     def _field(self, stage: str) -> ImplicitField:
-        net = ImplicitField(_stage_config(FieldConfig, self.checkpoint.stages[stage], self.preset.field_config(stage)))
-        load_into(net, self.checkpoint.stages[stage], name=f"{self.checkpoint.path} {stage} stage")
+        config = _stage_config(FieldConfig, self.checkpoint, stage, self.preset.field_config(stage))
+        net = build_checked(lambda: ImplicitField(config), self.checkpoint.stages[stage],
+                            name=f"{self.checkpoint.path} {stage} stage")
         return net.to(self.device).eval()
 
     @property
@@ -490,9 +496,15 @@ class Reconstructor:
         return fit.after, fit.before
 
 
-def _stage_config(cls, stage, default):
-    """The architecture a stage recorded in its checkpoint entry, else ``default`` (older files)."""
-    return config_from_dict(cls, stage.config) if stage.config else default
+def _stage_config(cls, checkpoint: Checkpoint, stage: str, default):
+    """The architecture ``stage`` recorded in its checkpoint entry, else ``default`` (older files); an invalid
+    one is a :class:`CheckpointError` naming the file."""
+    recorded = checkpoint.stages[stage].config
+    try:
+        return config_from_dict(cls, recorded) if recorded or default is None else default
+    except ValueError as e:
+        raise CheckpointError(f"{checkpoint.path}: invalid {stage} stage configuration ({e}); the file is damaged "
+                              "or was edited") from e
 
 
 class _Stages:

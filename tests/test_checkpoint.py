@@ -401,3 +401,57 @@ def test_merge_combines_stages_later_wins_and_refuses_mixed_presets(tmp_path, ca
     assert main(["merge", str(a), str(b), "--out", str(merged)]) == 2  # exists: not overwritten
     assert "--overwrite" in capsys.readouterr().err
     assert main(["info", str(merged)]) == 0 and "fusion" in capsys.readouterr().out
+
+
+# ------------------------------------------------------- building modules from a checkpoint (issue 21)
+def _field_stage(**changes):
+    from refu.fields import FieldConfig, ImplicitField
+
+    config = FieldConfig.test()
+    net = ImplicitField(config)
+    stage = StageState.from_module(net, config=replace(config, **changes))
+    return stage, lambda: ImplicitField(config_from_dict(FieldConfig, stage.config))
+
+
+def test_build_checked_loads_a_stage_whose_config_fits():
+    from refu.checkpoint import build_checked
+
+    stage, factory = _field_stage()
+    net = build_checked(factory, stage, name="initial stage")
+    assert all(torch.equal(net.state_dict()[k], v) for k, v in stage.state_dict.items())
+    assert next(net.parameters()).device.type == "cpu"
+
+
+def test_a_config_sized_beyond_its_tensors_is_refused_before_anything_is_allocated():
+    from refu.checkpoint import build_checked
+
+    stage, factory = _field_stage(mlp_hidden=(200_000,) * 4)  # ~120 G values, ~480 GB of float32
+    devices = []
+
+    def spy():
+        net = factory()
+        devices.append(next(net.parameters()).device.type)
+        return net
+
+    with pytest.raises(CheckpointError, match="does not fit its tensors.*nothing was allocated.*config implies"):
+        build_checked(spy, stage, name="initial stage")
+    assert devices == ["meta"]  # built only on the meta device
+
+
+def test_a_config_the_module_rejects_and_oversized_buffers_are_checkpoint_errors():
+    from refu.checkpoint import MAX_UNSTORED_VALUES, build_checked
+
+    def bad():
+        raise ValueError("chunk must be positive, got 0")
+
+    with pytest.raises(CheckpointError, match="recorded config is invalid.*chunk must be positive"):
+        build_checked(bad, StageState(state_dict={}), name="initial stage")
+
+    class Table(nn.Module):  # a buffer that is not stored, recomputed at construction
+        def __init__(self, n):
+            super().__init__()
+            self.register_buffer("table", torch.zeros(n), persistent=False)
+
+    assert build_checked(lambda: Table(16), StageState(state_dict={}), name="s").table.shape == (16,)
+    with pytest.raises(CheckpointError, match="the config implies .* values, the file stores 0"):
+        build_checked(lambda: Table(MAX_UNSTORED_VALUES + 1), StageState(state_dict={}), name="s")

@@ -110,3 +110,15 @@ def test_cosine_schedule_runs_from_lr_to_lr_final_and_constant_stays():
     assert configs.FieldTrainingConfig(lr=3e-4).lr_at(57, 100) == 3e-4
     with pytest.raises(ValueError, match="lr_schedule"):
         configs.FieldTrainingConfig(lr_schedule="step")
+
+
+@pytest.mark.parametrize("field,value", [("image_size", 100_000), ("body_resolution", 100_000)])
+def test_a_preset_asking_for_absurd_sizes_is_refused(field, value):
+    import dataclasses
+
+    from refu.configs import Preset, preset
+
+    data = dataclasses.asdict(preset("test"))
+    data[field] = value
+    with pytest.raises(ValueError, match=f"{field} must lie in"):
+        Preset.from_dict(data)

@@ -220,3 +220,31 @@ def test_stale_temporary_folders_of_killed_runs_are_removed(inputs, tmp_path):
     (stale / "warp.npy").write_bytes(b"partial")
     assert main(_args(inputs, tmp_path / "out")) == 0
     assert _leftovers(tmp_path) == [] and (tmp_path / "out" / "recon.json").is_file()
+
+
+@pytest.mark.parametrize("edit,expect", [
+    ("mlp_hidden", "does not fit its tensors"), ("chunk", "chunk must be positive"),
+    ("image_size", "image_size must lie in")])
+def test_an_edited_checkpoint_is_refused_in_one_line_before_allocation(inputs, tmp_path, capsys, edit, expect):
+    import copy
+
+    from refu.checkpoint import StageState, load_checkpoint, save_checkpoint
+
+    ckpt = load_checkpoint(inputs["ckpt"])
+    meta = copy.deepcopy(dict(ckpt.meta))
+    stages = {k: StageState(state_dict=v.state_dict, config=copy.deepcopy(dict(v.config)), info=v.info)
+              for k, v in ckpt.stages.items()}
+    if edit == "mlp_hidden":
+        stages["initial"].config["mlp_hidden"] = [200_000] * 4  # would ask for ~480 GB
+    elif edit == "chunk":
+        stages["fusion"].config["chunk"] = 0
+    else:
+        meta["preset_config"]["image_size"] = 100_000
+    edited = save_checkpoint(tmp_path / "edited.safetensors", stages=stages, meta=meta)
+    args = _args(inputs, tmp_path / "out")
+    args[args.index("--ckpt") + 1] = str(edited)
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    last = _last_error_line(err)
+    assert last.startswith(f"refu-recon: {edited}") and expect in last and "Traceback" not in err, last
+    assert not (tmp_path / "out").exists() and _leftovers(tmp_path) == []

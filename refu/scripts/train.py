@@ -31,6 +31,8 @@ def _add_common(q: argparse.ArgumentParser, stage: str) -> None:
                    help="checkpoint of the same preset whose stages this run carries" +
                         (" (and whose initial stage starts the encoders)" if stage == "fusion" else ""))
     q.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    q.add_argument("--force-resume", action="store_true", help="with --resume: continue even though the settings "
+                   "differ from the saved run's (a resume refuses that by default)")
     q.add_argument("--seed", type=int, default=0)
     if stage != "refine":  # the refiner reads its cached inputs in the training process
         q.add_argument("--workers", type=int, default=0, help="data-loader worker processes per rank (default: 0)")
@@ -111,6 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--from", dest="init_from", type=Path, default=None, metavar="CKPT",
                    help="checkpoint of the same preset whose stages this run carries (its body stage is fine-tuned)")
     q.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    q.add_argument("--force-resume", action="store_true", help="with --resume: continue even though the settings "
+                   "differ from the saved run's (a resume refuses that by default)")
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--device", default="cpu", help="cpu, cuda, ... (default: cpu)")
     q.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints (default: 500)")
@@ -127,6 +131,8 @@ def _fail(message: str) -> int:
 
 
 def _check_run_folder(args: argparse.Namespace, name: str) -> str | None:
+    if args.force_resume and not args.resume:
+        return "--force-resume goes with --resume"
     if (args.out / name).exists() and not args.resume:
         return (f"{args.out} already holds a run; pass --resume to continue it, or choose a new --out "
                 "(nothing is overwritten)")
@@ -158,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     run = FieldRunConfig(data=args.data, out=args.out, preset=preset(args.preset), steps=args.steps,
                          volume_loss=not args.no_volume_loss, seed=args.seed, workers=args.workers,
                          checkpoint_every=args.checkpoint_every, preview_every=args.preview_every,
-                         log_every=args.log_every, device=args.device, stage=args.stage, init_from=args.init_from)
+                         log_every=args.log_every, device=args.device, stage=args.stage, init_from=args.init_from,
+                         force_resume=args.force_resume)
     try:
         path = train_field(run, resume=args.resume)
     except (FileNotFoundError, ValueError, CheckpointError) as err:
@@ -174,7 +181,8 @@ def _train_body(args: argparse.Namespace) -> int:
     run = BodyRunConfig(data=args.data, out=args.out, preset=args.preset, steps=args.steps, lr=args.lr,
                         batch=args.batch, seed=args.seed, checkpoint_every=args.checkpoint_every,
                         log_every=args.log_every, device=args.device, init_from=args.init_from,
-                        cache_views=args.cache_views, workers=args.workers, threads=args.threads)
+                        cache_views=args.cache_views, workers=args.workers, threads=args.threads,
+                        force_resume=args.force_resume)
     try:
         path = train_body(run, resume=args.resume)
     except (FileNotFoundError, ValueError, CheckpointError) as err:
@@ -204,7 +212,7 @@ def _train_refine(args: argparse.Namespace) -> int:
                           steps=args.steps, views_per_subject=args.views_per_subject, vgg_weights=args.vgg_weights,
                           seed=args.seed,
                           checkpoint_every=args.checkpoint_every, preview_every=args.preview_every,
-                          log_every=args.log_every, device=args.device)
+                          log_every=args.log_every, device=args.device, force_resume=args.force_resume)
     try:
         path = train_refine(run, resume=args.resume)
     except (FileNotFoundError, ValueError, CheckpointError, WeightsFileError) as err:

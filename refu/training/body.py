@@ -39,7 +39,7 @@ from safetensors.torch import save as safetensors_bytes
 from refu.body.anny_backend import PHENOTYPES, AnnyBody
 from refu.body.model import BodyParams
 from refu.checkpoint import (CheckpointError, StageState, capture_rng, load_checkpoint, load_into,
-                             load_training_state, provenance, restore_rng, save_checkpoint, save_training_state,
+                             load_training_state, provenance, save_checkpoint, save_training_state,
                              training_state_path)
 from refu.configs import PresetName, preset
 from refu.data.dataset import RefuDataset
@@ -47,6 +47,8 @@ from refu.data.scans import load_scan, read_body_params
 from refu.inputs.body_estimator import (STAGE_NAME, BodyEstimator, BodyEstimatorConfig, BodyPrediction, rotation_y,
                                         yaw_bin)
 from refu.serialization import atomic_write
+from refu.training.state import (SETTINGS_KEY, check_settings, plain_settings, remove_orphan_temporaries,
+                                 require_finite_terms, require_finite_weights, restore_state, start_log)
 
 CHECKPOINT_NAME = "body.safetensors"
 LOG_FIELDS = ("step", "seconds", "lr", "total", "vertex", "vertex_cm", "yaw", "yaw_accuracy", "rotation", "joints",
@@ -149,6 +151,8 @@ class BodyRunConfig:
     ran a demo step ~10x slower than 1 (OpenMP threads waiting on a descheduled peer); pass 1 there."""
     cache_subjects: int = 64
     """Subjects the dataset keeps loaded while rendering."""
+    force_resume: bool = False
+    """Resume even when the saved run's settings (:meth:`BodyTrainer.settings`) differ from these."""
 
     def training(self) -> BodyTrainingConfig:
         """The preset's training numbers with this run's overrides."""
@@ -432,6 +436,7 @@ class BodyTrainer:
     def save(self, metrics: dict[str, float] | None = None) -> None:
         """Write the checkpoint and the training state (both atomic)."""
         metrics = metrics or {}
+        require_finite_weights({STAGE_NAME: self.model}, self.step_index)
         info = {"steps": self.step_index, "metrics": metrics, "training": asdict(self.train_config),
                 "init_from": None if self.run.init_from is None else str(self.run.init_from)}
         meta = {"preset": self.run.preset, "preset_config": asdict(self.preset),
@@ -441,17 +446,21 @@ class BodyTrainer:
             self.model, config=self.model.config, info=info)}, meta=meta)
         save_training_state(training_state_path(self.checkpoint_path), step=self.step_index,
                             optimizers={STAGE_NAME: self.optimizer}, models={STAGE_NAME: self.model},
-                            rng=capture_rng())
+                            rng=capture_rng(), extra={SETTINGS_KEY: self.settings()})
 
     def _resume(self) -> None:
         path = training_state_path(self.checkpoint_path)
         if not path.is_file():
             raise FileNotFoundError(f"--resume: no training state at {path}; start without --resume")
         state = load_training_state(path)
-        self.model.load_state_dict(state.models[STAGE_NAME])
-        self.optimizer.load_state_dict(state.optimizers[STAGE_NAME])
-        restore_rng(state.rng)
+        check_settings(state, self.settings(), force=self.run.force_resume)
+        restore_state(state, models={STAGE_NAME: self.model}, optimizers={STAGE_NAME: self.optimizer})
         self.step_index = state.step
+
+    def settings(self) -> dict:
+        """What decides this run's results beyond its step count (compared on resume)."""
+        config = {k: v for k, v in asdict(self.train_config).items() if k != "iterations"}
+        return plain_settings({"preset": self.run.preset, "seed": self.run.seed, "training": config})
 
 
 def train_body(run: BodyRunConfig, *, resume: bool = False, progress: bool = True) -> Path:
@@ -471,16 +480,15 @@ def _train(run: BodyRunConfig, *, resume: bool, progress: bool) -> Path:
     run.out.mkdir(parents=True, exist_ok=True)
     trainer = BodyTrainer(run, resume=resume, progress=progress)
     log_path = run.out / "log.csv"
-    new_log = not log_path.is_file() or not resume
-    with open(log_path, "w" if new_log else "a", newline="") as f:
-        if new_log:
-            csv.writer(f).writerow(LOG_FIELDS)
+    remove_orphan_temporaries(run.out, run.out / "cache")
+    start_log(log_path, LOG_FIELDS, resume=resume, step=trainer.step_index)
     bar = tqdm(total=trainer.total_steps, initial=trainer.step_index, desc="body", unit="step", disable=not progress)
     start = time.perf_counter()
     recent: list[dict[str, float]] = []
     while trainer.step_index < trainer.total_steps:
         terms = trainer.step()
         s = trainer.step_index
+        require_finite_terms(terms, s)
         recent = (recent + [terms])[-50:]
         bar.update(1)
         bar.set_postfix(cm=f"{terms['vertex_cm']:.2f}", total=f"{terms['total']:.4f}")

@@ -31,13 +31,15 @@ import numpy as np
 import torch
 
 from refu.checkpoint import (CheckpointError, StageState, capture_rng, load_checkpoint, load_training_state,
-                             provenance, restore_rng, save_checkpoint, save_training_state, training_state_path)
+                             provenance, save_checkpoint, save_training_state, training_state_path)
 from refu.configs import Preset
 from refu.data.dataset import RefuDataset, TrainingBatch, collate
 from refu.fields import ImplicitField, Stage
 from refu.rendering.volume import render_image, render_rays
 from refu.training import distributed as dist_utils
 from refu.training.loop import run_training
+from refu.training.state import (SETTINGS_KEY, check_settings, extra_int, plain_settings, require_finite_weights,
+                                 restore_state)
 from refu.training.losses import TERMS, initial_losses
 
 VIEWS_PER_SUBJECT = 360
@@ -88,6 +90,8 @@ class FieldRunConfig:
     init_from: Path | None = None
     """A checkpoint of the same preset: its stages are carried into this run's checkpoint, and a fusion
     run starts from its initial stage's encoders (see the module docstring)."""
+    force_resume: bool = False
+    """Resume even when the saved run's settings (:meth:`FieldTrainer.settings`) differ from these."""
 
 
 class FieldTrainer:
@@ -223,6 +227,7 @@ class FieldTrainer:
         """Write the checkpoint and the training state (rank 0 only; atomic), after checking that every
         rank holds the same weights."""
         dist_utils.assert_in_sync(self.field)
+        require_finite_weights({self.stage: self.field}, self.step_index)
         if self.rank != 0:
             return
         info = {"steps": self.step_index, "volume_loss": self.run.volume_loss, "metrics": metrics or {},
@@ -236,18 +241,24 @@ class FieldTrainer:
         save_training_state(training_state_path(self.checkpoint_path), step=self.step_index,
                             optimizers={self.stage: self.optimizer}, models={self.stage: self.field},
                             rng=capture_rng(), extra={"epoch": self.epoch, "offset": self.offset,
-                                                      "render_generator": self.render_generator.get_state()})
+                                                      "render_generator": self.render_generator.get_state(),
+                                                      SETTINGS_KEY: self.settings()})
 
     def _resume(self) -> None:
         path = training_state_path(self.checkpoint_path)
         if not path.is_file():
             raise FileNotFoundError(f"--resume: no training state at {path}; start without --resume")
         state = load_training_state(path, map_location=self.device)
-        self.field.load_state_dict(state.models[self.stage])
-        self.optimizer.load_state_dict(state.optimizers[self.stage])
-        restore_rng(state.rng)
-        self.step_index, self.epoch, self.offset = state.step, int(state.extra["epoch"]), int(state.extra["offset"])
-        self.render_generator.set_state(state.extra["render_generator"])
+        check_settings(state, self.settings(), force=self.run.force_resume)
+        restore_state(state, models={self.stage: self.field}, optimizers={self.stage: self.optimizer},
+                      generators={"render_generator": self.render_generator})
+        self.step_index, self.epoch, self.offset = state.step, extra_int(state, "epoch"), extra_int(state, "offset")
+
+    def settings(self) -> dict:
+        """What decides this run's results beyond its step count (compared on resume)."""
+        return plain_settings({"stage": self.stage, "preset": self.run.preset.name, "seed": self.run.seed,
+                               "volume_loss": self.run.volume_loss, "source_yaws": self.run.source_yaws,
+                               "preset_config": dataclasses.asdict(self.run.preset)})
 
     # ------------------------------------------------------------------------------- previews
     @torch.no_grad()

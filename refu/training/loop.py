@@ -1,6 +1,8 @@
 """The outer training loop every stage's trainer shares: progress bar, ``log.csv`` rows, previews and
 checkpoints on their step intervals (rank 0 logs and previews; every rank takes part in ``save``, which
-checks that the ranks agree), then a barrier."""
+checks that the ranks agree), then a barrier. On resume ``log.csv`` is cut back to the resumed step; a
+non-finite loss stops the run before it is saved; orphaned temporary files of killed runs are removed
+(``refu.training.state``)."""
 
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ from pathlib import Path
 from typing import Protocol
 
 from refu.training import distributed as dist_utils
+from refu.training.state import remove_orphan_temporaries, require_finite_terms, start_log
 
 
 class Trainer(Protocol):
@@ -38,10 +41,8 @@ def run_training(trainer: Trainer, *, out: Path, resume: bool, progress: bool, d
     log_path = out / "log.csv"
     if trainer.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        new_log = not log_path.is_file() or not resume
-        with open(log_path, "w" if new_log else "a", newline="") as f:
-            if new_log:
-                csv.writer(f).writerow(log_fields)
+        remove_orphan_temporaries(out, out / "cache")
+        start_log(log_path, log_fields, resume=resume, step=trainer.step_index)
     bar = tqdm(total=trainer.total_steps, initial=trainer.step_index, desc=desc, unit="step",
                disable=not progress or trainer.rank != 0)
     start = time.perf_counter()
@@ -49,6 +50,7 @@ def run_training(trainer: Trainer, *, out: Path, resume: bool, progress: bool, d
     while trainer.step_index < trainer.total_steps:
         terms = trainer.step()
         s = trainer.step_index
+        require_finite_terms(terms, s)  # on any rank: torchrun then ends the others
         if trainer.rank == 0:
             bar.update(1)
             bar.set_postfix({k: f"{v:.4f}" for k, v in terms.items() if k in postfix})

@@ -52,7 +52,7 @@ import torch
 import torch.nn.functional as F
 
 from refu.checkpoint import (CheckpointError, StageState, capture_rng, load_checkpoint, load_into,
-                             load_training_state, provenance, restore_rng, save_checkpoint, save_training_state,
+                             load_training_state, provenance, save_checkpoint, save_training_state,
                              training_state_path)
 from refu.configs import Preset
 from refu.data.dataset import RefuDataset
@@ -62,6 +62,8 @@ from refu.refine.generator import RefineGenerator
 from refu.refine.warp import render_back_view
 from refu.training import distributed as dist_utils
 from refu.training.loop import run_training
+from refu.training.state import (SETTINGS_KEY, check_settings, extra_int, plain_settings, require_finite_weights,
+                                 restore_state)
 from refu.training.refine_losses import (discriminator_adv_loss, generator_adv_loss, generator_total, masked_l1,
                                          perceptual_loss_from, r1_penalty)
 
@@ -103,6 +105,8 @@ class RefineRunConfig:
     """Steps between rows of log.csv."""
     device: str = "cpu"
     """torch device; under torchrun each rank takes its local GPU."""
+    force_resume: bool = False
+    """Resume even when the saved run's settings (:meth:`RefineTrainer.settings`) differ from these."""
 
 
 # ------------------------------------------------------------------------------------------ inputs
@@ -400,6 +404,7 @@ class RefineTrainer:
     def save(self, metrics: dict[str, float] | None = None) -> None:
         """Checkpoint (generator + carried stages) and training state, rank 0, atomically."""
         dist_utils.assert_in_sync(self.generator)
+        require_finite_weights({"generator": self.generator, "discriminator": self.discriminator}, self.step_index)
         if self.rank != 0:
             return
         info = {"steps": self.step_index, "perceptual": self.perceptual is not None,
@@ -418,22 +423,27 @@ class RefineTrainer:
                             models={"generator": self.generator, "generator_ema": self.generator_ema,
                                     "discriminator": self.discriminator},
                             rng=capture_rng(), extra={"epoch": self.epoch, "offset": self.offset,
-                                                      "noise": self.noise.get_state()})
+                                                      "noise": self.noise.get_state(), SETTINGS_KEY: self.settings()})
 
     def _resume(self) -> None:
         path = training_state_path(self.checkpoint_path)
         if not path.is_file():
             raise FileNotFoundError(f"--resume: no training state at {path}; start without --resume")
         state = load_training_state(path, map_location=self.device)
-        self.generator.load_state_dict(state.models["generator"])
-        self.discriminator.load_state_dict(state.models["discriminator"])
+        check_settings(state, self.settings(), force=self.run.force_resume)
         # A run saved before the average existed starts it from its trained weights.
-        self.generator_ema.load_state_dict(state.models.get("generator_ema", state.models["generator"]))
-        self.opt_g.load_state_dict(state.optimizers["generator"])
-        self.opt_d.load_state_dict(state.optimizers["discriminator"])
-        restore_rng(state.rng)
-        self.step_index, self.epoch, self.offset = state.step, int(state.extra["epoch"]), int(state.extra["offset"])
-        self.noise.set_state(state.extra["noise"])
+        restore_state(state, models={"generator": self.generator, "discriminator": self.discriminator,
+                                     "generator_ema": self.generator_ema},
+                      optimizers={"generator": self.opt_g, "discriminator": self.opt_d},
+                      generators={"noise": self.noise}, fallbacks={"generator_ema": "generator"})
+        self.step_index, self.epoch, self.offset = state.step, extra_int(state, "epoch"), extra_int(state, "offset")
+
+    def settings(self) -> dict:
+        """What decides this run's results beyond its step count (compared on resume)."""
+        return plain_settings({"preset": self.run.preset.name, "seed": self.run.seed,
+                               "views_per_subject": self.views_per_subject, "perceptual": self.perceptual is not None,
+                               "extra_data": len(self.run.extra_data),
+                               "preset_config": dataclasses.asdict(self.run.preset)})
 
     # -------------------------------------------------------------------------------- previews
     @torch.no_grad()

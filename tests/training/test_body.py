@@ -88,3 +88,18 @@ def test_a_checkpoint_of_another_preset_is_refused(data, tmp_path):
     source = save_checkpoint(tmp_path / "x.safetensors", stages=stages, meta={"preset": "demo"})
     with pytest.raises(CheckpointError, match="preset"):
         BodyTrainer(_run(data, tmp_path / "c", init_from=source))
+
+
+def test_resume_cuts_the_log_back_and_refuses_changed_settings(data, tmp_path):
+    from refu.checkpoint import CheckpointError
+
+    out = tmp_path / "r"
+    train_body(_run(data, out, steps=2), progress=False)
+    with open(out / "log.csv", "a") as f:  # logged after the last save by a run that was then killed
+        f.write("3\n4\n")
+    with pytest.raises(CheckpointError, match=r"seed: saved 0, now 1.*--force-resume"):
+        BodyTrainer(_run(data, out, steps=4, seed=1), resume=True)
+    with pytest.raises(CheckpointError, match=r"training.lr: saved 0.001, now 0.002"):
+        BodyTrainer(_run(data, out, steps=4, lr=2e-3), resume=True)
+    train_body(_run(data, out, steps=4), resume=True, progress=False)
+    assert [r["step"] for r in csv.DictReader(open(out / "log.csv"))] == ["1", "2", "3", "4"]

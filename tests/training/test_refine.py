@@ -182,3 +182,18 @@ def test_extra_data_joins_the_cache_after_the_first_folders_views(initial, tmp_p
     assert "extra_data" not in json.loads((tmp_path / "p" / "cache" / "manifest.json").read_text())
     with pytest.raises(IndexError):
         both.dataset.assemble(len(both.dataset))
+
+
+def test_resume_refuses_another_modulation_unless_forced(initial, tmp_path):
+    import dataclasses
+
+    data, ckpt = initial
+    out = tmp_path / "m"
+    train_refine(_run(data, ckpt, out, steps=2), progress=False)
+    p = preset("test")
+    other = dataclasses.replace(p, refine=dataclasses.replace(p.refine, modulation="adain"))
+    run = dataclasses.replace(_run(data, ckpt, out, steps=4), preset=other)
+    with pytest.raises(CheckpointError, match=r"preset_config.refine.modulation: saved 'warped', now 'adain'"):
+        RefineTrainer(run, resume=True)
+    with pytest.raises(CheckpointError, match="does not match"):  # forced: the weights themselves differ
+        RefineTrainer(dataclasses.replace(run, force_resume=True), resume=True)

@@ -1,0 +1,179 @@
+"""Resume bookkeeping (refu.training.state) through the field trainer and refu-train: changed settings are
+refused with what differs and how to override, log.csv is cut back to the resumed step, damaged or
+non-finite state is a clear error, divergence stops training before a save, orphan temporaries go."""
+
+import csv
+import dataclasses
+
+import pytest
+import torch
+
+from refu.checkpoint import CheckpointError, load_checkpoint, load_training_state, save_training_state
+from refu.configs import preset
+from refu.scripts.train import main
+from refu.training.field import FieldRunConfig, FieldTrainer, train_field
+from refu.training.state import NonFiniteError, plain_settings, settings_differences, start_log
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    from refu.data.synth.folder import synthesise
+
+    out = tmp_path_factory.mktemp("state") / "data"
+    synthesise(out, subjects=2, seed=1, workers=1, voxel_size=0.012, test_fraction=0.0)
+    return out
+
+
+@pytest.fixture(scope="module")
+def two_steps(data, tmp_path_factory):
+    """A run folder saved at step 2 (copied per test: tests damage it)."""
+    out = tmp_path_factory.mktemp("two") / "run"
+    train_field(_run(data, out, steps=2), progress=False)
+    return out
+
+
+def _run(data, out, **kw):
+    return FieldRunConfig(data=data, out=out, preset=preset("test"), checkpoint_every=2, preview_every=0,
+                          log_every=1, **kw)
+
+
+def _copy(two_steps, tmp_path):
+    import shutil
+
+    return shutil.copytree(two_steps, tmp_path / "run")
+
+
+def _steps(out):
+    return [r["step"] for r in csv.DictReader(open(out / "log.csv"))]
+
+
+def _state_path(out):
+    return out / "initial.training.safetensors"
+
+
+def _rewrite_state(out, change):
+    """Load the training state, let ``change`` edit it, save it back (a damaged or edited file)."""
+    s = load_training_state(_state_path(out))
+    value = {"step": s.step, "optimizers": s.optimizers, "schedulers": s.schedulers, "models": s.models,
+             "rng": s.rng, "extra": s.extra}
+    change(value)
+    save_training_state(_state_path(out), **value)
+
+
+def test_log_is_cut_back_to_the_resumed_step(data, two_steps, tmp_path):
+    out = _copy(two_steps, tmp_path)
+    with open(out / "log.csv", "a") as f:  # a run killed after logging steps 3 and 4 but before saving them
+        f.write("3,1.0,0,0,0,0,0,0\n4,1.0,0,0,0,0,0,0\n")
+    train_field(_run(data, out, steps=4), resume=True, progress=False)
+    assert _steps(out) == ["1", "2", "3", "4"]
+
+
+def test_start_log_keeps_the_header_and_rows_up_to_the_step(tmp_path):
+    path = tmp_path / "log.csv"
+    path.write_text("step,seconds,total\n1,0.1,1\n2,0.2,1\n3,0.3,1\n")
+    start_log(path, ("step", "seconds", "total"), resume=True, step=2)
+    assert path.read_text().splitlines() == ["step,seconds,total", "1,0.1,1", "2,0.2,1"]
+    start_log(path, ("step", "seconds", "total"), resume=False, step=0)
+    assert path.read_text().splitlines() == ["step,seconds,total"]
+
+
+@pytest.mark.parametrize("change,expect", [
+    ({"seed": 3}, "seed: saved 0, now 3"), ({"volume_loss": False}, "volume_loss: saved True, now False")])
+def test_changed_settings_are_refused_with_what_differs_and_the_override(data, two_steps, tmp_path, change, expect):
+    out = _copy(two_steps, tmp_path)
+    with pytest.raises(CheckpointError, match="--force-resume") as err:
+        FieldTrainer(_run(data, out, steps=4, **change), resume=True)
+    assert expect in str(err.value) and "\n" not in str(err.value)
+    trainer = FieldTrainer(_run(data, out, steps=4, force_resume=True, **change), resume=True)
+    assert trainer.step_index == 2
+
+
+def test_cli_refuses_another_preset_in_one_line(data, two_steps, tmp_path, capsys):
+    out = _copy(two_steps, tmp_path)
+    assert main(["initial", "--data", str(data), "--out", str(out), "--preset", "demo", "--steps", "4",
+                 "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "preset: saved 'test', now 'demo'" in err and "--force-resume" in err and "Traceback" not in err
+    assert "preset_config" not in err  # the name says it; the config's every difference would drown it
+    assert main(["initial", "--data", str(data), "--out", str(out), "--preset", "test", "--force-resume"]) == 2
+    assert "--force-resume goes with --resume" in capsys.readouterr().err
+
+
+def test_settings_differences_name_nested_keys():
+    saved = {"preset": "test", "preset_config": {"initial": {"lr": 0.001, "betas": [0.9, 0.999]}}}
+    now = {"preset": "test", "preset_config": {"initial": {"lr": 0.002, "betas": (0.9, 0.999)}}}
+    assert settings_differences(saved, now) == ["preset_config.initial.lr: saved 0.001, now 0.002"]
+
+
+@pytest.mark.parametrize("damage,expect", [
+    ("rng", "random-number state is damaged"), ("generator", "random-number state is damaged"),
+    ("nan", "not finite"), ("optimizer", "optimiser state is damaged"), ("offset", "'offset' is damaged")])
+def test_damaged_state_is_a_clear_error(data, two_steps, tmp_path, capsys, damage, expect):
+    out = _copy(two_steps, tmp_path)
+
+    def change(value):
+        if damage == "rng":
+            value["rng"]["torch"] = torch.zeros(7, dtype=torch.uint8)
+        elif damage == "generator":
+            value["extra"]["render_generator"] = torch.zeros(3, dtype=torch.uint8)
+        elif damage == "nan":
+            name = next(iter(value["models"]["initial"]))
+            value["models"]["initial"][name] = torch.full_like(value["models"]["initial"][name], float("nan"))
+        elif damage == "optimizer":
+            value["optimizers"]["initial"]["state"].pop(0)
+            value["optimizers"]["initial"]["param_groups"][0]["params"] = [0]
+        else:
+            value["extra"]["offset"] = -1
+
+    _rewrite_state(out, change)
+    with pytest.raises(CheckpointError, match=expect):
+        FieldTrainer(_run(data, out, steps=4), resume=True)
+    assert main(["initial", "--data", str(data), "--out", str(out), "--preset", "test", "--steps", "4",
+                 "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert expect in err and "Traceback" not in err
+
+
+def test_a_non_finite_loss_stops_training_before_it_is_saved(data, two_steps, tmp_path, monkeypatch):
+    out = _copy(two_steps, tmp_path)
+    real = FieldTrainer.step
+
+    def diverging(self, **kw):
+        terms = real(self, **kw)
+        return {**terms, "total": float("nan")} if self.step_index == 3 else terms
+
+    monkeypatch.setattr(FieldTrainer, "step", diverging)
+    with pytest.raises(NonFiniteError, match="diverged at step 3: total = nan"):
+        train_field(_run(data, out, steps=6), resume=True, progress=False)
+    assert load_checkpoint(out / "initial.safetensors").stages["initial"].info["steps"] == 2
+
+
+def test_non_finite_weights_are_never_saved(data, two_steps, tmp_path):
+    out = _copy(two_steps, tmp_path)
+    before = (out / "initial.safetensors").read_bytes()
+    trainer = FieldTrainer(_run(data, out, steps=4), resume=True)
+    with torch.no_grad():
+        next(trainer.field.parameters()).fill_(float("inf"))
+    with pytest.raises(NonFiniteError, match="weights are not finite"):
+        trainer.save()
+    assert (out / "initial.safetensors").read_bytes() == before
+
+
+def test_orphan_temporaries_of_killed_runs_are_removed(data, two_steps, tmp_path):
+    out = _copy(two_steps, tmp_path)
+    (out / "cache").mkdir()
+    dead = [out / ".initial.safetensors.999999999.deadbeef.tmp", out / "cache" / "view_00001.tmp999999999"]
+    alive = out / ".initial.safetensors.1.deadbeef.tmp"  # pid 1 runs: a writer still at work
+    for p in [*dead, alive]:
+        p.write_bytes(b"partial")
+    train_field(_run(data, out, steps=3), resume=True, progress=False)
+    assert not any(p.exists() for p in dead) and alive.exists()
+    assert sorted(p.name for p in out.iterdir() if p.name.endswith(".tmp")) == [alive.name]
+
+
+def test_a_fresh_run_saves_its_settings(two_steps):
+    settings = load_training_state(_state_path(two_steps)).extra["settings"]
+    assert settings["seed"] == 0 and settings["volume_loss"] is True and settings["preset"] == "test"
+    assert settings["preset_config"] == plain_settings(dataclasses.asdict(preset("test")))

@@ -97,6 +97,8 @@ def stage_folder(target: Path, *, owned: Collection[str], overwrite: bool) -> St
     the command may write: an existing ``target`` holding anything else is refused, one holding them only
     with ``overwrite``. Raises :class:`OutputError`."""
     target = Path(os.path.abspath(target))
+    if target.is_symlink():  # the swap renames the folder itself: work on the one the link names
+        target = target.resolve()
     _check_target(target, owned, overwrite)
     created = [p for p in target.parents if not p.exists()]
     try:

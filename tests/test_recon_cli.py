@@ -248,3 +248,12 @@ def test_an_edited_checkpoint_is_refused_in_one_line_before_allocation(inputs, t
     last = _last_error_line(err)
     assert last.startswith(f"refu-recon: {edited}") and expect in last and "Traceback" not in err, last
     assert not (tmp_path / "out").exists() and _leftovers(tmp_path) == []
+
+
+def test_an_out_given_as_a_link_keeps_the_link(inputs, tmp_path):
+    real, link = tmp_path / "real", tmp_path / "link"
+    assert main(_args(inputs, real)) == 0
+    link.symlink_to(real)
+    assert main(_args(inputs, link, "--overwrite", "--threshold", "0.3")) == 0
+    assert link.is_symlink() and json.loads((real / "recon.json").read_text())["settings"]["threshold"] == 0.3
+    assert _leftovers(tmp_path) == []

@@ -44,7 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--smpl-gender", choices=("auto", "neutral", "male", "female"), default="auto",
                    help="SMPL/SMPL-X model for an SMPL body (default auto: the file's gender, else neutral)")
     p.add_argument("--ckpt", type=Path, default=None, help=f"checkpoint (default: the bundled demo, {DEFAULT_CKPT})")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--out", type=Path, required=True, help="output folder: new, empty, or an earlier "
+                   "refu-recon output (with --overwrite); written all at once, or not at all")
     p.add_argument("--resolution", type=int, default=256, help="occupancy grid resolution, 32-512 (default 256)")
     p.add_argument("--threshold", type=float, default=0.5, help="occupancy threshold of the meshes (default 0.5)")
     p.add_argument("--segmentation", choices=("auto", "mediapipe", "colour"), default="auto",

@@ -62,6 +62,17 @@ def _rewrite_state(out, change):
     save_training_state(_state_path(out), **value)
 
 
+def _corrupt_tensor_bytes(path, name):
+    import json
+
+    raw = bytearray(path.read_bytes())
+    n = int.from_bytes(raw[:8], "little")
+    start, end = json.loads(raw[8:8 + n])[name]["data_offsets"]
+    raw[8 + n + start:8 + n + end] = torch.randint(0, 256, (end - start,), generator=torch.Generator().manual_seed(0),
+                                                   dtype=torch.uint8).numpy().tobytes()
+    path.write_bytes(bytes(raw))
+
+
 def test_log_is_cut_back_to_the_resumed_step(data, two_steps, tmp_path):
     out = _copy(two_steps, tmp_path)
     with open(out / "log.csv", "a") as f:  # a run killed after logging steps 3 and 4 but before saving them
@@ -108,7 +119,7 @@ def test_settings_differences_name_nested_keys():
 
 
 @pytest.mark.parametrize("damage,expect", [
-    ("rng", "random-number state is damaged"), ("generator", "random-number state is damaged"),
+    ("rng", "random-number state is damaged"), ("rng_bytes", "random-number state is damaged"), ("generator", "random-number state is damaged"),
     ("nan", "not finite"), ("optimizer", "optimiser state is damaged"), ("offset", "'offset' is damaged")])
 def test_damaged_state_is_a_clear_error(data, two_steps, tmp_path, capsys, damage, expect):
     out = _copy(two_steps, tmp_path)
@@ -127,7 +138,10 @@ def test_damaged_state_is_a_clear_error(data, two_steps, tmp_path, capsys, damag
         else:
             value["extra"]["offset"] = -1
 
-    _rewrite_state(out, change)
+    if damage == "rng_bytes":  # flip the bytes of the saved torch RNG state in the file itself
+        _corrupt_tensor_bytes(_state_path(out), "rng.torch")
+    else:
+        _rewrite_state(out, change)
     with pytest.raises(CheckpointError, match=expect):
         FieldTrainer(_run(data, out, steps=4), resume=True)
     assert main(["initial", "--data", str(data), "--out", str(out), "--preset", "test", "--steps", "4",

@@ -365,16 +365,19 @@ class BodyEstimator(nn.Module):
     @classmethod
     def from_checkpoint(cls, path: str | Path) -> BodyEstimator:
         """The estimator stored as stage ``body`` of a refu checkpoint (config and weights)."""
-        from refu.checkpoint import CheckpointError, load_checkpoint, load_into
+        from refu.checkpoint import CheckpointError, build_checked, load_checkpoint
         from refu.serialization import config_from_dict
 
         ckpt = load_checkpoint(path, stages=(STAGE_NAME,))
         if not ckpt.has(STAGE_NAME):
             raise CheckpointError(f"{path} holds no '{STAGE_NAME}' stage (it has {', '.join(ckpt.available)})")
         stage = ckpt.stages[STAGE_NAME]
-        model = cls(config_from_dict(BodyEstimatorConfig, stage.config))
-        load_into(model, stage, name=f"{path} stage '{STAGE_NAME}'")
-        return model
+        try:
+            config = config_from_dict(BodyEstimatorConfig, stage.config)
+        except ValueError as e:
+            raise CheckpointError(f"{path}: invalid '{STAGE_NAME}' stage configuration ({e})") from e
+        # Built on the meta device first: a config sized beyond the stored tensors allocates nothing.
+        return build_checked(lambda: cls(config), stage, name=f"{path} stage '{STAGE_NAME}'")
 
 
 def canonical_params(params: BodyParams, source_yaw: float) -> BodyParams:

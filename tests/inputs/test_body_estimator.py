@@ -181,3 +181,16 @@ def test_checkpoint_round_trip(tmp_path):
     with torch.no_grad():
         a, b = model(image, mask), loaded(image, mask)
     assert torch.equal(a.joint_rotations, b.joint_rotations) and torch.equal(a.offset, b.offset)
+
+
+def test_a_checkpoint_sized_beyond_its_tensors_is_refused_before_allocation(tmp_path):
+    import dataclasses
+
+    from refu.checkpoint import CheckpointError, StageState, config_to_dict, save_checkpoint
+
+    config = BodyEstimatorConfig.test()
+    wide = config_to_dict(dataclasses.replace(config, hidden=1_000_000))  # a head far beyond the stored tensors
+    path = save_checkpoint(tmp_path / "body.safetensors", meta={"preset": "test"},
+                           stages={"body": StageState(state_dict=BodyEstimator(config).state_dict(), config=wide)})
+    with pytest.raises(CheckpointError, match="does not fit its tensors"):
+        BodyEstimator.from_checkpoint(path)

@@ -13,7 +13,9 @@ so a killed process leaves the previous file whole. Loading parses the header as
 file is named as such (not safetensors, not refu's, a newer format, truncated) before safetensors reads
 the tensors; :func:`config_to_dict` / :func:`config_from_dict` carry frozen config dataclasses through JSON.
 The generic machinery (configs through JSON, nested state <-> tensors, atomic writes, safetensors header
-checks) lives in :mod:`refu.serialization` and is re-exported here.
+checks) lives in :mod:`refu.serialization` and is re-exported here. :func:`build_checked` builds a stage's
+module from its recorded config only after checking, on the meta device, that the config fits the stored
+tensors, so an edited or damaged config cannot ask for memory the file does not justify.
 """
 
 from __future__ import annotations
@@ -42,10 +44,11 @@ from refu.serialization import (
 )
 
 __all__ = [
-    "CHECKPOINT_FORMAT", "FORMAT_VERSION", "METADATA_KEY", "PIPELINE_STAGES", "TRAINING_STATE_FORMAT", "Checkpoint",
-    "CheckpointError", "LoadReport", "MAX_UNSTORED_VALUES", "build_checked", "StageState", "TrainingState", "atomic_write", "capture_rng", "config_from_dict",
-    "config_to_dict", "flatten_state", "git_revision", "load_checkpoint", "load_into", "load_training_state", "merge_checkpoints",
-    "provenance", "restore_rng", "save_checkpoint", "save_training_state", "training_state_path", "unflatten_state",
+    "CHECKPOINT_FORMAT", "FORMAT_VERSION", "MAX_UNSTORED_VALUES", "METADATA_KEY", "PIPELINE_STAGES",
+    "TRAINING_STATE_FORMAT", "Checkpoint", "CheckpointError", "LoadReport", "StageState", "TrainingState",
+    "atomic_write", "build_checked", "capture_rng", "config_from_dict", "config_to_dict", "flatten_state",
+    "git_revision", "load_checkpoint", "load_into", "load_training_state", "merge_checkpoints", "provenance",
+    "restore_rng", "save_checkpoint", "save_training_state", "training_state_path", "unflatten_state",
 ]
 
 CHECKPOINT_FORMAT = "refu.checkpoint"

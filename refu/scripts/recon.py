@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from refu.outputs import OutputError, checked_imwrite, checked_save_npy, describe_os_error, commit_folder, discard_folder, stage_folder
+from refu.outputs import (OutputError, checked_imwrite, checked_save_npy, commit_folder, describe_os_error,
+                          discard_folder, stage_folder)
 
 DEFAULT_CKPT = Path(__file__).resolve().parents[2] / "assets" / "demo.safetensors"
 

@@ -119,7 +119,8 @@ def test_settings_differences_name_nested_keys():
 
 
 @pytest.mark.parametrize("damage,expect", [
-    ("rng", "random-number state is damaged"), ("rng_bytes", "random-number state is damaged"), ("generator", "random-number state is damaged"),
+    ("rng", "random-number state is damaged"), ("rng_bytes", "random-number state is damaged"),
+    ("generator", "random-number state is damaged"),
     ("nan", "not finite"), ("optimizer", "optimiser state is damaged"), ("offset", "'offset' is damaged")])
 def test_damaged_state_is_a_clear_error(data, two_steps, tmp_path, capsys, damage, expect):
     out = _copy(two_steps, tmp_path)

@@ -40,6 +40,13 @@ class StagedFolder:
     created: tuple[Path, ...]
     """Parent folders made for it (innermost first), removed again if the run fails."""
 
+    def final(self, path: str | os.PathLike | None) -> str:
+        """Where ``path`` (inside :attr:`tmp`) ends up after the commit: the name a message should give."""
+        if path is None:
+            return str(self.target)
+        p = Path(os.fsdecode(path))
+        return str(self.target / p.relative_to(self.tmp)) if p.is_relative_to(self.tmp) else str(p)
+
 
 def describe_os_error(err: OSError, what: str) -> str:
     """One line for a failed write of ``what``: the reason and what to do."""

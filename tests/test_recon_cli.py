@@ -156,6 +156,7 @@ def test_disk_full_keeps_the_previous_outputs_and_leaves_nothing_behind(inputs, 
     assert main(_args(inputs, out, "--overwrite", "--threshold", "0.4")) == 2
     err = capsys.readouterr().err
     assert "disk is full" in _last_error_line(err) and "Traceback" not in err
+    assert f"could not write {out / 'warp.npy'}:" in _last_error_line(err)  # the name the user knows
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # the previous run is whole
     assert _leftovers(tmp_path) == []
     monkeypatch.undo()

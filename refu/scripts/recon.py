@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         commit_folder(staged)
     except OSError as err:
         discard_folder(staged)
-        return _fail(f"{describe_os_error(err, err.filename or 'an output')} (nothing was written to {args.out})")
+        return _fail(f"{describe_os_error(err, staged.final(err.filename))} (nothing was written to {args.out})")
     except OutputError as err:
         return _fail(f"{err} (nothing was written to {args.out})")
     except BaseException:

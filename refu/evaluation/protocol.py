@@ -91,7 +91,7 @@ def field_colours(query, vertices: np.ndarray) -> np.ndarray:
     """(V, 3) c' of a field at ``vertices`` (world, (V, 3))."""
     if query is None or len(vertices) == 0:
         return np.zeros((len(vertices), 3), np.float32)
-    pts = torch.as_tensor(vertices, dtype=torch.float32)[None]
+    pts = torch.as_tensor(vertices, dtype=torch.float32, device=query.device)[None]  # the field's device
     out = [query(pts[:, i:i + 65536]).rgb_composited[0] for i in range(0, pts.shape[1], 65536)]
     return torch.cat(out).clamp(0, 1).cpu().numpy()
 

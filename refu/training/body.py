@@ -347,7 +347,6 @@ class BodyTrainer:
         torch.manual_seed(run.seed)
         self.model = BodyEstimator(BodyEstimatorConfig.for_preset(run.preset)).to(self.device)
         self.body = AnnyBody(verbose=progress)
-        self.body.model.to(self.device)
         self.carried = self._carried_stages()
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.train_config.lr)
         views = self.train_config.cache_views
@@ -355,6 +354,7 @@ class BodyTrainer:
         self.dataset = RefuDataset(run.data, split="train", config=sample_config, seed=run.seed,
                                    views_per_subject=views or 360, cache_size=run.cache_subjects)
         self.truths = body_truths(self.dataset, self.body, self.model.config.joints).to(self.device)
+        self.body.model.to(self.device)  # after the truths: AnnyBody.pose builds its inputs on the CPU
         self.views = cached_views(self.dataset, views, run.out / "cache", progress=progress) if views else None
         self.step_index = 0
         if resume:

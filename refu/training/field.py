@@ -123,7 +123,8 @@ class FieldTrainer:
         self.step_index = 0
         self.epoch = 0
         self.offset = 0  # batches of the current epoch already consumed
-        self.render_generator = torch.Generator().manual_seed(run.seed + 7919 * self.rank)
+        # On the field's device: torch.rand(device=cuda) refuses a CPU generator.
+        self.render_generator = torch.Generator(device=self.device).manual_seed(run.seed + 7919 * self.rank)
         if resume:
             self._resume()
         self._batches = None

@@ -359,8 +359,8 @@ class ImplicitField(nn.Module):
 
         Args:
             condition: from :meth:`encode` (same stage as this field).
-            points: ``(B, N, 3)`` world points (box [-1, 1]^3; outside it the features repeat the border);
-                cast to the condition's dtype.
+            points: ``(B, N, 3)`` world points (box [-1, 1]^3; outside it the features repeat the border),
+                on the condition's device; cast to its dtype.
             stack: which hourglass stack's features to use (-1, the last, for inference).
 
         Returns :class:`FieldOutputs` ``(B, N, ...)``. The MLP sees at most ``config.chunk`` points per
@@ -376,6 +376,9 @@ class ImplicitField(nn.Module):
             raise ValueError(f"points must be (B, N, 3) with B = {B} (the condition's), got {shape}")
         if not -condition.num_stacks <= stack < condition.num_stacks:
             raise ValueError(f"stack must index one of {condition.num_stacks} stacks, got {stack}")
+        if points.device != condition.device:  # named here, not deep inside grid_sample
+            raise ValueError(f"points are on {points.device}, the condition on {condition.device}; make them "
+                             f"there (device=condition.device)")
         points = points.to(condition.dtype)
         N = points.shape[1]
         step = max(1, self.config.chunk // B)

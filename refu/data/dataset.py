@@ -39,7 +39,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from refu.body.model import BodyModel, BodyParams
+from refu.body.model import BodyModel
 from refu.body.voxelize import voxelize
 from refu.cameras import Camera, rotation_y
 from refu.data.inside import InsideMethod, inside
@@ -47,6 +47,8 @@ from refu.data.points import DEFAULT_POINTS, sample_color_points, sample_occupan
 from refu.data.rays import DEFAULT_RAYS, sample_rays
 from refu.data.render import MeshRenderer
 from refu.data.scans import ScanInfo, ScanSubject, list_scan_folder, load_scan
+from refu.data.thuman import ScanOptions, body_params, conditioning
+from refu.data.thuman import body_model_factory as factory_for_subjects
 
 Stage = Literal["initial", "refine", "fusion"]
 _STAGES = ("initial", "refine", "fusion")
@@ -325,31 +327,40 @@ class RefuDataset(torch.utils.data.Dataset):
     def __init__(self, root: str | Path, *, split: str | None = "train", config: SampleConfig | None = None,
                  seed: int = 0, views_per_subject: int = 1, cache_size: int = 8,
                  body_model_factory: BodyModelFactory | None = None,
-                 layout: Literal["auto", "refu", "generic", "thuman2"] = "auto") -> None:
-        """``split``: a split named in ``root/index.json``, or None for every subject. ``cache_size``:
-        subjects (mesh + Embree scene + posed body) kept per process. ``body_model_factory()`` builds the
-        body model once per process (default: the Anny backend, ~2 s); it travels to DataLoader workers
-        with the dataset, so under the ``spawn`` start method it must be picklable (not a lambda)."""
+                 layout: Literal["auto", "refu", "generic", "thuman2"] = "auto",
+                 scans: ScanOptions | None = None) -> None:
+        """``split``: a split named in ``root/index.json`` or in ``scans.split_file``, or None for every
+        subject. ``cache_size``: subjects (mesh + Embree scene + posed body) kept per process.
+        ``body_model_factory()`` builds the body model once per process (default: what the subjects' fits
+        need, :func:`refu.data.thuman.body_model_factory`: Anny (~2 s) or SMPL-X from ``scans.smpl_dir``); it
+        travels to DataLoader workers with the dataset, so under ``spawn`` it must be picklable (not a
+        lambda). ``scans`` (layout, split file, fits folder, SMPL-X files) replaces ``layout`` when given."""
         self.config = SampleConfig() if config is None else config
         if not isinstance(self.config, SampleConfig):
             raise TypeError(f"config must be a SampleConfig, got {type(self.config).__name__}")
         if views_per_subject < 1 or cache_size < 1:
             raise ValueError(f"views_per_subject and cache_size must be >= 1, got {views_per_subject}, {cache_size}")
-        listing = list_scan_folder(root, layout=layout)
+        scans = ScanOptions(layout=layout) if scans is None else scans
+        listing = list_scan_folder(root, layout=scans.layout, body_root=scans.body_root)
         self.root = Path(root)
         self.split = split
-        self.subjects: tuple[ScanInfo, ...] = _select_split(listing, split)
+        self.scans = scans
+        self.subjects: tuple[ScanInfo, ...] = _select_split(listing, split, scans.splits())
         missing = [s.id for s in self.subjects if s.body_path is None]
         if missing:
             shown = ", ".join(missing[:10]) + (f" (and {len(missing) - 10} more)" if len(missing) > 10 else "")
             raise ValueError(f"{len(missing)} subject(s) of {self.root} (split {split!r}) have no body parameters: "
                              f"{shown}. Every stage needs the body occupancy volume V_O: add <subject>/body.json "
                              f"in the refu.body/1 format (refu-synth writes it; for real scans fit a body model), "
-                             f"or leave these subjects out of the split in index.json")
+                             f"or leave these subjects out of the split")
         self.seed = int(seed)
         self.views_per_subject = int(views_per_subject)
         self.cache_size = int(cache_size)
+        if body_model_factory is None:
+            body_model_factory = factory_for_subjects(self.subjects, scans)
         self.body_model_factory = body_model_factory
+        self.conditioning = conditioning(body_model_factory)
+        """The body model behind V_O, as checkpoints record it: "anny", "smplx (neutral)", ..."""
         self._epoch = 0
         self._reset_process_state()
 
@@ -476,17 +487,22 @@ class RefuDataset(torch.utils.data.Dataset):
 
     def _posed_body(self, entry: _CachedSubject) -> tuple[np.ndarray, np.ndarray]:
         if entry.body_vertices is None:
-            params = BodyParams.from_dict(entry.scan.body)
             model = self._get_body_model()
-            if model.name != params.backend:
-                raise ValueError(f"subject {entry.scan.id}: body parameters are for backend {params.backend!r} but "
+            backend = entry.scan.body.get("backend")
+            if model.name != backend:
+                raise ValueError(f"subject {entry.scan.id}: body parameters are for backend {backend!r} but "
                                  f"the body model is {model.name!r}; pass body_model_factory= building a "
-                                 f"{params.backend!r} model")
+                                 f"{backend!r} model")
+            params = body_params(entry.scan.body, model, source=f"subject {entry.scan.id}")
             if params.normalisation is None:
                 raise ValueError(f"subject {entry.scan.id}: body parameters lack the normalisation into the box")
             posed = model.pose(params)
             entry.body_vertices, entry.body_faces = np.asarray(posed.vertices), np.asarray(posed.faces)
         return entry.body_vertices, entry.body_faces
+
+    def body_model(self) -> BodyModel:
+        """This process's body model (built on first use), the one that poses the subjects' fits."""
+        return self._get_body_model()
 
     def _get_body_model(self) -> BodyModel:
         if self._body_model is None:
@@ -500,20 +516,24 @@ class RefuDataset(torch.utils.data.Dataset):
 
 
 # ------------------------------------------------------------------------------------ helpers
-def _select_split(listing, split: str | None) -> tuple[ScanInfo, ...]:
+def _select_split(listing, split: str | None, given: dict[str, tuple[str, ...]] | None = None
+                  ) -> tuple[ScanInfo, ...]:
+    """The subjects of ``split``, by id, from ``given`` (a split file) or else the folder's index.json."""
     if split is None:
         return tuple(listing.subjects)
-    if not listing.splits:
-        raise ValueError(f"{listing.root} defines no splits (no index.json with 'splits'); pass split=None to use "
-                         f"all {len(listing.subjects)} subjects")
-    if split not in listing.splits:
-        raise ValueError(f"split {split!r} is not in {listing.root / 'index.json'}; its splits are "
-                         f"{sorted(listing.splits)}")
-    chosen = tuple(s for s in listing.subjects if s.split == split)
+    splits, source = (listing.splits, listing.root / "index.json") if given is None else (given, "the split file")
+    if not splits:
+        raise ValueError(f"{listing.root} defines no splits (no index.json with 'splits'): give a split file "
+                         f"(--splits FILE, see refu.data.thuman; refu-data split writes one), or pass split=None "
+                         f"to use all {len(listing.subjects)} subjects")
+    if split not in splits:
+        raise ValueError(f"split {split!r} is not in {source}; its splits are {sorted(splits)}")
+    members = set(splits[split])
+    chosen = tuple(s for s in listing.subjects if s.id in members)
     if not chosen:
-        sizes = ", ".join(f"{k} ({sum(s.split == k for s in listing.subjects)})" for k in sorted(listing.splits))
-        raise ValueError(f"split {split!r} of {listing.root} has no usable subjects (index.json lists "
-                         f"{len(listing.splits[split])}); splits with their subjects: {sizes}")
+        sizes = ", ".join(f"{k} ({sum(s.id in set(v) for s in listing.subjects)})" for k, v in sorted(splits.items()))
+        raise ValueError(f"split {split!r} of {listing.root} has no usable subjects ({source} lists "
+                         f"{len(splits[split])}); splits with their subjects found: {sizes}")
     return chosen
 
 

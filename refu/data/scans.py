@@ -4,13 +4,14 @@ One subject per sub-folder of ``root``. Three layouts, chosen by ``layout=`` or 
 by the first rule that matches, in this order; the rule that fired is reported in
 ``ScanListing.reason``:
 
-* ``"refu"`` (what ``refu-synth`` writes; chosen when ``root/index.json`` exists or a sub-folder
-  holds ``mesh.ply`` + ``meta.json``): ``<id>/mesh.ply`` (vertex colours, ALREADY in the world box,
-  kept as is), ``<id>/meta.json`` (``id``, ``height_cm``, ``cm_per_unit``, ``normalisation``
-  {scale, translation}, ``garments``, ``seed``, ``source``), ``<id>/body.json`` (optional, format
-  below), and optionally ``root/index.json`` = {"subjects": [ids], "splits": {"train": [...], ...}};
+* ``"refu"`` (what ``refu-synth`` writes; chosen when a sub-folder holds ``mesh.ply`` + ``meta.json``,
+  or ``root/index.json`` exists beside no THUman2.0 sub-folder): ``<id>/mesh.ply`` (vertex colours,
+  ALREADY in the world box, kept as is), ``<id>/meta.json`` (``id``, ``height_cm``, ``cm_per_unit``,
+  ``normalisation`` {scale, translation}, ``garments``, ``seed``, ``source``), ``<id>/body.json``
+  (optional, format below), and optionally ``root/index.json`` = {"subjects": [ids], "splits": {"train": [...], ...}};
   when the index lists subjects, only those are read.
-* ``"thuman2"`` (chosen when a sub-folder ``NNNN`` holds ``NNNN.obj``): THUman2.0's
+* ``"thuman2"`` (chosen when a sub-folder ``NNNN`` holds ``NNNN.obj`` and none holds ``mesh.ply`` +
+  ``meta.json``; an ``index.json`` there only gives splits): THUman2.0's
   ``NNNN/NNNN.obj`` + ``material0.mtl`` + ``material0.jpeg``, with SMPL-X fits in a separate folder
   (``body_root=``, or found beside ``root`` as ``THuman2.0_smplx``/``smplx``), as
   ``<body_root>/NNNN/smplx_param.pkl`` or ``<body_root>/NNNN.pkl`` (a ``NNNN/body.json`` wins).
@@ -185,6 +186,8 @@ def list_scan_folder(root: str | Path, *, layout: Literal["auto", "refu", "gener
         for d in dirs:
             item = _list_mesh_folder(d, layout, frame, found_body_root)
             (subjects if isinstance(item, ScanInfo) else skipped).append(item)
+        if (root / "index.json").is_file():  # splits only: the subjects are the sub-folders
+            splits = _index_splits(root / "index.json")
         if layout == "thuman2":
             notes.append(f"SMPL-X fits from {found_body_root}" if found_body_root else
                          "no SMPL-X fits folder found (looked beside the root for THuman2.0_smplx or "
@@ -214,12 +217,12 @@ def read_scan_folder(root: str | Path, *, layout: Literal["auto", "refu", "gener
 
 
 def _detect_layout(root: Path, dirs: list[Path]) -> tuple[Layout, str]:
-    if (root / "index.json").is_file():
-        return "refu", "auto: refu layout (index.json present)"
     refu = [d for d in dirs if (d / "mesh.ply").is_file() and (d / "meta.json").is_file()]
+    thuman = [d for d in dirs if d.name.isdigit() and (d / f"{d.name}.obj").is_file()]
+    if (root / "index.json").is_file() and (refu or not thuman):  # an index beside THUman2.0 scans gives splits
+        return "refu", "auto: refu layout (index.json present)"
     if refu:
         return "refu", f"auto: refu layout ({len(refu)} of {len(dirs)} sub-folders hold mesh.ply + meta.json)"
-    thuman = [d for d in dirs if d.name.isdigit() and (d / f"{d.name}.obj").is_file()]
     if thuman:
         return "thuman2", f"auto: THUman2.0 layout ({len(thuman)} of {len(dirs)} sub-folders NNNN hold NNNN.obj)"
     return "generic", "auto: generic layout (no index.json, no mesh.ply + meta.json, no NNNN/NNNN.obj)"
@@ -237,15 +240,20 @@ def _find_body_root(root: Path, body_root: str | Path | None) -> Path | None:
     return None
 
 
+def _index_splits(index_path: Path) -> dict[str, tuple[str, ...]]:
+    index = _read_json(index_path)
+    if not isinstance(index.get("subjects", []), list) or not isinstance(index.get("splits", {}), dict):
+        raise ValueError(f"{index_path}: expected {{'subjects': [ids], 'splits': {{name: [ids]}}}}")
+    return {str(k): tuple(str(i) for i in v) for k, v in index.get("splits", {}).items()}
+
+
 def _list_refu(root: Path, dirs: list[Path]):
     ids, splits = [d.name for d in dirs], {}
     index_path = root / "index.json"
     skipped = []
     if index_path.is_file():
         index = _read_json(index_path)
-        if not isinstance(index.get("subjects", []), list) or not isinstance(index.get("splits", {}), dict):
-            raise ValueError(f"{index_path}: expected {{'subjects': [ids], 'splits': {{name: [ids]}}}}")
-        splits = {str(k): tuple(str(i) for i in v) for k, v in index.get("splits", {}).items()}
+        splits = _index_splits(index_path)
         if "subjects" in index:
             listed = [str(i) for i in index["subjects"]]
             skipped += [SkippedSubject(d, "not listed in index.json") for d in dirs if d.name not in listed]

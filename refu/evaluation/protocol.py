@@ -13,7 +13,8 @@ turned so the source camera sits at yaw 0). Per stage (initial, refined, fused):
   reversed source view (yaw 180), compared with the ground-truth back render over its mask: PSNR, SSIM,
   and LPIPS / ReID when their weights are given (else "not computed").
 
-``body="gt"`` reconstructs with the ground-truth body posed in that frame; ``"estimated"`` lets the
+``body="gt"`` reconstructs with the ground-truth body (Anny, or SMPL-X for THUman2.0 fits: the data's
+body model, which must be the checkpoint's) posed in that frame; ``"estimated"`` lets the
 checkpoint's body estimator and body reference optimisation provide it. Results go to a CSV per shard
 (one row per subject, view and stage), a sheet of renders (front, side and back of each stage's mesh), and
 after :func:`merge_results`, ``results.csv`` and ``summary.md`` (means per stage, tables shaped like the
@@ -36,6 +37,7 @@ import torch
 
 from refu.body.model import BodyMesh, BodyParams
 from refu.data.dataset import RefuDataset, source_canonical_rotation
+from refu.data.thuman import ScanOptions, body_params
 from refu.evaluation.geometry import geometry_metrics
 from refu.evaluation.texture import psnr, ssim
 from refu.extraction.views import colours_from_views, render_vertex_colours
@@ -137,8 +139,9 @@ def evaluate_view(rec, sample, gt_vertices: np.ndarray, gt_faces: np.ndarray, co
 
 def run_protocol(ckpt: Path, data: Path, out: Path, config: EvalConfig = EvalConfig(), *,
                  shard: tuple[int, int] = (0, 1), device: str = "cpu", lpips=None, reid=None,
-                 progress: bool = True) -> Path:
-    """Evaluate this shard's (subject, view) items; returns the shard's CSV path (rewritten whole)."""
+                 progress: bool = True, scans: ScanOptions | None = None) -> Path:
+    """Evaluate this shard's (subject, view) items; returns the shard's CSV path (rewritten whole).
+    ``scans`` says how ``data`` is read (a THUman2.0 folder: split file, SMPL-X fits and model files)."""
     from tqdm import tqdm
 
     from refu.data.scans import load_scan
@@ -147,14 +150,16 @@ def run_protocol(ckpt: Path, data: Path, out: Path, config: EvalConfig = EvalCon
     rec_model = Reconstructor.from_checkpoint(ckpt, device=device)
     preset = rec_model.preset
     yaws = [360.0 * k / config.views for k in range(config.views)]
-    base = RefuDataset(data, split=config.split, config=preset.sample_config("refine"), seed=config.seed)
+    base = RefuDataset(data, split=config.split, config=preset.sample_config("refine"), seed=config.seed,
+                       scans=scans)
+    _check_conditioning(rec_model.checkpoint, base.conditioning, config.body)
     items = [(s, y) for s in range(len(base.subjects)) for y in yaws][shard[0]::shard[1]]
     options = ReconstructOptions(resolution=config.resolution, threshold=config.threshold)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"results_shard{shard[0]}of{shard[1]}.csv"
     rows: list[dict] = []
     sheet: list[np.ndarray] = []
-    datasets = {y: RefuDataset(data, split=config.split, seed=config.seed,
+    datasets = {y: RefuDataset(data, split=config.split, seed=config.seed, scans=scans,
                                config=dataclasses.replace(preset.sample_config("refine"), source_yaws=(y,)))
                 for y in yaws}
     for subject, yaw in tqdm(items, desc=f"evaluate shard {shard[0]}/{shard[1]}", disable=not progress):
@@ -166,7 +171,8 @@ def run_protocol(ckpt: Path, data: Path, out: Path, config: EvalConfig = EvalCon
         gt_v, gt_f = scan.mesh.vertices @ R.T, scan.mesh.faces
         body = None
         if config.body == "gt":
-            body = canonical_body(rec_model.body_model(), BodyParams.load(info.body_path), yaw)
+            model = base.body_model()  # Anny, or SMPL-X for THUman2.0 fits
+            body = canonical_body(model, body_params(scan.body, model, source=str(info.body_path)), yaw)
         rec = rec_model.reconstruct(sample.image, sample.mask, body, options=options)
         view_rows, renders = evaluate_view(rec, sample, gt_v, gt_f, config, lpips=lpips, reid=reid)
         seconds = time.perf_counter() - t0
@@ -177,6 +183,16 @@ def run_protocol(ckpt: Path, data: Path, out: Path, config: EvalConfig = EvalCon
     if sheet:
         _write_sheet(out / f"sheet_shard{shard[0]}of{shard[1]}.png", sheet)
     return path
+
+
+def _check_conditioning(checkpoint, data_body: str, body: str) -> None:
+    """Refuse data whose fits come from another body model than the one the checkpoint was trained with
+    (its V_O would be another body's); checkpoints from before this was recorded count as Anny."""
+    trained = str(checkpoint.stages["initial"].info.get("body_model", "anny"))
+    wanted = data_body if body == "gt" else "anny"  # the body estimator predicts Anny bodies
+    if trained.split()[0] != wanted.split()[0]:
+        raise ValueError(f"the checkpoint's initial stage was trained on {trained} bodies, but this evaluation "
+                         f"poses {wanted} bodies" + (" (the body estimator is Anny's)" if body != "gt" else ""))
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:

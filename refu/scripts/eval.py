@@ -12,15 +12,17 @@ import argparse
 import sys
 from pathlib import Path
 
+from refu.data.thuman import add_scan_arguments, scan_options_from
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="refu-eval", description="Evaluate a checkpoint the paper's way: P2S, Chamfer "
                                 "and NC per stage, and back-view PSNR/SSIM (LPIPS/ReID with their weights) of "
                                 "colours predicted on the ground-truth vertices.")
     p.add_argument("--ckpt", type=Path, help="checkpoint to evaluate")
-    p.add_argument("--data", type=Path, help="refu data folder with the split")
+    p.add_argument("--data", type=Path, help="refu data folder or THUman2.0 scan folder with the split")
     p.add_argument("--out", type=Path, help="output folder (CSV per shard, sheet, results.csv, summary.md)")
-    p.add_argument("--split", default="test", help="split of index.json (default: test)")
+    p.add_argument("--split", default="test", help="split of --splits or index.json (default: test)")
     p.add_argument("--views", type=int, default=4, help="source views per subject, 360/views apart (default 4)")
     p.add_argument("--body", choices=("gt", "estimated"), default="gt",
                    help="ground-truth body params, or the checkpoint's estimator + optimisation (default gt)")
@@ -31,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reid-weights", type=Path, default=None, help="TorchScript/torch.export ReID model file")
     p.add_argument("--device", default="cpu")
     p.add_argument("--merge", type=Path, default=None, metavar="OUT", help="only merge the shard CSVs in OUT")
+    add_scan_arguments(p)
     return p
 
 
@@ -73,8 +76,8 @@ def main(argv: list[str] | None = None) -> int:
             print("ReID distance not computed: no --reid-weights given")
         config = EvalConfig(split=args.split, views=args.views, body=args.body, resolution=args.resolution)
         path = run_protocol(args.ckpt, args.data, args.out, config, shard=shard, device=args.device, lpips=lpips,
-                            reid=reid)
-    except (CheckpointError, ReconstructionError, ValueError, FileNotFoundError) as err:
+                            reid=reid, scans=scan_options_from(args))
+    except (CheckpointError, ReconstructionError, ValueError, FileNotFoundError, ImportError) as err:
         return _fail(str(err))
     print(f"results: {path}")
     if shard[1] == 1:

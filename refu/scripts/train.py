@@ -23,7 +23,11 @@ FIELD_STAGES = {
 
 
 def _add_common(q: argparse.ArgumentParser, stage: str) -> None:
-    q.add_argument("--data", required=True, type=Path, help="refu-synth folder (or scan folder)")
+    from refu.data.thuman import add_scan_arguments
+
+    q.add_argument("--data", required=True, type=Path, help="refu-synth folder, or a THUman2.0 scan folder "
+                   "(with --splits, and --smpl-dir for its SMPL-X fits)")
+    add_scan_arguments(q)
     q.add_argument("--out", required=True, type=Path, help="run folder (must be new unless --resume)")
     q.add_argument("--preset", choices=("paper", "demo", "test"), default="demo", help="default: demo")
     q.add_argument("--steps", type=int, default=None, help="optimiser steps in all (default: the preset's)")
@@ -147,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         return _train_all(args)
     from refu.checkpoint import CheckpointError
     from refu.configs import preset
+    from refu.data.thuman import scan_options_from
     from refu.training.field import FieldRunConfig, checkpoint_name, train_field
 
     if problem := _check_run_folder(args, checkpoint_name(args.stage)):
@@ -158,10 +163,11 @@ def main(argv: list[str] | None = None) -> int:
     run = FieldRunConfig(data=args.data, out=args.out, preset=preset(args.preset), steps=args.steps,
                          volume_loss=not args.no_volume_loss, seed=args.seed, workers=args.workers,
                          checkpoint_every=args.checkpoint_every, preview_every=args.preview_every,
-                         log_every=args.log_every, device=args.device, stage=args.stage, init_from=args.init_from)
+                         log_every=args.log_every, device=args.device, stage=args.stage, init_from=args.init_from,
+                         scans=scan_options_from(args))
     try:
         path = train_field(run, resume=args.resume)
-    except (FileNotFoundError, ValueError, CheckpointError) as err:
+    except (FileNotFoundError, ValueError, CheckpointError, ImportError) as err:
         return _fail(str(err))
     print(f"checkpoint: {path}")
     return 0
@@ -187,6 +193,7 @@ def _train_refine(args: argparse.Namespace) -> int:
     from refu.checkpoint import CheckpointError
     from refu.configs import preset
     from refu.nets.vgg import WeightsFileError
+    from refu.data.thuman import scan_options_from
     from refu.training.refine import RefineRunConfig, train_refine
 
     if args.init_from is None:
@@ -204,10 +211,10 @@ def _train_refine(args: argparse.Namespace) -> int:
                           steps=args.steps, views_per_subject=args.views_per_subject, vgg_weights=args.vgg_weights,
                           seed=args.seed,
                           checkpoint_every=args.checkpoint_every, preview_every=args.preview_every,
-                          log_every=args.log_every, device=args.device)
+                          log_every=args.log_every, device=args.device, scans=scan_options_from(args))
     try:
         path = train_refine(run, resume=args.resume)
-    except (FileNotFoundError, ValueError, CheckpointError, WeightsFileError) as err:
+    except (FileNotFoundError, ValueError, CheckpointError, WeightsFileError, ImportError) as err:
         return _fail(str(err))
     print(f"checkpoint: {path}")
     return 0

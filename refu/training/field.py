@@ -34,6 +34,7 @@ from refu.checkpoint import (CheckpointError, StageState, capture_rng, load_chec
                              provenance, restore_rng, save_checkpoint, save_training_state, training_state_path)
 from refu.configs import Preset
 from refu.data.dataset import RefuDataset, TrainingBatch, collate
+from refu.data.thuman import ScanOptions
 from refu.fields import ImplicitField, Stage
 from refu.rendering.volume import render_image, render_rays
 from refu.training import distributed as dist_utils
@@ -88,6 +89,8 @@ class FieldRunConfig:
     init_from: Path | None = None
     """A checkpoint of the same preset: its stages are carried into this run's checkpoint, and a fusion
     run starts from its initial stage's encoders (see the module docstring)."""
+    scans: ScanOptions = ScanOptions()
+    """How ``data`` is read: layout, split file, SMPL-X fits and model files (THUman2.0)."""
 
 
 class FieldTrainer:
@@ -119,7 +122,8 @@ class FieldTrainer:
         # Many views per subject make an epoch long, so a DataLoader (and its workers) lives for many steps
         # even on a handful of subjects; every index still draws its own source yaw and samples.
         self.dataset = RefuDataset(run.data, split="train", config=sample_config, seed=run.seed,
-                                   views_per_subject=VIEWS_PER_SUBJECT, cache_size=run.cache_subjects)
+                                   views_per_subject=VIEWS_PER_SUBJECT, cache_size=run.cache_subjects,
+                                   scans=run.scans)
         self.step_index = 0
         self.epoch = 0
         self.offset = 0  # batches of the current epoch already consumed
@@ -227,6 +231,7 @@ class FieldTrainer:
         if self.rank != 0:
             return
         info = {"steps": self.step_index, "volume_loss": self.run.volume_loss, "metrics": metrics or {},
+                "body_model": self.dataset.conditioning,
                 "init_from": None if self.run.init_from is None else str(self.run.init_from)}
         meta = {"preset": self.run.preset.name, "preset_config": dataclasses.asdict(self.run.preset),
                 "provenance": provenance(data=str(self.run.data), metrics=metrics or {},
@@ -257,7 +262,8 @@ class FieldTrainer:
         import cv2
 
         cfg = dataclasses.replace(self.run.preset.sample_config("initial"), stage="fusion", source_yaws=(0,))
-        sample = RefuDataset(self.run.data, split="train", config=cfg, seed=self.run.seed).assemble(0)
+        sample = RefuDataset(self.run.data, split="train", config=cfg, seed=self.run.seed,
+                             scans=self.run.scans).assemble(0)
         self.field.train(False)
         cond = self._encode(collate([sample]).to(self.device))
         back = render_image(self.field.query_fn(cond), sample.back_camera.with_resolution(self.run.preview_size),

@@ -56,6 +56,7 @@ from refu.checkpoint import (CheckpointError, StageState, capture_rng, load_chec
                              training_state_path)
 from refu.configs import Preset
 from refu.data.dataset import RefuDataset
+from refu.data.thuman import ScanOptions
 from refu.fields import ImplicitField
 from refu.nets.discriminator import Discriminator
 from refu.refine.generator import RefineGenerator
@@ -103,6 +104,9 @@ class RefineRunConfig:
     """Steps between rows of log.csv."""
     device: str = "cpu"
     """torch device; under torchrun each rank takes its local GPU."""
+    scans: ScanOptions = ScanOptions()
+    """How ``data`` is read (layout, split file, SMPL-X fits and files); ``extra_data`` keeps only the SMPL-X
+    files and gender."""
 
 
 # ------------------------------------------------------------------------------------------ inputs
@@ -247,9 +251,10 @@ class RefineTrainer:
         self.weights = self.train.losses if self.perceptual is not None else self.train.losses.without_perceptual()
         config = dataclasses.replace(preset.sample_config("refine"), source_yaws=None)
         self.views_per_subject = int(run.views_per_subject or self.train.views_per_subject)
+        extra = ScanOptions(smpl_dir=run.scans.smpl_dir, smpl_gender=run.scans.smpl_gender)
         self.dataset = ConcatViews([RefuDataset(folder, split="train", config=config, seed=run.seed,
-                                                views_per_subject=self.views_per_subject)
-                                    for folder in (run.data, *run.extra_data)])
+                                                views_per_subject=self.views_per_subject, scans=scans)
+                                    for folder, scans in [(run.data, run.scans)] + [(f, extra) for f in run.extra_data]])
         self.cache = BackViewCache(run.out / "cache", len(self.dataset))
         self._check_cache_manifest()
         self.build_cache(progress=progress)
@@ -403,6 +408,7 @@ class RefineTrainer:
         if self.rank != 0:
             return
         info = {"steps": self.step_index, "perceptual": self.perceptual is not None,
+                "body_model": self.dataset.parts[0].conditioning,
                 "weights": f"running average (ema_half_life {self.train.ema_half_life:g} images, "
                            f"ramp-up {self.train.ema_rampup})",
                 "perceptual_message": self.perceptual_message, "metrics": metrics or {},

@@ -1,0 +1,162 @@
+"""A THUman2.0-layout folder through every command, on a fake release: synthetic subjects posed by a
+synthetic SMPL-X model (the box man of ``tests/body/test_smpl_backend.py``, in the official file layout),
+written as ``THuman2.0_Release/NNNN/NNNN.obj`` + ``material0.mtl`` + ``material0.jpeg`` with their fits in
+``THuman2.0_smplx/NNNN/smplx_param.pkl`` (scan = SMPLX(fit) * scale + translation), and a split file.
+``refu-train initial|refine|fusion`` run a few steps with ``--preset test`` and ``refu-eval`` writes its
+table; the checkpoints say they were conditioned on SMPL-X."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import pickle
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+pytest.importorskip("smplx", reason="SMPL-X fits need the smplx package (pip install 'refu[smpl]')")
+
+from refu.data.dataset import RefuDataset, SampleConfig  # noqa: E402
+from refu.data.scans import list_scan_folder  # noqa: E402
+from refu.data.thuman import ScanOptions, read_split_file, write_split_file  # noqa: E402
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+IDS = ("0000", "0001", "0002")
+
+
+def _box_man(backend: str) -> dict:
+    path = Path(__file__).parents[1] / "body" / "test_smpl_backend.py"
+    spec = importlib.util.spec_from_file_location("smpl_box_man", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.box_man(backend)
+
+
+def _fit(k: int) -> dict:
+    rng = np.random.default_rng(k)
+    pose = np.zeros(63)
+    pose[[47, 50]] = (-1.1, 1.1)  # shoulders (joints 16, 17) about z: arms down, inside the box
+    pose += rng.normal(scale=0.05, size=63)
+    return {"betas": rng.normal(scale=0.3, size=(1, 10)), "global_orient": rng.normal(scale=0.05, size=(1, 3)),
+            "body_pose": pose[None], "transl": np.array([[0.02 * k, 0.9, -0.01]]), "scale": np.array([1.0 + 0.05 * k]),
+            "translation": np.array([0.0, 0.05, 0.0])}
+
+
+def make_fake_thuman(root: Path) -> dict[str, Path]:
+    """The fake release under ``root``; returns its folders and files."""
+    from refu.body.smpl_backend import SMPLBody
+    from refu.body.smpl_params import smpl_file_from_mapping
+
+    models = root / "models"
+    (models / "smplx").mkdir(parents=True)
+    np.savez_compressed(models / "smplx" / "SMPLX_NEUTRAL.npz", **_box_man("smplx"))
+    body = SMPLBody("smplx", model_dir=models)
+    scans, fits = root / "THuman2.0_Release", root / "THuman2.0_smplx"
+    texture = np.zeros((16, 16, 3), np.uint8)
+    texture[:, :8], texture[:, 8:] = (40, 60, 200), (200, 180, 40)  # BGR
+    for k, sid in enumerate(IDS):
+        fit = _fit(k)
+        (fits / sid).mkdir(parents=True)
+        (fits / sid / "smplx_param.pkl").write_bytes(pickle.dumps(fit))
+        raw = smpl_file_from_mapping({n: v for n, v in fit.items() if n not in ("scale", "translation")})
+        posed = body.pose(raw.to_params(body).with_normalisation(None))
+        used = np.unique(posed.faces)
+        vertices = posed.vertices[used] * fit["scale"][0] + fit["translation"]
+        faces = np.searchsorted(used, posed.faces) + 1
+        uv = (vertices[:, :2] - vertices[:, :2].min(0)) / np.ptp(vertices[:, :2], axis=0)
+        lines = ["mtllib material0.mtl", "usemtl material0"] + [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices]
+        lines += [f"vt {u:.5f} {v:.5f}" for u, v in uv] + ["f " + " ".join(f"{i}/{i}" for i in f) for f in faces]
+        (scans / sid).mkdir(parents=True)
+        (scans / sid / f"{sid}.obj").write_text("\n".join(lines) + "\n")
+        (scans / sid / "material0.mtl").write_text("newmtl material0\nKd 1 1 1\nmap_Kd material0.jpeg\n")
+        cv2.imwrite(str(scans / sid / "material0.jpeg"), texture)
+    split = root / "split.json"
+    split.write_text(json.dumps({"train": list(IDS[:2]), "test": [IDS[2]]}))
+    return {"scans": scans, "fits": fits, "models": models, "split": split}
+
+
+@pytest.fixture(scope="module")
+def thuman(tmp_path_factory):
+    return make_fake_thuman(tmp_path_factory.mktemp("thuman"))
+
+
+def test_split_files_json_index_and_txt_folders(tmp_path):
+    (tmp_path / "a.json").write_text(json.dumps({"splits": {"train": ["1", 2], "test": ["3"]}}))
+    assert read_split_file(tmp_path / "a.json") == {"train": ("1", "2"), "test": ("3",)}
+    (tmp_path / "lists").mkdir()
+    (tmp_path / "lists" / "train.txt").write_text("0001\n0002\n\n# note\n")
+    (tmp_path / "lists" / "test.txt").write_text("0003\n")
+    assert read_split_file(tmp_path / "lists") == {"test": ("0003",), "train": ("0001", "0002")}
+    (tmp_path / "bad.json").write_text(json.dumps({"train": ["1"], "test": ["1"]}))
+    with pytest.raises(ValueError, match="'1' is in splits 'train' and 'test'"):
+        read_split_file(tmp_path / "bad.json")
+    splits = write_split_file(tmp_path / "s.json", [f"{i:04d}" for i in range(10)], test=3, seed=1)
+    assert len(splits["test"]) == 3 and set(splits["train"]).isdisjoint(splits["test"])
+    assert read_split_file(tmp_path / "s.json") == splits
+
+
+def test_a_thuman_folder_gets_splits_from_a_list_file_or_an_index(thuman, tmp_path):
+    with pytest.raises(ValueError, match="split file"):
+        RefuDataset(thuman["scans"], split="train", config=SampleConfig.test())
+    options = ScanOptions(split_file=thuman["split"], smpl_dir=thuman["models"])
+    dataset = RefuDataset(thuman["scans"], split="train", config=SampleConfig.test(), scans=options)
+    assert [s.id for s in dataset.subjects] == list(IDS[:2]) and dataset.conditioning == "smplx (neutral)"
+    sample = dataset[0]
+    assert sample.body_volume.sum() > 50 and sample.mask.sum() > 50
+    # The fake scans are their fits' surfaces: posed with the SMPL-X model, the fit lands on the scan.
+    from scipy.spatial import cKDTree
+
+    entry = dataset._subject(1)
+    body_vertices, _ = dataset._posed_body(entry)
+    assert cKDTree(body_vertices).query(entry.scan.mesh.vertices)[0].max() < 1e-4
+    (thuman["scans"] / "index.json").write_text(thuman["split"].read_text().replace("{", '{"splits": {', 1) + "}")
+    try:
+        listing = list_scan_folder(thuman["scans"])
+        assert listing.layout == "thuman2" and listing.splits["test"] == (IDS[2],)
+        assert len(RefuDataset(thuman["scans"], split="test", config=SampleConfig.test(),
+                               scans=ScanOptions(smpl_dir=thuman["models"]))) == 1
+    finally:
+        (thuman["scans"] / "index.json").unlink()
+
+
+def test_train_every_stage_and_evaluate_on_the_thuman_folder(thuman, tmp_path):
+    from refu.checkpoint import load_checkpoint
+    from refu.scripts.eval import main as evaluate
+    from refu.scripts.train import main as train
+
+    common = ["--data", str(thuman["scans"]), "--splits", str(thuman["split"]), "--smpl-dir", str(thuman["models"]),
+              "--preset", "test", "--checkpoint-every", "1", "--log-every", "1", "--preview-every", "0"]
+    runs = tmp_path / "runs"
+    assert train(["initial", "--out", str(runs / "i"), "--steps", "2", "--workers", "0"] + common) == 0
+    assert train(["refine", "--out", str(runs / "r"), "--steps", "1", "--views-per-subject", "1", "--from",
+                  str(runs / "i" / "initial.safetensors")] + common) == 0
+    assert train(["fusion", "--out", str(runs / "f"), "--steps", "1", "--workers", "0", "--from",
+                  str(runs / "r" / "refine.safetensors")] + common) == 0
+    ckpt = load_checkpoint(runs / "f" / "fusion.safetensors")
+    assert {s: ckpt.stages[s].info["body_model"] for s in ("initial", "refine", "fusion")} == dict.fromkeys(
+        ("initial", "refine", "fusion"), "smplx (neutral)")
+    out = tmp_path / "eval"
+    assert evaluate(["--ckpt", str(runs / "f" / "fusion.safetensors"), "--data", str(thuman["scans"]), "--splits",
+                     str(thuman["split"]), "--smpl-dir", str(thuman["models"]), "--views", "1", "--resolution",
+                     "32", "--out", str(out)]) == 0
+    summary = (out / "summary.md").read_text()
+    assert "1 subjects x 1 views" in summary and "| fused |" in summary
+
+
+def test_eval_refuses_bodies_of_another_model_than_the_checkpoints(thuman, tmp_path, capsys):
+    import dataclasses
+
+    from refu.checkpoint import StageState, save_checkpoint
+    from refu.configs import preset
+    from refu.fields import ImplicitField
+    from refu.scripts.eval import main as evaluate
+
+    p = preset("test")
+    net = ImplicitField(p.field_config("initial"))  # untrained, recorded before body models were: Anny
+    anny = save_checkpoint(tmp_path / "anny.safetensors", meta={"preset": p.name, "preset_config": dataclasses.asdict(p)},
+                           stages={"initial": StageState.from_module(net, config=net.config, info={"steps": 0})})
+    assert evaluate(["--ckpt", str(anny), "--data", str(thuman["scans"]), "--splits",
+                     str(thuman["split"]), "--smpl-dir", str(thuman["models"]), "--out", str(tmp_path)]) == 2
+    assert "trained on anny bodies, but this evaluation poses smplx (neutral)" in capsys.readouterr().err

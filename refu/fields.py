@@ -360,7 +360,7 @@ class ImplicitField(nn.Module):
         Args:
             condition: from :meth:`encode` (same stage as this field).
             points: ``(B, N, 3)`` world points (box [-1, 1]^3; outside it the features repeat the border),
-                on the condition's device; cast to its dtype.
+                on the condition's device; cast to its dtype (float32 at least).
             stack: which hourglass stack's features to use (-1, the last, for inference).
 
         Returns :class:`FieldOutputs` ``(B, N, ...)``. The MLP sees at most ``config.chunk`` points per
@@ -379,7 +379,8 @@ class ImplicitField(nn.Module):
         if points.device != condition.device:  # named here, not deep inside grid_sample
             raise ValueError(f"points are on {points.device}, the condition on {condition.device}; make them "
                              f"there (device=condition.device)")
-        points = points.to(condition.dtype)
+        # Half-precision features (autocast) keep float32 points: bf16 would put them ~1 % of the box off.
+        points = points.to(torch.promote_types(condition.dtype, torch.float32))
         N = points.shape[1]
         step = max(1, self.config.chunk // B)
         parts = [self._query_chunk(condition, points[:, s:s + step], stack) for s in range(0, max(N, 1), step)]

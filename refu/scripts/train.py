@@ -37,8 +37,16 @@ def _add_common(q: argparse.ArgumentParser, stage: str) -> None:
     q.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
     q.add_argument("--seed", type=int, default=0)
     if stage != "refine":  # the refiner reads its cached inputs in the training process
-        q.add_argument("--workers", type=int, default=0, help="data-loader worker processes per rank (default: 0)")
+        q.add_argument("--workers", type=int, default=None,
+                       help="data-loader worker processes per rank (default: sized to the cores: cores / ranks - 1 "
+                            "on CUDA, a quarter of them, at most 2, on the CPU)")
+        q.add_argument("--cache-subjects", type=int, default=None, metavar="N",
+                       help="subjects each data process keeps loaded (default: what half the free memory holds)")
     q.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 ... (default: cpu)")
+    q.add_argument("--amp", choices=("off", "bf16", "fp16"), default="off",
+                   help="mixed precision on CUDA: bf16 autocast, or fp16 with loss scaling (default: off; ignored "
+                        "on the CPU)")
+    q.add_argument("--tf32", action="store_true", help="TF32 tensor cores for float32 maths on CUDA")
     q.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints (default: 200)")
     q.add_argument("--log-every", type=int, default=10, help="steps between rows of log.csv")
 
@@ -136,8 +144,8 @@ def _check_run_folder(args: argparse.Namespace, name: str) -> str | None:
                 "(nothing is overwritten)")
     if args.resume and not (args.out / name).exists():
         return f"--resume, but {args.out} holds no run to continue"
-    for key in ("steps", "checkpoint_every", "log_every"):
-        value = getattr(args, key)
+    for key in ("steps", "checkpoint_every", "log_every", "cache_subjects"):
+        value = getattr(args, key, None)
         if value is not None and value < 1:
             return f"--{key.replace('_', '-')} must be at least 1"
     if args.init_from is not None and not args.init_from.is_file():
@@ -153,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     from refu.configs import preset
     from refu.data.thuman import scan_options_from
     from refu.training.field import FieldRunConfig, checkpoint_name, train_field
+    from refu.training.precision import PrecisionConfig
 
     if problem := _check_run_folder(args, checkpoint_name(args.stage)):
         return _fail(problem)
@@ -164,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
                          volume_loss=not args.no_volume_loss, seed=args.seed, workers=args.workers,
                          checkpoint_every=args.checkpoint_every, preview_every=args.preview_every,
                          log_every=args.log_every, device=args.device, stage=args.stage, init_from=args.init_from,
-                         scans=scan_options_from(args))
+                         scans=scan_options_from(args), cache_subjects=args.cache_subjects,
+                         precision=PrecisionConfig(amp=args.amp, tf32=args.tf32))
     try:
         path = train_field(run, resume=args.resume)
     except (FileNotFoundError, ValueError, CheckpointError, ImportError) as err:
@@ -194,6 +204,7 @@ def _train_refine(args: argparse.Namespace) -> int:
     from refu.configs import preset
     from refu.nets.vgg import WeightsFileError
     from refu.data.thuman import scan_options_from
+    from refu.training.precision import PrecisionConfig
     from refu.training.refine import RefineRunConfig, train_refine
 
     if args.init_from is None:
@@ -211,7 +222,8 @@ def _train_refine(args: argparse.Namespace) -> int:
                           steps=args.steps, views_per_subject=args.views_per_subject, vgg_weights=args.vgg_weights,
                           seed=args.seed,
                           checkpoint_every=args.checkpoint_every, preview_every=args.preview_every,
-                          log_every=args.log_every, device=args.device, scans=scan_options_from(args))
+                          log_every=args.log_every, device=args.device, scans=scan_options_from(args),
+                          precision=PrecisionConfig(amp=args.amp, tf32=args.tf32))
     try:
         path = train_refine(run, resume=args.resume)
     except (FileNotFoundError, ValueError, CheckpointError, WeightsFileError, ImportError) as err:

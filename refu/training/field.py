@@ -38,6 +38,8 @@ from refu.data.thuman import ScanOptions
 from refu.fields import ImplicitField, Stage
 from refu.rendering.volume import render_image, render_rays
 from refu.training import distributed as dist_utils
+from refu.training import loader
+from refu.training.precision import MixedPrecision, PrecisionConfig
 from refu.training.loop import run_training
 from refu.training.losses import TERMS, initial_losses
 
@@ -67,8 +69,8 @@ class FieldRunConfig:
     """False trains with 3D supervision only (the paper's PaMIR-like baseline)."""
     seed: int = 0
     """Seeds the weights, the data order and every sample."""
-    workers: int = 0
-    """DataLoader worker processes per rank."""
+    workers: int | None = 0
+    """DataLoader worker processes per rank (None: sized to the cores, ``refu.training.loader.default_workers``)."""
     checkpoint_every: int = 200
     """Steps between checkpoints (and at the end)."""
     preview_every: int = 500
@@ -83,14 +85,17 @@ class FieldRunConfig:
     """Restrict the source views to these yaws (None: any of 360, as the paper); for overfit checks."""
     stage: Stage = "initial"
     """Which field to train."""
-    cache_subjects: int = 64
+    cache_subjects: int | None = 64
     """Subjects (mesh, Embree scene, posed body) each data process keeps loaded; below the number of
-    training subjects, random order reloads one almost every step (seconds each)."""
+    training subjects, random order reloads one almost every step (seconds each). None: as many as half the
+    available memory holds (``refu.training.loader.cache_subjects``)."""
     init_from: Path | None = None
     """A checkpoint of the same preset: its stages are carried into this run's checkpoint, and a fusion
     run starts from its initial stage's encoders (see the module docstring)."""
     scans: ScanOptions = ScanOptions()
     """How ``data`` is read: layout, split file, SMPL-X fits and model files (THUman2.0)."""
+    precision: PrecisionConfig = PrecisionConfig()
+    """Mixed precision / TF32 on CUDA (``refu.training.precision``; ignored with a note on the CPU)."""
 
 
 class FieldTrainer:
@@ -109,6 +114,7 @@ class FieldTrainer:
         self.total_steps = int(run.steps or self.train.iterations)
         torch.manual_seed(run.seed)  # same initial weights on every rank
         self.field = ImplicitField(preset.field_config(run.stage)).to(self.device)
+        self.precision = MixedPrecision.for_device(run.precision, self.device)
         self.carried = self._carried_stages()
         self.initialised_from: tuple[int, int] | None = None  # (tensors copied, tensors in all) from init_from
         if run.stage == "fusion" and "initial" in self.carried and not resume:
@@ -122,8 +128,11 @@ class FieldTrainer:
         # Many views per subject make an epoch long, so a DataLoader (and its workers) lives for many steps
         # even on a handful of subjects; every index still draws its own source yaw and samples.
         self.dataset = RefuDataset(run.data, split="train", config=sample_config, seed=run.seed,
-                                   views_per_subject=VIEWS_PER_SUBJECT, cache_size=run.cache_subjects,
+                                   views_per_subject=VIEWS_PER_SUBJECT, cache_size=run.cache_subjects or 1,
                                    scans=run.scans)
+        self.workers = loader.default_workers(self.device, world=self.world) if run.workers is None else run.workers
+        if run.cache_subjects is None:  # before any worker copies the dataset
+            self.dataset.cache_size = loader.cache_subjects(self.dataset, workers=self.workers)
         self.step_index = 0
         self.epoch = 0
         self.offset = 0  # batches of the current epoch already consumed
@@ -149,9 +158,7 @@ class FieldTrainer:
                 batches = self._epoch_order(self.epoch)[self.offset:]
                 mine = [b[self.rank::self.world] for b in batches]
                 self.dataset.set_epoch(self.epoch)
-                loader = torch.utils.data.DataLoader(self.dataset, batch_sampler=mine, collate_fn=collate,
-                                                     num_workers=self.run.workers)
-                self._batches = iter(loader)
+                self._batches = iter(loader.make_loader(self.dataset, mine, workers=self.workers, device=self.device))
             try:
                 batch = next(self._batches)
             except StopIteration:
@@ -195,26 +202,28 @@ class FieldTrainer:
         for group in self.optimizer.param_groups:
             group["lr"] = self.train.lr_at(self.step_index, self.total_steps) if lr is None else lr
         self.field.train()
-        condition = self._encode(batch)
-        terms_per_stack = []
-        for stack in range(condition.num_stacks):
-            occ = self.field.query(condition, batch.occ_points, stack=stack)
-            col = self.field.query(condition, batch.color_points, stack=stack)
-            last = stack == condition.num_stacks - 1
-            rendered = None
-            if last and self.weights["volume"] + self.weights["volume_composited"] > 0:
-                rays = render_rays(self.field.query_fn(condition, stack=stack), batch.ray_origins,
-                                   batch.ray_directions, batch.ray_near, batch.ray_far,
-                                   config=self.run.preset.renderer, generator=self.render_generator,
-                                   values=("rgb", "rgb_composited"))
-                rendered = dict(rays.values)
-            terms_per_stack.append(initial_losses(occ, batch.occ_alpha, col, batch.color_rgb, rendered,
-                                                  batch.ray_rgb, self.weights))
-        loss = sum(t["total"] for t in terms_per_stack)
+        with self.precision.autocast():
+            condition = self._encode(batch)
+            terms_per_stack = []
+            for stack in range(condition.num_stacks):
+                occ = self.field.query(condition, batch.occ_points, stack=stack)
+                col = self.field.query(condition, batch.color_points, stack=stack)
+                last = stack == condition.num_stacks - 1
+                rendered = None
+                if last and self.weights["volume"] + self.weights["volume_composited"] > 0:
+                    rays = render_rays(self.field.query_fn(condition, stack=stack), batch.ray_origins,
+                                       batch.ray_directions, batch.ray_near, batch.ray_far,
+                                       config=self.run.preset.renderer, generator=self.render_generator,
+                                       values=("rgb", "rgb_composited"))
+                    rendered = dict(rays.values)
+                terms_per_stack.append(initial_losses(occ, batch.occ_alpha, col, batch.color_rgb, rendered,
+                                                      batch.ray_rgb, self.weights))
+            loss = sum(t["total"] for t in terms_per_stack)
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        self.precision.backward(loss)  # scaled under fp16
         dist_utils.average_gradients(self.field)
-        self.optimizer.step()
+        self.precision.step(self.optimizer)
+        self.precision.update()
         self.step_index += 1
         last_terms = terms_per_stack[-1]
         return {k: float(v.detach()) for k, v in last_terms.items()}
@@ -231,7 +240,7 @@ class FieldTrainer:
         if self.rank != 0:
             return
         info = {"steps": self.step_index, "volume_loss": self.run.volume_loss, "metrics": metrics or {},
-                "body_model": self.dataset.conditioning,
+                "body_model": self.dataset.conditioning, "precision": self.precision.describe(),
                 "init_from": None if self.run.init_from is None else str(self.run.init_from)}
         meta = {"preset": self.run.preset.name, "preset_config": dataclasses.asdict(self.run.preset),
                 "provenance": provenance(data=str(self.run.data), metrics=metrics or {},
@@ -282,6 +291,11 @@ def train_field(run: FieldRunConfig, *, resume: bool = False, progress: bool = T
     """Train (or continue) the run's field stage; returns the checkpoint path."""
     dist_utils.init_if_launched()
     trainer = FieldTrainer(run, resume=resume)
+    if trainer.rank == 0 and progress:
+        for note in trainer.precision.notes:
+            print(f"refu-train {run.stage}: {note}", flush=True)
+        print(f"refu-train {run.stage}: {trainer.workers} data workers, {trainer.dataset.cache_size} subjects cached "
+              f"per data process, {trainer.precision.describe()}, bodies: {trainer.dataset.conditioning}", flush=True)
     return run_training(trainer, out=run.out, resume=resume, progress=progress, desc=run.stage, log_fields=LOG_FIELDS,
                         postfix=("total", "occupancy", "volume"), log_every=run.log_every, preview_every=run.preview_every,
                         checkpoint_every=run.checkpoint_every)

@@ -63,6 +63,7 @@ from refu.refine.generator import RefineGenerator
 from refu.refine.warp import render_back_view
 from refu.training import distributed as dist_utils
 from refu.training.loop import run_training
+from refu.training.precision import MixedPrecision, PrecisionConfig
 from refu.training.refine_losses import (discriminator_adv_loss, generator_adv_loss, generator_total, masked_l1,
                                          perceptual_loss_from, r1_penalty)
 
@@ -107,6 +108,8 @@ class RefineRunConfig:
     scans: ScanOptions = ScanOptions()
     """How ``data`` is read (layout, split file, SMPL-X fits and files); ``extra_data`` keeps only the SMPL-X
     files and gender."""
+    precision: PrecisionConfig = PrecisionConfig()
+    """Mixed precision / TF32 on CUDA (``refu.training.precision``; R1 stays float32)."""
 
 
 # ------------------------------------------------------------------------------------------ inputs
@@ -241,6 +244,7 @@ class RefineTrainer:
         self.generator = RefineGenerator(preset.refine).to(self.device)
         self.discriminator = Discriminator(preset.refine.discriminator).to(self.device)
         self.generator_ema = copy.deepcopy(self.generator).eval().requires_grad_(False)
+        self.precision = MixedPrecision.for_device(run.precision, self.device)
         lr_g, betas_g = self.train.adam("generator")
         lr_d, betas_d = self.train.adam("discriminator")
         self.opt_g = torch.optim.Adam(self.generator.parameters(), lr=lr_g, betas=betas_g)
@@ -352,32 +356,35 @@ class RefineTrainer:
         real = self._composite(target, mask)
         self.generator.train()
         self.discriminator.train()
-        # Discriminator: softplus(D(fake)) + softplus(-D(real)) (+ lazy R1 on the real images).
-        with torch.no_grad():
-            fake = self.refine(batch, mask, generator=self.noise)
-        d_adv = discriminator_adv_loss(self.discriminator(real, coarse),
-                                       self.discriminator(self._composite(fake, mask), coarse))
+        # Discriminator: softplus(D(fake)) + softplus(-D(real)) (+ lazy R1 on the real images, in float32).
+        with self.precision.autocast():
+            with torch.no_grad():
+                fake = self.refine(batch, mask, generator=self.noise)
+            d_adv = discriminator_adv_loss(self.discriminator(real, coarse),
+                                           self.discriminator(self._composite(fake, mask), coarse))
         d_loss, r1 = d_adv, None
         if self.weights.r1_due(self.step_index):
             real_r1 = real.detach().requires_grad_(True)
             r1 = r1_penalty(self.discriminator(real_r1, coarse), real_r1)
             d_loss = d_loss + self.weights.r1_scale * r1
         self.opt_d.zero_grad(set_to_none=True)
-        d_loss.backward()
+        self.precision.backward(d_loss)
         dist_utils.average_gradients(self.discriminator)
-        self.opt_d.step()
+        self.precision.step(self.opt_d)
         # Generator: eq. 11.
         self.discriminator.requires_grad_(False)
-        fake = self.refine(batch, mask, generator=self.noise)
-        adv = generator_adv_loss(self.discriminator(self._composite(fake, mask), coarse))
-        vgg = None if self.perceptual is None else self.perceptual(fake, target, mask)
-        terms = generator_total(l1=masked_l1(fake, target, mask), adv=adv, vgg=vgg, weights=self.weights,
-                                adv_weight=self.weights.adv_at(self.step_index))
+        with self.precision.autocast():
+            fake = self.refine(batch, mask, generator=self.noise)
+            adv = generator_adv_loss(self.discriminator(self._composite(fake, mask), coarse))
+            vgg = None if self.perceptual is None else self.perceptual(fake, target, mask)
+            terms = generator_total(l1=masked_l1(fake, target, mask), adv=adv, vgg=vgg, weights=self.weights,
+                                    adv_weight=self.weights.adv_at(self.step_index))
         self.opt_g.zero_grad(set_to_none=True)
-        terms["total"].backward()
+        self.precision.backward(terms["total"])
         self.discriminator.requires_grad_(True)
         dist_utils.average_gradients(self.generator)
-        self.opt_g.step()
+        self.precision.step(self.opt_g)
+        self.precision.update()
         self.step_index += 1
         self._update_ema()
         out = {"g_total": terms["total"], "l1": terms["l1"], "adv": terms["adv"], "d_adv": d_adv}
@@ -408,7 +415,7 @@ class RefineTrainer:
         if self.rank != 0:
             return
         info = {"steps": self.step_index, "perceptual": self.perceptual is not None,
-                "body_model": self.dataset.parts[0].conditioning,
+                "body_model": self.dataset.parts[0].conditioning, "precision": self.precision.describe(),
                 "weights": f"running average (ema_half_life {self.train.ema_half_life:g} images, "
                            f"ramp-up {self.train.ema_rampup})",
                 "perceptual_message": self.perceptual_message, "metrics": metrics or {},
@@ -463,6 +470,8 @@ def train_refine(run: RefineRunConfig, *, resume: bool = False, progress: bool =
     trainer = RefineTrainer(run, resume=resume, progress=progress)
     if trainer.rank == 0:
         print(f"refu-train refine: {trainer.perceptual_message}", flush=True)
+        for note in trainer.precision.notes:
+            print(f"refu-train refine: {note}", flush=True)
     return run_training(trainer, out=run.out, resume=resume, progress=progress, desc="refine", log_fields=LOG_FIELDS,
                         postfix=("l1", "adv", "d_adv"), log_every=run.log_every, preview_every=run.preview_every,
                         checkpoint_every=run.checkpoint_every)

@@ -5,8 +5,8 @@ against the number of worker processes, in one run; and how many workers one GPU
                                       [--splits FILE --smpl-dir DIR]   # a THUman2.0 folder
 
 DIR is a refu-synth folder (``refu-synth --out DIR --subjects 4``) or a THUman2.0 folder. For each worker
-count the loader runs the field trainers' batches (initial stage, paper sample config: three 512^2
-renders, 5000 + 5000 points, 1000 rays, a 128^3 body volume), first one warm-up batch per subject and
+count the loader runs the field trainers' batches (paper sample config of ``--stage``: two 512^2 renders
+for the initial stage, three for fusion, 5000 + 5000 points, 1000 rays, a 128^3 body volume), first one warm-up batch per subject and
 worker (each process loads and caches every subject, as a long run does), then ``--samples`` timed
 samples in random order. It prints samples/s, the per-sample cost of one process by part, and from that
 cost the workers that keep one GPU step of batch 3 fed for steps of 0.2 to 0.5 s (the range we expect
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
 import time
 from pathlib import Path
@@ -36,7 +37,7 @@ STEP_SECONDS = (0.2, 0.3, 0.5)
 
 def dataset_for(args) -> RefuDataset:
     scans = ScanOptions(split_file=args.splits, smpl_dir=args.smpl_dir)
-    config = preset("paper").sample_config("initial")
+    config = preset("paper").sample_config(args.stage)
     probe = RefuDataset(args.data, split=args.split, config=config, scans=scans)
     return RefuDataset(args.data, split=args.split, config=config, seed=0, views_per_subject=VIEWS,
                        cache_size=len(probe.subjects), scans=scans)
@@ -82,14 +83,17 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=48, help="timed samples per worker count (default 48)")
     parser.add_argument("--batch", type=int, default=3, help="samples per batch (paper: 3)")
     parser.add_argument("--parts-samples", type=int, default=12, help="samples timed by part in process")
+    parser.add_argument("--stage", choices=("initial", "fusion"), default="initial",
+                        help="initial: source and ray views; fusion: also the back view (3 renders)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     dataset = dataset_for(args)
     cfg = dataset.config
-    print(f"paper preset, initial stage: {cfg.image_size}^2 views, {cfg.n_occupancy} + {cfg.n_color} points, "
+    print(f"paper preset, {args.stage} stage: {cfg.image_size}^2 views, {cfg.n_occupancy} + {cfg.n_color} points, "
           f"{cfg.n_rays} rays, {cfg.body_resolution}^3 body volume; {len(dataset.subjects)} subjects of {args.data}; "
           f"{available_cores()} cores here, torch threads 1 per process")
     warm, parts, cold = per_sample_parts(dataset, args.parts_samples)
+    print(f"load average {os.getloadavg()[0]:.1f} (other processes share these cores)")
     print(f"one process: {1 / warm:.2f} samples/s warm ({1000 * warm:.0f} ms per sample, median of "
           f"{args.parts_samples}); a subject's first load {cold:.2f} s")
     for k, v in parts.items():

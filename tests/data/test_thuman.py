@@ -121,6 +121,19 @@ def test_a_thuman_folder_gets_splits_from_a_list_file_or_an_index(thuman, tmp_pa
         (thuman["scans"] / "index.json").unlink()
 
 
+def test_refu_data_lists_the_folder_and_writes_a_split(thuman, tmp_path, capsys):
+    from refu.scripts.data import main
+
+    assert main(["list", "--data", str(thuman["scans"]), "--splits", str(thuman["split"]), "--smpl-dir",
+                 str(thuman["models"])]) == 0
+    out = capsys.readouterr().out
+    assert "thuman2 layout" in out and "3 subjects, 3 with body fits; bodies posed by: smplx (neutral)" in out
+    assert "split test: 1 listed, 1 found here" in out
+    assert main(["split", "--data", str(thuman["scans"]), "--out", str(tmp_path / "s.json"), "--test", "1"]) == 0
+    assert len(read_split_file(tmp_path / "s.json")["train"]) == 2
+    assert main(["split", "--data", str(thuman["scans"]), "--out", str(tmp_path / "s.json")]) == 2
+
+
 def test_train_every_stage_and_evaluate_on_the_thuman_folder(thuman, tmp_path):
     from refu.checkpoint import load_checkpoint
     from refu.scripts.eval import main as evaluate

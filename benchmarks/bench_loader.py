@@ -3,6 +3,7 @@ against the number of worker processes, in one run; and how many workers one GPU
 
     python benchmarks/bench_loader.py --data DIR [--workers 0,2] [--samples 48] [--batch 3]
                                       [--splits FILE --smpl-dir DIR]   # a THUman2.0 folder
+                                      [--stage fusion] [--view-cache VIEWS]  # 3 renders; pre-rendered views
 
 DIR is a refu-synth folder (``refu-synth --out DIR --subjects 4``) or a THUman2.0 folder. For each worker
 count the loader runs the field trainers' batches (paper sample config of ``--stage``: two 512^2 renders
@@ -36,7 +37,7 @@ STEP_SECONDS = (0.2, 0.3, 0.5)
 
 
 def dataset_for(args) -> RefuDataset:
-    scans = ScanOptions(split_file=args.splits, smpl_dir=args.smpl_dir)
+    scans = ScanOptions(split_file=args.splits, smpl_dir=args.smpl_dir, view_cache=args.view_cache)
     config = preset("paper").sample_config(args.stage)
     probe = RefuDataset(args.data, split=args.split, config=config, scans=scans)
     return RefuDataset(args.data, split=args.split, config=config, seed=0, views_per_subject=VIEWS,
@@ -79,6 +80,8 @@ def main() -> None:
     parser.add_argument("--split", default="train")
     parser.add_argument("--splits", type=Path, default=None, help="split file (THUman2.0 folders)")
     parser.add_argument("--smpl-dir", type=Path, default=None, help="SMPL-X model files (THUman2.0 fits)")
+    parser.add_argument("--view-cache", type=Path, default=None,
+                        help="pre-rendered views (refu-data prerender --preset paper): source/back views read from disk")
     parser.add_argument("--workers", default="0,2", help="comma-separated worker counts (default 0,2)")
     parser.add_argument("--samples", type=int, default=48, help="timed samples per worker count (default 48)")
     parser.add_argument("--batch", type=int, default=3, help="samples per batch (paper: 3)")
@@ -90,7 +93,8 @@ def main() -> None:
     dataset = dataset_for(args)
     cfg = dataset.config
     print(f"paper preset, {args.stage} stage: {cfg.image_size}^2 views, {cfg.n_occupancy} + {cfg.n_color} points, "
-          f"{cfg.n_rays} rays, {cfg.body_resolution}^3 body volume; {len(dataset.subjects)} subjects of {args.data}; "
+          f"{cfg.n_rays} rays, {cfg.body_resolution}^3 body volume; {len(dataset.subjects)} subjects of {args.data}"
+          f"{'' if args.view_cache is None else ', source/back views pre-rendered'}; "
           f"{available_cores()} cores here, torch threads 1 per process")
     warm, parts, cold = per_sample_parts(dataset, args.parts_samples)
     print(f"load average {os.getloadavg()[0]:.1f} (other processes share these cores)")

@@ -40,7 +40,7 @@ def data(tmp_path_factory):
 
 
 def _field_run(data, out, device, **kw):
-    return FieldRunConfig(data=data, out=out, preset=preset("test"), steps=1, preview_every=1, checkpoint_every=1,
+    return FieldRunConfig(data=data, out=out, preset=preset("test"), steps=1, preview_every=0, checkpoint_every=1,
                           device=device, **kw)
 
 

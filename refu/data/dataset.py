@@ -49,6 +49,7 @@ from refu.data.render import MeshRenderer
 from refu.data.scans import ScanInfo, ScanSubject, list_scan_folder, load_scan
 from refu.data.thuman import ScanOptions, body_params, conditioning
 from refu.data.thuman import body_model_factory as factory_for_subjects
+from refu.data.views import ViewCache
 
 Stage = Literal["initial", "refine", "fusion"]
 _STAGES = ("initial", "refine", "fusion")
@@ -359,6 +360,9 @@ class RefuDataset(torch.utils.data.Dataset):
         if body_model_factory is None:
             body_model_factory = factory_for_subjects(self.subjects, scans)
         self.body_model_factory = body_model_factory
+        self.views = None if scans.view_cache is None else ViewCache.for_folder(
+            scans.view_cache, self.root, self.config.camera, self.config.background)
+        """Pre-rendered source/back views (``refu.data.views``), or None."""
         self.conditioning = conditioning(body_model_factory)
         """The body model behind V_O, as checkpoints record it: "anny", "smplx (neutral)", ..."""
         self._epoch = 0
@@ -409,10 +413,9 @@ class RefuDataset(torch.utils.data.Dataset):
         phi = float(rng.uniform(0.0, 360.0))
         ray_pitch = float(rng.uniform(*cfg.pitch_range))
         R = source_canonical_rotation(theta)
-        world = replace(cfg.camera, pitch=pitch)
         bg = cfg.background
-        source = renderer.render(world.with_yaw(theta), background=bg)
-        back = renderer.render(world.with_yaw(theta + 180.0), background=bg) if cfg.has_back else None
+        source = self._view(entry, theta, pitch)
+        back = self._view(entry, theta + 180.0, pitch) if cfg.has_back else None
         ray_world = replace(cfg.camera, yaw=theta + phi, pitch=ray_pitch)
         ray_view = renderer.render(ray_world, background=bg) if cfg.has_points else None
         clock.lap("renders")
@@ -452,6 +455,15 @@ class RefuDataset(torch.utils.data.Dataset):
             body_volume=_tensor(volume[None]), **extra)
         clock.lap("tensors")
         return sample
+
+    def _view(self, entry: _CachedSubject, yaw: float, pitch: float):
+        """The source-type view at ``yaw``, ``pitch``: pre-rendered when the view cache holds it, else rendered."""
+        if self.views is not None:
+            view = self.views.load(entry.scan.id, yaw, pitch)
+            if view is not None:
+                return view
+        return entry.renderer.render(replace(self.config.camera, pitch=pitch).with_yaw(yaw),
+                                     background=self.config.background)
 
     # ------------------------------------------------------------------------ per-process state
     def _reset_process_state(self) -> None:

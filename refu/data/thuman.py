@@ -43,6 +43,8 @@ class ScanOptions:
     """Folder of the licensed SMPL/SMPL-X model files (None: ``$REFU_SMPL_DIR``, else ~/.cache/refu/smpl)."""
     smpl_gender: Gender = "neutral"
     """Which SMPL-X model poses the fits (a fit's own ``gender`` is not read)."""
+    view_cache: Path | None = None
+    """Folder of pre-rendered source/back views (``refu.data.views``, ``refu-data prerender``); None: render."""
 
     def splits(self) -> dict[str, tuple[str, ...]] | None:
         """The split file's splits, or None when there is none."""
@@ -166,12 +168,14 @@ def add_scan_arguments(parser) -> None:
                              "~/.cache/refu/smpl)")
     parser.add_argument("--smpl-gender", choices=("neutral", "male", "female"), default="neutral",
                         help="SMPL-X model that poses the fits (default: neutral)")
+    parser.add_argument("--view-cache", type=Path, default=None, metavar="DIR",
+                        help="pre-rendered source/back views (refu-data prerender); missing views are rendered")
 
 
 def scan_options_from(args) -> ScanOptions:
     """:class:`ScanOptions` from the arguments :func:`add_scan_arguments` added."""
     return ScanOptions(layout=args.layout, split_file=args.splits, body_root=args.fits, smpl_dir=args.smpl_dir,
-                       smpl_gender=args.smpl_gender)
+                       smpl_gender=args.smpl_gender, view_cache=args.view_cache)
 
 
 def body_params(body: dict, model, *, source: str = "body parameters"):

@@ -2,11 +2,14 @@
 
     refu-data list  --data DIR [--splits FILE] [--fits DIR] [--smpl-dir DIR]
     refu-data split --data DIR --out split.json [--test 50] [--seed 0]
+    refu-data prerender --data DIR --view-cache VIEWS [--preset paper] [--workers N]
 
 ``list`` prints the detected layout and why, the subjects, the skipped sub-folders with their reasons, the
 fits folder, the splits and which body model poses the fits. ``split`` draws ``--test`` subjects (seeded)
 for the test split and puts the rest in train: THUman2.0 ships no official split, and the paper holds out
-50 of its 526 scans without naming them (``refu.data.thuman``)."""
+50 of its 526 scans without naming them (``refu.data.thuman``). ``prerender`` writes the 360 source/back
+views of every subject for a preset's camera (``refu.data.views``), which the trainers then read instead of
+rendering them."""
 
 from __future__ import annotations
 
@@ -23,6 +26,12 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("list", help="layout, subjects, skipped folders, fits, splits and body model of a folder")
     q.add_argument("--data", required=True, type=Path, help="refu-synth folder or THUman2.0 scan folder")
     add_scan_arguments(q)
+    q = sub.add_parser("prerender", help="render the 360 source/back views of every subject into --view-cache")
+    q.add_argument("--data", required=True, type=Path, help="refu-synth folder or THUman2.0 scan folder")
+    q.add_argument("--preset", choices=("paper", "demo", "test"), default="paper",
+                   help="whose camera and image size (default: paper, 512^2)")
+    q.add_argument("--workers", type=int, default=1, help="processes rendering subjects (default: 1)")
+    add_scan_arguments(q)
     q = sub.add_parser("split", help="write a seeded train/test split file by subject")
     q.add_argument("--data", required=True, type=Path, help="refu-synth folder or THUman2.0 scan folder")
     q.add_argument("--out", required=True, type=Path, help="JSON file to write ({\"train\": [...], \"test\": [...]})")
@@ -37,6 +46,20 @@ def _fail(message: str) -> int:
     return 2
 
 
+def _prerender(args, listing) -> int:
+    from refu.configs import preset
+    from refu.data.views import ViewCache, prerender
+
+    if args.view_cache is None:
+        return _fail("prerender needs --view-cache DIR (where the views go)")
+    config = preset(args.preset).sample_config("fusion")
+    cache = ViewCache.for_folder(args.view_cache, args.data, config.camera, config.background)
+    rendered = prerender(listing.subjects, cache, workers=args.workers)
+    print(f"{cache.folder}: {rendered} views rendered, {360 * len(listing.subjects) - rendered} were there; pass "
+          f"--view-cache {args.view_cache} to refu-train and refu-eval (same --preset)")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from refu.data.scans import list_scan_folder
@@ -45,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     options = scan_options_from(args)
     try:
         listing = list_scan_folder(args.data, layout=options.layout, body_root=options.body_root)
+        if args.command == "prerender":
+            return _prerender(args, listing)
         if args.command == "split":
             if args.out.exists():
                 return _fail(f"{args.out} exists; choose another --out (nothing is overwritten)")

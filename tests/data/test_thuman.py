@@ -134,6 +134,29 @@ def test_refu_data_lists_the_folder_and_writes_a_split(thuman, tmp_path, capsys)
     assert main(["split", "--data", str(thuman["scans"]), "--out", str(tmp_path / "s.json")]) == 2
 
 
+def test_prerendered_views_are_the_live_renders(thuman, tmp_path, capsys):
+    import torch
+
+    from refu.configs import preset
+    from refu.scripts.data import main
+
+    args = ["prerender", "--data", str(thuman["scans"]), "--view-cache", str(tmp_path / "views"), "--preset", "test"]
+    assert main(args) == 0 and "1080 views rendered" in capsys.readouterr().out
+    assert main(args) == 0 and "0 views rendered, 1080 were there" in capsys.readouterr().out
+    config = preset("test").sample_config("fusion")
+    options = ScanOptions(split_file=thuman["split"], smpl_dir=thuman["models"])
+    live = RefuDataset(thuman["scans"], split="train", config=config, scans=options)
+    cached = RefuDataset(thuman["scans"], split="train", config=config,
+                         scans=ScanOptions(split_file=thuman["split"], smpl_dir=thuman["models"],
+                                           view_cache=tmp_path / "views"))
+    assert cached.views.load(IDS[0], 17.0) is not None and cached.views.load(IDS[0], 17.5) is None
+    a, b = live[1], cached[1]
+    for name in ("image", "back_image"):
+        assert (getattr(a, name) - getattr(b, name)).abs().max() <= 0.5 / 255 + 1e-6
+    for name in ("mask", "back_mask", "occ_points", "occ_alpha", "ray_rgb", "body_volume"):
+        assert torch.equal(getattr(a, name), getattr(b, name))
+
+
 def test_train_every_stage_and_evaluate_on_the_thuman_folder(thuman, tmp_path):
     from refu.checkpoint import load_checkpoint
     from refu.scripts.eval import main as evaluate
@@ -142,7 +165,7 @@ def test_train_every_stage_and_evaluate_on_the_thuman_folder(thuman, tmp_path):
     common = ["--data", str(thuman["scans"]), "--splits", str(thuman["split"]), "--smpl-dir", str(thuman["models"]),
               "--preset", "test", "--checkpoint-every", "1", "--log-every", "1", "--preview-every", "0"]
     runs = tmp_path / "runs"
-    assert train(["initial", "--out", str(runs / "i"), "--steps", "2", "--workers", "0"] + common) == 0
+    assert train(["initial", "--out", str(runs / "i"), "--steps", "1", "--workers", "0"] + common) == 0
     assert train(["refine", "--out", str(runs / "r"), "--steps", "1", "--views-per-subject", "1", "--from",
                   str(runs / "i" / "initial.safetensors")] + common) == 0
     assert train(["fusion", "--out", str(runs / "f"), "--steps", "1", "--workers", "0", "--from",

@@ -5,6 +5,9 @@ tensors, or a generator on another device than its op, raises ``DeviceMismatch``
 real one: the refine and fusion steps start from the initial checkpoint trained on the stand-in device,
 recon and eval read the fusion checkpoint it ends with. Numbers must equal the CPU run's.
 
+One path still mixes devices and is marked as a strict expected failure with its reason: a
+reconstruction with an *estimated* body (Anny stays on the CPU beside the device's estimator).
+
 Put back either bug of issue 17 and this file fails: a CPU ``torch.Generator()`` in the field trainer
 (``torch.rand(..., generator=cpu, device=other)`` in the volume renderer) or CPU query points in the
 evaluation protocol (``grid_sample`` of a CPU grid on stand-in features).
@@ -100,28 +103,28 @@ def test_a_step_on_another_device_computes_what_the_cpu_computes(data, standin_r
     assert elsewhere == pytest.approx(on_cpu, rel=1e-6)
 
 
-def test_the_body_estimator_steps_on_another_device(data, tmp_path, anny_body):
-    from refu.training.body import BodyRunConfig, BodyTrainer
+@pytest.fixture(scope="module")
+def standin_body(data, tmp_path_factory):
+    """The body estimator trained one step on the stand-in device and saved."""
+    from refu.training.body import BodyRunConfig, train_body
 
     with standin_device() as dev:
-        trainer = BodyTrainer(BodyRunConfig(data=data, out=tmp_path / "body", preset="test", steps=1, device=str(dev)))
-        terms = trainer.step()
-    assert np.isfinite(terms["total"])
+        return train_body(BodyRunConfig(data=data, out=tmp_path_factory.mktemp("standin_body"), preset="test",
+                                        steps=1, device=str(dev)), progress=False)
 
 
-def test_recon_and_eval_run_on_another_device(data, standin_runs, tmp_path):
-    import cv2
+def test_the_body_estimator_steps_on_another_device(standin_body):
+    from refu.checkpoint import load_checkpoint
 
-    from refu.evaluation.protocol import EvalConfig, run_protocol
-    from refu.scripts.recon import main as recon
+    body = load_checkpoint(standin_body).stages["body"]
+    assert body.info["steps"] == 1 and all(t.device.type == "cpu" for t in body.state_dict.values())
 
-    ckpt = standin_runs["fusion"]
-    config = EvalConfig(views=1, resolution=32, n_samples=300, sheet_rows=1)
-    with standin_device() as dev:
-        table = run_protocol(ckpt, data, tmp_path / "eval", config, device=str(dev), progress=False)
-    rows = table.read_text().splitlines()
-    assert len(rows) == 1 + 3 and {r.split(",")[2] for r in rows[1:]} == {"initial", "refined", "fused"}
+
+def _framed_sample(data, tmp_path):
+    """Image and mask files of the test subject at yaw 0, and its body.json."""
     import dataclasses
+
+    import cv2
 
     from refu.data.dataset import RefuDataset
 
@@ -131,9 +134,37 @@ def test_recon_and_eval_run_on_another_device(data, standin_runs, tmp_path):
     rgb = (sample.image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
     cv2.imwrite(str(tmp_path / "person.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     cv2.imwrite(str(tmp_path / "mask.png"), (sample.mask[0].numpy() * 255).round().astype(np.uint8))
-    body = dataset.subjects[0].body_path
+    return tmp_path / "person.png", tmp_path / "mask.png", dataset.subjects[0].body_path
+
+
+@pytest.mark.xfail(strict=True, raises=DeviceMismatch,
+                   reason="known bug, outside issue 17's files: Reconstructor.body_model() keeps Anny on the CPU "
+                          "while the estimator runs on the device (refu/pipeline.py, refu/inputs/body_estimator.py "
+                          "posed_vertices); refu-recon --device cuda without --body would fail the same way")
+def test_recon_with_an_estimated_body_on_another_device(data, standin_runs, standin_body, tmp_path):
+    from refu.checkpoint import merge_checkpoints
+    from refu.scripts.recon import main as recon
+
+    ckpt = merge_checkpoints([standin_runs["fusion"], standin_body], tmp_path / "all.safetensors")
+    image, mask, _ = _framed_sample(data, tmp_path)
     with standin_device() as dev:
-        assert recon([str(tmp_path / "person.png"), "--mask", str(tmp_path / "mask.png"), "--body", str(body),
+        recon([str(image), "--mask", str(mask), "--ckpt", str(ckpt), "--out", str(tmp_path / "recon"),
+               "--resolution", "32", "--no-keypoints", "--device", str(dev)])
+
+
+def test_recon_and_eval_run_on_another_device(data, standin_runs, tmp_path):
+    from refu.evaluation.protocol import EvalConfig, run_protocol
+    from refu.scripts.recon import main as recon
+
+    ckpt = standin_runs["fusion"]
+    config = EvalConfig(views=1, resolution=32, n_samples=300, sheet_rows=1)
+    with standin_device() as dev:
+        table = run_protocol(ckpt, data, tmp_path / "eval", config, device=str(dev), progress=False)
+    rows = table.read_text().splitlines()
+    assert len(rows) == 1 + 3 and {r.split(",")[2] for r in rows[1:]} == {"initial", "refined", "fused"}
+    image, mask, body = _framed_sample(data, tmp_path)
+    with standin_device() as dev:
+        assert recon([str(image), "--mask", str(mask), "--body", str(body),
                       "--ckpt", str(ckpt), "--out", str(tmp_path / "recon"), "--resolution", "32",
                       "--device", str(dev)]) == 0
     assert (tmp_path / "recon" / "recon.json").is_file()

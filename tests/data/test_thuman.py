@@ -121,6 +121,23 @@ def test_a_thuman_folder_gets_splits_from_a_list_file_or_an_index(thuman, tmp_pa
         (thuman["scans"] / "index.json").unlink()
 
 
+def test_loader_workers_give_the_samples_the_main_process_gives(thuman):
+    import torch
+
+    from refu.training.loader import cache_subjects, make_loader, subject_bytes
+
+    options = ScanOptions(split_file=thuman["split"], smpl_dir=thuman["models"])
+    dataset = RefuDataset(thuman["scans"], split="train", config=SampleConfig.test(), scans=options,
+                          views_per_subject=4)
+    assert 10_000 < subject_bytes(dataset) < 10_000_000
+    assert cache_subjects(dataset, workers=2) == 2  # both fit in memory
+    batches = [[0, 5], [6, 1]]
+    here = list(make_loader(dataset, batches, workers=0, device="cpu"))
+    there = list(make_loader(dataset, batches, workers=2, device="cpu"))  # the SMPL-X factory travels along
+    for a, b in zip(here, there):
+        assert a.subject_id == b.subject_id and torch.equal(a.image, b.image) and torch.equal(a.occ_alpha, b.occ_alpha)
+
+
 def test_refu_data_lists_the_folder_and_writes_a_split(thuman, tmp_path, capsys):
     from refu.scripts.data import main
 

@@ -22,6 +22,10 @@ order of access or the cache. Call :meth:`RefuDataset.set_epoch` before iteratin
 epoch (with ``persistent_workers=False``, the default, so each epoch's workers copy the new epoch).
 Embree scenes and the body model cannot be pickled: they are built lazily inside each process, and
 dropped when the dataset is pickled or forked.
+
+Real scans (``scans=``, :class:`refu.data.thuman.ScanOptions`): splits from a list file, SMPL-X fits
+posed by the model their backend needs (:attr:`RefuDataset.conditioning` says which), and source/back
+views read from a pre-rendered view cache when one is given (:mod:`refu.data.views`).
 """
 
 from __future__ import annotations

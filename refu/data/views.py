@@ -8,7 +8,8 @@ of its three renders per sample (about a third of a sample's cost), the initial 
 refinement stage's cache and the evaluation their source and back views. The ray view (a random yaw in
 [0, 360)) is always rendered live, and so is any view at another pitch or a fractional yaw.
 
-Cost: ~100-200 KB of PNGs per view, i.e. ~15-30 GB for THUman2.0's 526 subjects at 512^2. Views are
+Cost: 61 KB of PNGs per 512^2 view of our synthetic subjects (textured scans compress worse), 360 views
+per subject: ~22 MB a subject, ~12 GB for 526 of them before the extra of real textures. Views are
 stored as 8-bit sRGB (what a photograph gives; 0.5/255 from the live render) and a binary mask, under
 ``root/<key>/<subject>/yaw_NNN_{rgb,mask}.png``; the key hashes the scan folder, the camera and the
 background, and ``manifest.json`` beside it says what they were, so views of another folder or camera are

@@ -7,11 +7,12 @@ against the number of worker processes, in one run; and how many workers one GPU
 
 DIR is a refu-synth folder (``refu-synth --out DIR --subjects 4``) or a THUman2.0 folder. For each worker
 count the loader runs the field trainers' batches (paper sample config of ``--stage``: two 512^2 renders
-for the initial stage, three for fusion, 5000 + 5000 points, 1000 rays, a 128^3 body volume), first one warm-up batch per subject and
-worker (each process loads and caches every subject, as a long run does), then ``--samples`` timed
-samples in random order. It prints samples/s, the per-sample cost of one process by part, and from that
-cost the workers that keep one GPU step of batch 3 fed for steps of 0.2 to 0.5 s (the range we expect
-of a paper step on one GPU; not measured here), against the workers a 16-core machine gives
+for the initial stage, three for fusion, 5000 + 5000 points, 1000 rays, a 128^3 body volume), first one
+warm-up batch per subject and worker (each process loads and caches every subject, as a long run does),
+then ``--samples`` timed samples in random order. It prints samples/s, the per-sample cost of one
+process by part, and from that cost the workers that keep one GPU step of batch 3 fed for steps of 0.2
+to 0.5 s (the range we expect of a paper step on one GPU; not measured here), against the workers a
+16-core machine gives
 (``refu.training.loader.default_workers``).
 """
 
@@ -81,7 +82,7 @@ def main() -> None:
     parser.add_argument("--splits", type=Path, default=None, help="split file (THUman2.0 folders)")
     parser.add_argument("--smpl-dir", type=Path, default=None, help="SMPL-X model files (THUman2.0 fits)")
     parser.add_argument("--view-cache", type=Path, default=None,
-                        help="pre-rendered views (refu-data prerender --preset paper): source/back views read from disk")
+                        help="pre-rendered views (refu-data prerender --preset paper) to read source/back views from")
     parser.add_argument("--workers", default="0,2", help="comma-separated worker counts (default 0,2)")
     parser.add_argument("--samples", type=int, default=48, help="timed samples per worker count (default 48)")
     parser.add_argument("--batch", type=int, default=3, help="samples per batch (paper: 3)")

@@ -10,8 +10,9 @@ reconstructions and evaluations run, while:
 * :class:`StandinTensor` reports ``device == STANDIN`` (``meta``) and wraps a CPU tensor;
 * :class:`DeviceCheck` (a ``TorchDispatchMode``) unwraps every op's arguments, raises
   :class:`DeviceMismatch` when a stand-in tensor meets a CPU tensor of one or more dimensions (0-dim
-  CPU tensors pass, as CUDA allows them, and so do CPU index tensors of ``x[idx]``), or when a real ``meta`` tensor appears (data lost), runs the
-  op on the CPU and wraps its outputs again. ``copy_`` and ``to`` may cross devices, as on a GPU;
+  CPU tensors pass, as CUDA allows them, and so do CPU index tensors of ``x[idx]``), or when a real
+  ``meta`` tensor appears (data lost), runs the op on the CPU and wraps its outputs again. ``copy_``
+  and ``to`` may cross devices, as on a GPU;
 * :class:`GeneratorCheck` (a ``TorchFunctionMode``) raises when an op's ``generator=`` is on another
   device than the op, and makes ``torch.tensor``/``as_tensor``/``asarray``/``new_tensor`` asked for
   the stand-in device on the CPU, then wraps them (they would make data-less meta tensors);

@@ -256,9 +256,10 @@ class RefineTrainer:
         config = dataclasses.replace(preset.sample_config("refine"), source_yaws=None)
         self.views_per_subject = int(run.views_per_subject or self.train.views_per_subject)
         extra = ScanOptions(smpl_dir=run.scans.smpl_dir, smpl_gender=run.scans.smpl_gender)
+        sources = [(run.data, run.scans)] + [(folder, extra) for folder in run.extra_data]
         self.dataset = ConcatViews([RefuDataset(folder, split="train", config=config, seed=run.seed,
                                                 views_per_subject=self.views_per_subject, scans=scans)
-                                    for folder, scans in [(run.data, run.scans)] + [(f, extra) for f in run.extra_data]])
+                                    for folder, scans in sources])
         self.cache = BackViewCache(run.out / "cache", len(self.dataset))
         self._check_cache_manifest()
         self.build_cache(progress=progress)

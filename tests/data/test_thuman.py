@@ -208,7 +208,8 @@ def test_eval_refuses_bodies_of_another_model_than_the_checkpoints(thuman, tmp_p
 
     p = preset("test")
     net = ImplicitField(p.field_config("initial"))  # untrained, recorded before body models were: Anny
-    anny = save_checkpoint(tmp_path / "anny.safetensors", meta={"preset": p.name, "preset_config": dataclasses.asdict(p)},
+    meta = {"preset": p.name, "preset_config": dataclasses.asdict(p)}
+    anny = save_checkpoint(tmp_path / "anny.safetensors", meta=meta,
                            stages={"initial": StageState.from_module(net, config=net.config, info={"steps": 0})})
     assert evaluate(["--ckpt", str(anny), "--data", str(thuman["scans"]), "--splits",
                      str(thuman["split"]), "--smpl-dir", str(thuman["models"]), "--out", str(tmp_path)]) == 2

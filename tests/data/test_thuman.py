@@ -174,7 +174,7 @@ def test_prerendered_views_are_the_live_renders(thuman, tmp_path, capsys):
         assert torch.equal(getattr(a, name), getattr(b, name))
 
 
-def test_train_every_stage_and_evaluate_on_the_thuman_folder(thuman, tmp_path):
+def test_train_every_stage_and_evaluate_on_the_thuman_folder(thuman, tmp_path, capsys):
     from refu.checkpoint import load_checkpoint
     from refu.scripts.eval import main as evaluate
     from refu.scripts.train import main as train
@@ -185,11 +185,13 @@ def test_train_every_stage_and_evaluate_on_the_thuman_folder(thuman, tmp_path):
     assert train(["initial", "--out", str(runs / "i"), "--steps", "1", "--workers", "0"] + common) == 0
     assert train(["refine", "--out", str(runs / "r"), "--steps", "1", "--views-per-subject", "1", "--from",
                   str(runs / "i" / "initial.safetensors")] + common) == 0
-    assert train(["fusion", "--out", str(runs / "f"), "--steps", "1", "--workers", "0", "--from",
-                  str(runs / "r" / "refine.safetensors")] + common) == 0
+    assert train(["fusion", "--out", str(runs / "f"), "--steps", "1", "--workers", "0", "--amp", "bf16", "--tf32",
+                  "--from", str(runs / "r" / "refine.safetensors")] + common) == 0
+    assert "--amp bf16 ignored: mixed precision and TF32 are for CUDA devices" in capsys.readouterr().out
     ckpt = load_checkpoint(runs / "f" / "fusion.safetensors")
     assert {s: ckpt.stages[s].info["body_model"] for s in ("initial", "refine", "fusion")} == dict.fromkeys(
         ("initial", "refine", "fusion"), "smplx (neutral)")
+    assert ckpt.stages["fusion"].info["precision"] == "float32"
     out = tmp_path / "eval"
     assert evaluate(["--ckpt", str(runs / "f" / "fusion.safetensors"), "--data", str(thuman["scans"]), "--splits",
                      str(thuman["split"]), "--smpl-dir", str(thuman["models"]), "--views", "1", "--resolution",

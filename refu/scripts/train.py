@@ -111,6 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "body, merge, eval, assets (default: all, in that order)")
     q.add_argument("--device", default="cpu", help="cpu, cuda, ... (default: cpu)")
     q.add_argument("--workers", type=int, default=1, help="data-loader processes of the field stages (default: 1)")
+    q.add_argument("--force-resume", action="store_true", help="resume interrupted stages even though their "
+                   "settings differ from the saved runs' (a resume refuses that by default)")
     q = sub.add_parser("body", help="the body estimator: image + mask -> Anny pose, shape and placement",
                        description="Train the body estimator on synthetic renders with a per-vertex loss through "
                                    "the differentiable body model (the inference pipeline follows it with body "
@@ -258,7 +260,8 @@ def _train_all(args: argparse.Namespace) -> int:
                           refine_subjects=args.refine_subjects,
                           synth_workers=args.synth_workers, eval_views=args.eval_views,
                           eval_resolution=args.eval_resolution, eval_estimated=not args.no_eval_estimated,
-                          assets=args.assets, samples=args.samples, device=args.device, workers=args.workers)
+                          assets=args.assets, samples=args.samples, device=args.device, workers=args.workers,
+                          force_resume=args.force_resume)
     try:
         path = run_recipe(config, only=only)
     except (FileNotFoundError, ValueError, RuntimeError, CheckpointError) as err:

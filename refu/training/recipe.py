@@ -80,6 +80,9 @@ class RecipeConfig:
     """torch device of every stage."""
     workers: int = 1
     """Data-loader processes of the field stages."""
+    force_resume: bool = False
+    """Resume an interrupted stage even when its saved settings differ from this run's (a stage's resume
+    refuses that by default, listing the differences)."""
 
     @property
     def train_data(self) -> Path:
@@ -208,27 +211,29 @@ def run_recipe(config: RecipeConfig, *, only: Sequence[str] | None = None, progr
                         lambda resume: train_field(FieldRunConfig(
                             data=config.train_data, out=out / "initial", preset=preset, seed=config.seed,
                             workers=config.workers, device=config.device, stage="initial", checkpoint_every=100,
-                            preview_every=500), resume=resume, progress=progress))
+                            preview_every=500, force_resume=config.force_resume), resume=resume, progress=progress))
         elif step == "refine":
             train_or_resume("refine", out / "refine", "refine", preset.refine_training.iterations,
                         lambda resume: train_refine(RefineRunConfig(
                             data=config.train_data, out=out / "refine", preset=preset,
                             extra_data=(config.refine_data,) if config.refine_subjects else (),
                             init_from=out / "initial" / "initial.safetensors", seed=config.seed,
-                            device=config.device, checkpoint_every=100, preview_every=500),
+                            device=config.device, checkpoint_every=100, preview_every=500,
+                            force_resume=config.force_resume),
                             resume=resume, progress=progress))
         elif step == "fusion":
             train_or_resume("fusion", out / "fusion", "fusion", preset.fusion.iterations,
                         lambda resume: train_field(FieldRunConfig(
                             data=config.train_data, out=out / "fusion", preset=preset, seed=config.seed,
                             workers=config.workers, device=config.device, stage="fusion", checkpoint_every=100,
-                            preview_every=500, init_from=out / "initial" / "initial.safetensors"),
+                            preview_every=500, init_from=out / "initial" / "initial.safetensors",
+                            force_resume=config.force_resume),
                             resume=resume, progress=progress))
         elif step == "body":
             train_or_resume("body", out / "body", "body", BodyTrainingConfig.for_preset(config.preset).iterations,
                         lambda resume: train_body(BodyRunConfig(
                             data=config.train_data, out=out / "body", preset=config.preset, seed=config.seed,
-                            device=config.device), resume=resume, progress=progress))
+                            device=config.device, force_resume=config.force_resume), resume=resume, progress=progress))
         elif step == "merge":
             tmp = out / ".checkpoint.merging.safetensors"
             merge_checkpoints([out / "refine" / "refine.safetensors", out / "fusion" / "fusion.safetensors",

@@ -74,3 +74,38 @@ def test_recipe_run_again_skips_finished_steps(recipe_run, capsys):
 def test_recipe_rejects_unknown_steps(tmp_path):
     with pytest.raises(ValueError, match="unknown recipe steps"):
         run_recipe(RecipeConfig(out=tmp_path / "run", data=tmp_path / "data"), only=["nope"])
+
+
+@pytest.mark.parametrize("force", [False, True])
+def test_recipe_passes_force_resume_to_every_stage(tmp_path, monkeypatch, force):
+    import refu.training.body
+    import refu.training.field
+    import refu.training.refine
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake(name):
+        def train(run, *, resume, progress):
+            seen[name] = run.force_resume
+            raise Stop
+
+        return train
+
+    for module, name in ((refu.training.field, "train_field"), (refu.training.refine, "train_refine"),
+                         (refu.training.body, "train_body")):
+        monkeypatch.setattr(module, name, fake(name))
+    config = RecipeConfig(out=tmp_path / "run", data=tmp_path / "data", preset="test", force_resume=force)
+    for step in ("initial", "refine", "fusion", "body"):
+        with pytest.raises(Stop):
+            run_recipe(config, only=[step], progress=False)
+    assert seen == {"train_field": force, "train_refine": force, "train_body": force}
+
+
+def test_train_all_has_force_resume():
+    from refu.scripts.train import build_parser
+
+    args = build_parser().parse_args(["all", "--force-resume"])
+    assert args.force_resume

@@ -1,0 +1,60 @@
+"""The bundled sample at fixed settings gives the same three meshes, vertex for vertex, as the reference
+recorded in ``tests/fixtures/sample_meshes.json`` (made by the code before the pipeline became a chain of
+stages; issue 18). Any refactor of the pipeline, the field contract or the surfaces must keep it.
+
+The sample's own body is used (the estimator and the body fit are not part of what is pinned), one torch
+thread (reductions then run in one fixed order). Each array is rounded to 1e-6 and hashed (sha256), with its
+shape and sum kept beside the hash so a failure says how far off it is. Regenerate only on purpose:
+``REFU_REGEN_SAMPLE_MESHES=1 pytest tests/pipeline/test_sample_meshes.py`` and say why in the commit.
+"""
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from refu.pipeline import ReconstructOptions, Reconstructor
+
+ROOT = Path(__file__).resolve().parents[2]
+REFERENCE = ROOT / "tests" / "fixtures" / "sample_meshes.json"
+SAMPLE = ROOT / "assets" / "samples" / "heldout-subject_00000"
+OPTIONS = ReconstructOptions(resolution=64, threshold=0.5)
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def _digest(array: np.ndarray | None) -> dict | None:
+    if array is None:
+        return None
+    a = np.asarray(array)
+    rounded = np.round(a.astype(np.float64), 6) if a.dtype.kind == "f" else a.astype(np.int64)
+    rounded = rounded + 0.0 if a.dtype.kind == "f" else rounded  # -0.0 and 0.0 hash alike
+    return {"shape": list(a.shape), "sum": float(np.asarray(a, np.float64).sum()),
+            "sha256": hashlib.sha256(np.ascontiguousarray(rounded).tobytes()).hexdigest()}
+
+
+def sample_digests() -> dict:
+    rec = Reconstructor.from_checkpoint(ROOT / "assets" / "demo.safetensors")
+    out = rec.reconstruct(SAMPLE / "image.png", SAMPLE / "mask.png", SAMPLE / "body.json", options=OPTIONS)
+    meshes = {}
+    for name in ("initial", "refined", "fused"):
+        mesh = out.meshes[name]
+        meshes[name] = {"vertices": _digest(mesh.vertices), "faces": _digest(mesh.faces),
+                        "colours": _digest(mesh.vertex_colors),
+                        "gamma": _digest(mesh.attributes.get("gamma"))}
+    return meshes
+
+
+def test_the_bundled_sample_gives_the_recorded_meshes_vertex_for_vertex():
+    got = sample_digests()
+    if os.environ.get("REFU_REGEN_SAMPLE_MESHES") == "1":
+        REFERENCE.write_text(json.dumps({"sample": SAMPLE.name, "resolution": OPTIONS.resolution,
+                                         "threshold": OPTIONS.threshold, "meshes": got}, indent=1) + "\n")
+        pytest.skip(f"regenerated {REFERENCE}")
+    want = json.loads(REFERENCE.read_text())["meshes"]
+    for name in ("initial", "refined", "fused"):
+        for key in ("vertices", "faces", "colours", "gamma"):
+            assert got[name][key] == want[name][key], f"{name} mesh {key}: {got[name][key]} != {want[name][key]}"

@@ -12,6 +12,12 @@ into the ``PointQuery`` callable of ``refu.rendering.volume``. Everything is in 
 ``refu.cameras`` (box [-1, 1]^3, +Y up, the source camera on +Z); images are sRGB in [0, 1] and are
 normalised inside the field (``FieldConfig.image_mean``/``image_std``), so callers never do it.
 
+The query contract, written once here: a query (:class:`PointQuery`) returns a :data:`QueryResult`, a
+:class:`FieldOutputs` (or, for analytic test fields, a mapping with the same keys), and every reader (the
+volume renderer, grid and mesh extraction, the cached renderer) reads it through :func:`read_output`, which
+names what is missing or mis-shaped; :func:`query_like` says what dtype and device query points take. A new
+per-point output is a field of :class:`FieldOutputs` filled in ``_query_chunk``, in this file alone.
+
 Fusion stage, one encoder or two: the back view gets its OWN hourglass (same architecture, separate
 weights, ``ImplicitField.back_image_encoder``). The paper's condition (eq. 12) names a feature map
 F_{I_trg} beside F_I and says the fusion network is otherwise that of the initial stage; it does not say
@@ -27,9 +33,9 @@ both views, which can only mean each image's own camera).
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Protocol, Union
 
 import torch
 from torch import nn
@@ -286,6 +292,54 @@ class FieldOutputs:
     """Fusion stage: ``(B, N, 2)`` pi_trg(p), normalised back-image coordinates; None in the initial stage."""
 
 
+QueryResult = Union[FieldOutputs, Mapping[str, torch.Tensor]]
+"""What a point query returns: :class:`FieldOutputs`, or a mapping with its keys (analytic fields in tests)."""
+
+
+class PointQuery(Protocol):
+    """A field answering world-point queries: ``points (B, N, 3)`` -> a :data:`QueryResult` holding
+    ``alpha (B, N)`` (or ``(B, N, 1)``) in [0, 1] and per-point values ``(B, N, C)``."""
+
+    def __call__(self, points: torch.Tensor) -> QueryResult: ...
+
+
+def read_output(outputs: QueryResult, key: str, *, batch: int, points: int) -> torch.Tensor:
+    """``key`` of a query's result for ``batch`` subjects and ``points`` points, as ``(B, N, C)``: ``alpha``
+    may be ``(B, N)`` or ``(B, N, 1)`` (returned ``(B, N, 1)``), every other key must be ``(B, N, C)``.
+    Raises KeyError listing the keys there are, ValueError naming the shape that was expected."""
+    if isinstance(outputs, Mapping):
+        value, have = outputs.get(key), sorted(map(str, outputs))
+    else:
+        value = getattr(outputs, key, None)
+        have = ([f.name for f in dataclasses.fields(outputs)] if dataclasses.is_dataclass(outputs)
+                else sorted(k for k in dir(outputs) if not k.startswith("_")))
+    if value is None:
+        raise KeyError(f"query outputs ({type(outputs).__name__}) have no {key!r} (available: {have})")
+    if not isinstance(value, torch.Tensor):
+        raise TypeError(f"query's {key!r} must be a tensor, got {type(value).__name__}")
+    if key == "alpha" and value.ndim == 2 and tuple(value.shape) == (batch, points):
+        return value[..., None]
+    if value.ndim == 3 and tuple(value.shape[:2]) == (batch, points) and (key != "alpha" or value.shape[2] == 1):
+        return value
+    want = "(B, N) or (B, N, 1)" if key == "alpha" else "(B, N, C)"
+    hint = "; for a batched condition use condition.select(i)" if value.ndim > 1 and value.shape[0] != batch else ""
+    raise ValueError(f"query's {key!r} must be {want} with (B, N) = {(batch, points)}, got "
+                     f"{tuple(value.shape)}{hint}")
+
+
+def query_like(query: PointQuery) -> torch.Tensor:
+    """An empty tensor of the dtype/device query points take: the query's ``dtype``/``device`` attributes
+    (``FieldQuery``), else a module's first floating parameter or buffer, else float32 on the CPU."""
+    dtype, device = getattr(query, "dtype", None), getattr(query, "device", None)
+    if isinstance(dtype, torch.dtype) and dtype.is_floating_point:
+        return torch.empty(0, dtype=dtype, device=device)
+    if isinstance(query, nn.Module):
+        for tensor in (*query.parameters(), *query.buffers()):
+            if tensor.is_floating_point():
+                return torch.empty(0, dtype=tensor.dtype, device=tensor.device)
+    return torch.empty(0, dtype=torch.float32)
+
+
 def _cat_outputs(parts: Sequence[FieldOutputs]) -> FieldOutputs:
     if len(parts) == 1:
         return parts[0]
@@ -407,8 +461,8 @@ class ImplicitField(nn.Module):
                             source_rgb=source_rgb, uv_source=uv, back_rgb=back_rgb, uv_back=uv_back)
 
     def query_fn(self, condition: FieldCondition, *, stack: int = -1) -> FieldQuery:
-        """``condition`` bound into a ``refu.rendering.volume.PointQuery``: points ``(B, N, 3)`` ->
-        :class:`FieldOutputs` (read by key: ``alpha``, ``rgb``, ``rgb_composited``, ``uv_source``, ...)."""
+        """``condition`` bound into a :class:`PointQuery`: points ``(B, N, 3)`` -> :class:`FieldOutputs` (read
+        through :func:`read_output`: ``alpha``, ``rgb``, ``rgb_composited``, ``uv_source``, ...)."""
         if not -condition.num_stacks <= stack < condition.num_stacks:
             raise ValueError(f"stack must index one of {condition.num_stacks} stacks, got {stack}")
         return FieldQuery(field=self, condition=condition, stack=stack)

@@ -244,3 +244,29 @@ def test_select_keeps_one_subject():
     assert isinstance(cond.select(0), FieldCondition) and cond.select(0).batch_size == 1
     assert torch.allclose(one.rgb_composited, both.rgb_composited[1:], atol=1e-6)
     assert torch.allclose(one.uv_back, both.uv_back[1:])
+
+
+def test_one_reader_for_every_query_result():
+    """``read_output`` is the query contract every reader uses: FieldOutputs or a mapping, alpha (B, N) or
+    (B, N, 1) -> (B, N, 1), values (B, N, C); what is missing or mis-shaped is named."""
+    from refu.fields import FieldOutputs, query_like, read_output
+
+    B, N = 2, 5
+    out = FieldOutputs(alpha=torch.rand(B, N), rgb=torch.rand(B, N, 3), gamma=torch.rand(B, N, 1),
+                       rgb_composited=torch.rand(B, N, 3), source_rgb=torch.rand(B, N, 3),
+                       uv_source=torch.rand(B, N, 2))
+    assert torch.equal(read_output(out, "alpha", batch=B, points=N), out.alpha[..., None])
+    assert read_output({"alpha": out.alpha[..., None]}, "alpha", batch=B, points=N).shape == (B, N, 1)
+    assert read_output(out, "uv_source", batch=B, points=N) is out.uv_source
+    with pytest.raises(KeyError, match="back_rgb"):
+        read_output(out, "back_rgb", batch=B, points=N)  # None in the initial stage: not there
+    with pytest.raises(KeyError, match=r"available: \['alpha'\]"):
+        read_output({"alpha": out.alpha}, "rgb", batch=B, points=N)
+    with pytest.raises(ValueError, match="'rgb' must be .B, N, C."):
+        read_output({"rgb": out.alpha}, "rgb", batch=B, points=N)
+    with pytest.raises(ValueError, match="'alpha' must be"):
+        read_output({"alpha": out.rgb}, "alpha", batch=B, points=N)
+    with pytest.raises(ValueError, match="select"):
+        read_output(out, "alpha", batch=1, points=N)
+    assert query_like(lambda p: p).dtype == torch.float32
+    assert query_like(torch.nn.Linear(2, 2).double()).dtype == torch.float64

@@ -8,10 +8,9 @@ field, and export (:mod:`refu.extraction.mesh`). Typical use, for one subject's 
     mesh.export("subject.ply")
 """
 
-from refu.extraction.grid import (DEFAULT_BAND, OccupancyGrid, evaluate_coarse_to_fine, evaluate_dense,
-                                  read_output)
+from refu.extraction.grid import DEFAULT_BAND, OccupancyGrid, evaluate_coarse_to_fine, evaluate_dense
 from refu.extraction.mesh import (EmptyMeshError, ExtractedMesh, ThresholdOutsideBandError, extract_mesh,
                                   keep_large_components)
 
 __all__ = ["DEFAULT_BAND", "EmptyMeshError", "ExtractedMesh", "OccupancyGrid", "ThresholdOutsideBandError",
-           "evaluate_coarse_to_fine", "evaluate_dense", "extract_mesh", "keep_large_components", "read_output"]
+           "evaluate_coarse_to_fine", "evaluate_dense", "extract_mesh", "keep_large_components"]

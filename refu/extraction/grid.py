@@ -35,22 +35,22 @@ shared machine) at 256^3, 0.3 s and +0.2 GB of peak memory at 512^3 (``benchmark
 :meth:`OccupancyGrid.volume` materialises a box densely (marching cubes asks only for the box around
 the surface); ``alpha`` and ``exact`` materialise the whole lattice (0.3 s and 67 MB at 256^3).
 
-The query is any callable taking world points ``(1, N, 3)`` and returning a mapping, a dataclass or any
-object holding ``alpha`` as ``(1, N)``, ``(1, N, 1)``, ``(N,)`` or ``(N, 1)`` (``ImplicitField.query_fn``
-of one subject, or an analytic function). Points take the query's dtype/device (``dtype``/``device``
-attributes, or a module's first parameter; float32 on the CPU otherwise); the grid lives on that
-device. Everything runs under ``torch.no_grad`` in chunks of ``chunk`` points.
+The query is a ``refu.fields.PointQuery`` of one subject (``ImplicitField.query_fn`` of one subject,
+or an analytic function): world points ``(1, N, 3)`` in, alpha ``(1, N)`` or ``(1, N, 1)`` out, read
+through ``refu.fields.read_output``. Points take ``refu.fields.query_like``'s dtype/device; the grid lives
+on that device. Everything runs under ``torch.no_grad`` in chunks of ``chunk`` points.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
+
+from refu.fields import query_like, read_output
 
 Storage = Literal["float16", "float32", "float64"]
 
@@ -65,50 +65,6 @@ _SLAB_ELEMENTS = 1 << 24  # grid values per slab of the dense cell-wise sweeps: 
 
 
 # ------------------------------------------------------------------------------------ query access
-def read_output(outputs: Any, key: str) -> torch.Tensor:
-    """``outputs[key]`` of a mapping, else ``outputs.key`` (dataclass or any object); errors list what is there."""
-    if isinstance(outputs, Mapping):
-        if key in outputs and outputs[key] is not None:
-            return outputs[key]
-        raise KeyError(f"query outputs have no {key!r} (available: {sorted(map(str, outputs))})")
-    value = getattr(outputs, key, None)
-    if value is None:
-        available = sorted(k for k in dir(outputs) if not k.startswith("_"))
-        raise KeyError(f"query outputs ({type(outputs).__name__}) have no {key!r} (available: {available})")
-    return value
-
-
-def query_like(query: Any) -> torch.Tensor:
-    """An empty tensor with the dtype/device query points should take: the query's ``dtype``/``device``
-    attributes (``FieldQuery``), else a module's first floating parameter, else float32 on the CPU."""
-    dtype, device = getattr(query, "dtype", None), getattr(query, "device", None)
-    if isinstance(dtype, torch.dtype) and dtype.is_floating_point:
-        return torch.empty(0, dtype=dtype, device=device)
-    if isinstance(query, torch.nn.Module):
-        for tensor in (*query.parameters(), *query.buffers()):
-            if tensor.is_floating_point():
-                return torch.empty(0, dtype=tensor.dtype, device=tensor.device)
-    return torch.empty(0, dtype=torch.float32)
-
-
-def read_values(outputs: Any, key: str, n: int) -> torch.Tensor:
-    """``key`` of one query's outputs for ``n`` points as ``(n, C)``: accepts ``(1, n, C)``, ``(n, C)``,
-    ``(1, n)`` and ``(n,)`` (the last two give C = 1)."""
-    v = read_output(outputs, key)
-    if not isinstance(v, torch.Tensor):
-        raise TypeError(f"query's {key!r} must be a tensor, got {type(v).__name__}")
-    if v.ndim == 3 and v.shape[:2] == (1, n):
-        return v[0]
-    if v.ndim == 2 and v.shape == (1, n):
-        return v[0, :, None]
-    if v.ndim == 2 and v.shape[0] == n:
-        return v
-    if v.shape == (n,):
-        return v[:, None]
-    raise ValueError(f"query's {key!r} must be (1, N, C), (N, C), (1, N) or (N,) with N = {n} (one subject; "
-                     f"for a batched condition use condition.select(i)), got {tuple(v.shape)}")
-
-
 def query_alpha(query: Any, points: torch.Tensor, *, chunk: int) -> torch.Tensor:
     """alpha ``(N,)`` at world ``points (N, 3)``, ``chunk`` points per call, under ``torch.no_grad``.
     Raises ValueError naming a world point where the query gave NaN or infinite alpha."""
@@ -116,10 +72,7 @@ def query_alpha(query: Any, points: torch.Tensor, *, chunk: int) -> torch.Tensor
     with torch.no_grad():
         for s in range(0, points.shape[0], chunk):
             p = points[s:s + chunk]
-            a = read_values(query(p[None]), "alpha", p.shape[0])
-            if a.shape[1] != 1:
-                raise ValueError(f"query's 'alpha' must have one channel, got {a.shape[1]}")
-            a = a[:, 0]
+            a = read_output(query(p[None]), "alpha", batch=1, points=p.shape[0])[0, :, 0]
             bad = ~torch.isfinite(a)
             if bool(bad.any()):
                 i = int(bad.nonzero()[0, 0])

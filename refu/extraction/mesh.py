@@ -28,7 +28,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from refu.extraction.grid import OccupancyGrid, band_cells, query_like, read_values
+from refu.extraction.grid import OccupancyGrid, band_cells
+from refu.fields import query_like, read_output
 
 EXPORT_FORMATS = (".ply", ".obj", ".glb")
 
@@ -198,7 +199,7 @@ def query_vertex_values(query: Any, vertices: np.ndarray, keys: Sequence[str], *
             p = torch.as_tensor(vertices[s:s + chunk]).to(dtype=like.dtype, device=like.device)
             outputs = query(p[None])
             for k in keys:
-                v = read_values(outputs, k, p.shape[0]).float().cpu().numpy()
+                v = read_output(outputs, k, batch=1, points=p.shape[0])[0].float().cpu().numpy()
                 if not np.isfinite(v).all():
                     raise ValueError(f"query returned non-finite {k!r} at {int((~np.isfinite(v)).any(1).sum())} "
                                      f"mesh vertices")

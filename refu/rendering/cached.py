@@ -1,7 +1,7 @@
 """A fast volume renderer over dense grids cached from a field once: the viewer's view while the camera moves.
 
-:func:`cache_field` samples a point-query field (``ImplicitField.query_fn`` of one subject, or any callable
-returning a mapping) at the ``(R+1)^3`` vertices of a lattice over ``[-bound, bound]^3``, index order
+:func:`cache_field` samples a ``refu.fields.PointQuery`` (``ImplicitField.query_fn`` of one subject, or an
+analytic function) at the ``(R+1)^3`` vertices of a lattice over ``[-bound, bound]^3``, index order
 ``(D, H, W) = (z, y, x)`` as in :mod:`refu.extraction.grid`, into a frozen :class:`CachedVolume`: alpha,
 and per value key a premultiplied volume ``(alpha, alpha * v)``. Given the reconstruction's
 ``OccupancyGrid`` it takes that grid's alpha (resampled to the cache lattice) and queries values only where
@@ -33,7 +33,7 @@ here (CPU ``grid_sample`` in float16 15-25x, bfloat16 ~3x the float32 time), so 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,6 +41,7 @@ import torch
 import torch.nn.functional as F
 
 from refu.cameras import Camera
+from refu.fields import PointQuery, query_like, read_output
 from refu.rendering.compositing import (TRANSMITTANCE_EPS, composite, composite_background, expected_depth,
                                         transmittance)
 from refu.rendering.volume import RenderedImage
@@ -118,20 +119,6 @@ class CachedVolume:
 
 
 # ------------------------------------------------------------------------------------------- build
-def _read(outputs: Any, key: str, n: int) -> torch.Tensor:
-    """``key`` of a query's outputs for ``n`` points as ``(n, C)`` (from ``(1, n, C)`` or ``(1, n)``)."""
-    v = outputs.get(key) if isinstance(outputs, Mapping) else getattr(outputs, key, None)
-    if v is None:
-        have = sorted(outputs) if isinstance(outputs, Mapping) else sorted(
-            k for k in dir(outputs) if not k.startswith("_"))
-        raise KeyError(f"query outputs have no {key!r} (available: {have})")
-    if v.ndim == 2 and v.shape == (1, n):
-        return v[0, :, None]
-    if v.ndim == 3 and v.shape[:2] == (1, n):
-        return v[0]
-    raise ValueError(f"query's {key!r} must be (1, N) or (1, N, C) with N = {n}, got {tuple(v.shape)}")
-
-
 def _vertex_points(flat: torch.Tensor, R: int, bound: float, like: torch.Tensor) -> torch.Tensor:
     """World (x, y, z) ``(M, 3)`` of the vertices with flat (z, y, x) indices ``flat`` of an (R+1)^3 lattice."""
     n = R + 1
@@ -139,13 +126,6 @@ def _vertex_points(flat: torch.Tensor, R: int, bound: float, like: torch.Tensor)
     j, i = rem // n, rem % n
     idx = torch.stack([i, j, k], dim=-1).to(torch.float64)
     return (idx * (2.0 * bound / R) - bound).to(dtype=like.dtype, device=like.device)
-
-
-def _like(query: Any) -> torch.Tensor:
-    dtype, device = getattr(query, "dtype", None), getattr(query, "device", None)
-    if isinstance(dtype, torch.dtype) and dtype.is_floating_point:
-        return torch.empty(0, dtype=dtype, device=device)
-    return torch.empty(0, dtype=torch.float32)
 
 
 def _occupancy(alpha: torch.Tensor, eps: float, bound: float) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -170,14 +150,14 @@ def _occupancy(alpha: torch.Tensor, eps: float, bound: float) -> tuple[torch.Ten
     return distance, bounds
 
 
-def cache_field(query: Callable[[torch.Tensor], Any], *, resolution: int = 128,
+def cache_field(query: PointQuery, *, resolution: int = 128,
                 keys: Sequence[str] = DEFAULT_KEYS, bound: float = 1.0, chunk: int = 65536,
                 occupancy_grid: Any = None, eps: float = 1e-3) -> CachedVolume:
     """Sample ``query`` once on the ``(resolution + 1)^3`` vertex lattice over ``[-bound, bound]^3``.
 
     Args:
-        query: world points ``(1, N, 3)`` -> outputs holding ``alpha (1, N)`` (or ``(1, N, 1)``) and each
-            of ``keys`` as ``(1, N, C)``, as attributes (``FieldOutputs``) or a mapping.
+        query: world points ``(1, N, 3)`` -> a ``refu.fields.QueryResult`` holding ``alpha (1, N)`` (or
+            ``(1, N, 1)``) and each of ``keys`` as ``(1, N, C)`` (read by ``refu.fields.read_output``).
         resolution: R, cells per axis of the cache.
         keys: the per-point values to cache (``gamma`` may have 1 or 3 channels).
         bound: the lattice spans ``[-bound, bound]^3``.
@@ -202,7 +182,7 @@ def cache_field(query: Callable[[torch.Tensor], Any], *, resolution: int = 128,
         raise ValueError(f"keys must be distinct, got {keys}")
     start = time.perf_counter()
     R, n = int(resolution), int(resolution) + 1
-    like = _like(query)
+    like = query_like(query)
     dtype = torch.float64 if like.dtype == torch.float64 else torch.float32
     with torch.no_grad():
         if occupancy_grid is not None:
@@ -224,12 +204,10 @@ def cache_field(query: Callable[[torch.Tensor], Any], *, resolution: int = 128,
             part = flat[s:s + chunk]
             out = query(_vertex_points(part, R, bound, like)[None])
             if occupancy_grid is None:
-                a = _read(out, "alpha", part.numel())
-                if a.shape[1] != 1:
-                    raise ValueError(f"query's 'alpha' must have one channel, got {a.shape[1]}")
-                alpha.view(-1)[part] = a[:, 0].to(dtype)
+                a = read_output(out, "alpha", batch=1, points=part.numel())[0, :, 0]
+                alpha.view(-1)[part] = a.to(dtype)
             for key in keys:
-                v = _read(out, key, part.numel()).to(dtype)
+                v = read_output(out, key, batch=1, points=part.numel())[0].to(dtype)
                 if key not in values:
                     values[key] = torch.zeros((v.shape[1], n ** 3), dtype=dtype, device=like.device)
                 values[key][:, part] = v.T
@@ -239,8 +217,8 @@ def cache_field(query: Callable[[torch.Tensor], Any], *, resolution: int = 128,
         if keys and not values:  # nothing was queried (an empty grid): one point tells the channel counts
             out = query(_vertex_points(flat.new_zeros(1), R, bound, like)[None])
             queried += 1
-            values = {key: torch.zeros((_read(out, key, 1).shape[1], n ** 3), dtype=dtype, device=like.device)
-                      for key in keys}
+            values = {key: torch.zeros((read_output(out, key, batch=1, points=1).shape[-1], n ** 3), dtype=dtype,
+                                       device=like.device) for key in keys}
         premultiplied = {}
         for key in keys:
             v = values.pop(key).reshape(-1, n, n, n)

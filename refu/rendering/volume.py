@@ -20,26 +20,18 @@ autograd and under ``torch.no_grad``. :func:`render_rays_loop` is the slow, obvi
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Protocol
 
 import torch
 
 from refu.cameras import Camera
+from refu.fields import PointQuery, read_output  # the query contract (PointQuery re-exported from here)
 from refu.rendering.compositing import (TRANSMITTANCE_EPS, accumulated_alpha, composite,
                                         composite_background, expected_depth_normalised,
                                         weights_from_alpha)
 from refu.rendering.samplers import (RaySamples, gather_samples, importance_samples, merge_order,
                                      stratified_samples)
-
-
-class PointQuery(Protocol):
-    """A field answering world-point queries: ``points (B, N, 3)`` -> outputs holding ``alpha (B, N)``
-    (or ``(B, N, 1)``) in [0, 1] and any per-point values ``(B, N, C)``, as a mapping or a dataclass."""
-
-    def __call__(self, points: torch.Tensor) -> Any: ...
 
 
 @dataclass(frozen=True)
@@ -168,35 +160,15 @@ def composite_samples(alpha: torch.Tensor, values: Mapping[str, torch.Tensor], t
                       t=t if keep_samples else None, weights=weights if keep_samples else None)
 
 
-def _read(outputs: Any, key: str) -> torch.Tensor:
-    if isinstance(outputs, Mapping):
-        if key in outputs:
-            return outputs[key]
-        available = list(outputs)
-    elif dataclasses.is_dataclass(outputs):
-        if hasattr(outputs, key):
-            return getattr(outputs, key)
-        available = [f.name for f in dataclasses.fields(outputs)]
-    else:
-        raise TypeError(f"query must return a mapping or a dataclass, got {type(outputs).__name__}")
-    raise KeyError(f"query outputs have no {key!r} (available: {available})")
-
-
 def _query_samples(query: PointQuery, samples: RaySamples, keys: Sequence[str]
                    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Query the field at ``samples`` (B, R, S) -> alpha (B, R, S) and values key -> (B, R, S, C)."""
     B, R, S = samples.t.shape
     outputs = query(samples.points.reshape(B, R * S, 3))
-    alpha = _read(outputs, "alpha")
-    if alpha.shape == (B, R * S, 1):
-        alpha = alpha[..., 0]
-    if alpha.shape != (B, R * S):
-        raise ValueError(f"query's alpha must be (B, N) = {(B, R * S)}, got {tuple(alpha.shape)}")
+    alpha = read_output(outputs, "alpha", batch=B, points=R * S)[..., 0]
     vals = {}
     for key in keys:
-        v = _read(outputs, key)
-        if v.ndim != 3 or v.shape[:2] != (B, R * S):
-            raise ValueError(f"query's {key!r} must be (B, N, C) with (B, N) = {(B, R * S)}, got {tuple(v.shape)}")
+        v = read_output(outputs, key, batch=B, points=R * S)
         vals[key] = v.reshape(B, R, S, v.shape[-1])
     return alpha.reshape(B, R, S), vals
 
@@ -416,10 +388,10 @@ def _loop_query(query: PointQuery, origin: torch.Tensor, direction: torch.Tensor
     """Query one ray's samples; returns (t, alpha, {key: value (C,)}) per sample."""
     points = torch.stack([origin + t * direction for t in ts])[None]
     outputs = query(points)
-    alpha = _read(outputs, "alpha").reshape(len(ts))
+    alpha = read_output(outputs, "alpha", batch=1, points=len(ts)).reshape(len(ts))
     if not valid:
         alpha = alpha * 0.0
-    vals = {k: _read(outputs, k)[0] for k in keys}
+    vals = {k: read_output(outputs, k, batch=1, points=len(ts))[0] for k in keys}
     return [(ts[j], alpha[j], {k: vals[k][j] for k in keys}) for j in range(len(ts))]
 
 

@@ -161,6 +161,41 @@ def surface_volume(grid: OccupancyGrid, threshold: float) -> tuple[tuple[int, in
     return start, alpha[first[0]:last[0], first[1]:last[1], first[2]:last[2]]
 
 
+def crossing_block(alpha: np.ndarray, threshold: float) -> tuple[slice, slice, slice] | None:
+    """Index ranges ``(z, y, x)`` of the smallest block of ``alpha (D, H, W)`` holding every cell that crosses
+    ``threshold`` (None when no vertex is above it, or every vertex is): the box of the vertices above tau,
+    grown by one vertex, since every crossing cell has a corner above tau."""
+    above = alpha > threshold
+    if not above.any() or above.all():
+        return None
+    block = []
+    for axis in range(3):
+        others = tuple(a for a in range(3) if a != axis)
+        hit = np.flatnonzero(above.any(axis=others))
+        block.append(slice(max(int(hit[0]) - 1, 0), min(int(hit[-1]) + 2, alpha.shape[axis])))
+    return tuple(block)
+
+
+def extract_region(grid: OccupancyGrid, threshold: float, *, alpha: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """World ``vertices (V, 3)`` float32 and ``faces (F, 3)`` int64 of ``alpha = threshold`` (outward winding,
+    as :func:`extract_mesh`, its reference twin), marching only the :func:`crossing_block` of the grid's
+    dense values; no query. ``alpha``: those values as float32 numpy (pass it to convert them once)."""
+    if not grid.covers(threshold):
+        raise ThresholdOutsideBandError(f"threshold {threshold} is outside the grid's band {grid.band}")
+    a = grid.alpha.detach().to(device="cpu", dtype=torch.float32).numpy() if alpha is None else alpha
+    block = crossing_block(a, threshold)
+    empty = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64)
+    if block is None or min(s.stop - s.start for s in block) < 2:
+        return empty
+    from skimage.measure import marching_cubes
+
+    index, faces, _, _ = marching_cubes(a[block], level=float(threshold), allow_degenerate=False)
+    if len(faces) == 0:
+        return empty
+    return grid_to_world(index, grid, tuple(s.start for s in block)), faces.astype(np.int64)
+
+
 def keep_large_components(vertices: np.ndarray, faces: np.ndarray, *, min_fraction: float
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Drop connected components (sharing vertices) with fewer faces than ``min_fraction`` times the

@@ -229,6 +229,18 @@ def cache_field(query: PointQuery, *, resolution: int = 128,
                         num_queries=queried, build_seconds=time.perf_counter() - start)
 
 
+def cached_values(volume: CachedVolume, key: str, points: torch.Tensor) -> torch.Tensor:
+    """The cached ``key`` at world ``points (V, 3)`` -> ``(V, C)`` in the volume's dtype and device: trilinear
+    lookups of the premultiplied ``(alpha, alpha * value)``, divided by the interpolated alpha (0 where that is
+    at or below ``eps``: the cache is empty there). No query."""
+    pm = volume.premultiplied[key]
+    grid = (points.to(dtype=pm.dtype, device=pm.device) / volume.bound).reshape(1, 1, 1, -1, 3)
+    with torch.no_grad():
+        out = F.grid_sample(pm[None], grid, mode="bilinear", padding_mode="border", align_corners=True)[0, :, 0, 0]
+    values = torch.where(out[0] > volume.eps, out[1:] / out[0].clamp_min(1e-6), torch.zeros_like(out[1:]))
+    return values.T
+
+
 # ------------------------------------------------------------------------------------------ render
 def _aabb_interval(o: torch.Tensor, d: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor
                    ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,0 +1,212 @@
+"""The records of the pipeline's stages: each stage's typed, immutable result, and the
+:class:`Reconstruction` that keeps them all.
+
+Chain (``refu.pipeline.stages`` computes each record from the ones before it)::
+
+    FramedInputs -> PosedBody -> initial FieldQuery -> BackView -> RefinedBack -> fusion FieldQuery -> Surfaces
+
+``BackView`` is ``refu.refine.warp``'s record and a field stage's record is the ``refu.fields.FieldQuery`` (the
+field bound to its encoded condition); the surfaces' owner is ``refu.extraction.surfaces.Surfaces``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from refu.body.model import BodyMesh, BodyParams
+from refu.cameras import Camera
+from refu.extraction.grid import OccupancyGrid
+from refu.extraction.mesh import ExtractedMesh
+from refu.extraction.surfaces import MESH_FIELDS, Surfaces
+from refu.fields import FieldQuery
+from refu.refine.warp import BackView
+
+if TYPE_CHECKING:  # the inputs package (OpenCV, MediaPipe) loads only when a file or array is framed
+    from refu.inputs.body_fit import KeypointTargets
+    from refu.inputs.framing import FramedInput
+    from refu.inputs.photo import PhotoPerson
+
+
+class ReconstructionError(ValueError):
+    """A reconstruction could not run on these inputs (the message says what to change)."""
+
+
+@dataclass(frozen=True, eq=False)
+class FramedInputs:
+    """Stage 1: the source view as the networks see it, and what the body fit needs of the photo later."""
+
+    image: torch.Tensor
+    """(3, S, S) the framed source image, sRGB [0, 1]."""
+    mask: torch.Tensor
+    """(1, S, S) its foreground mask in {0, 1}."""
+    camera: Camera
+    """The source camera (yaw 0) at resolution S."""
+    mask_source: str
+    """Where the mask came from: ``file``, ``array``, ``alpha``, ``segmentation:mediapipe``,
+    ``segmentation:plain``, ``segmentation:grabcut``, or ``given`` (a framed tensor's mask)."""
+    notes: tuple[str, ...] = ()
+    """What framing did that a user should know (mask source, downscaling)."""
+    framing: FramedInput | None = None
+    """Maps the input image to ``image`` and back; None for inputs given already framed."""
+    person: PhotoPerson | None = None
+    """The person MediaPipe found for the mask, if it did."""
+    mediapipe_tried: bool = False
+    """Whether MediaPipe already ran on this image (found nobody when ``person`` is None)."""
+    detect_rgb: Callable[[], np.ndarray] | None = None
+    """Makes the (H, W, 3) float sRGB image a keypoint detection would run on (pixels ``to_uv`` maps); called
+    only when a detection runs (compositing a large RGBA input costs)."""
+    to_uv: Callable[[np.ndarray], np.ndarray] | None = None
+    """(N, 2) pixels of ``detect_rgb`` -> (N, 2) normalised coordinates of the framed source view."""
+
+
+@dataclass(frozen=True, eq=False)
+class PosedBody:
+    """Stage 2: the body prior, posed and voxelised in the world box."""
+
+    params: BodyParams | None
+    """The body used (after optimisation when it was estimated); None when a posed mesh was given."""
+    mesh: BodyMesh
+    """``params`` posed, in the world box."""
+    volume: torch.Tensor
+    """(1, D, D, D) V_O of ``mesh``."""
+    estimated: BodyParams | None = None
+    """The estimator's body before optimisation (None when the body was given)."""
+    keypoints: KeypointTargets | None = None
+    """MediaPipe's keypoints (framed source view) the body fit used, or None."""
+    notes: tuple[str, ...] = ()
+    """What the body stage did that a user should know (estimate, fit, SMPL model)."""
+
+
+@dataclass(frozen=True, eq=False)
+class RefinedBack:
+    """Stage 5: the refinement generator's back view I^_trg over the background (rendered mask)."""
+
+    image: torch.Tensor
+    """(3, S, S) sRGB [0, 1]."""
+
+
+@dataclass(frozen=True, eq=False)
+class Reconstruction:
+    """Every stage's record of one reconstruction (absent stages are None and named in ``missing``).
+
+    The flat names the viewer and ``refu-recon`` read (``image``, ``body``, ``grids``, ``extract`` ...) are
+    properties over the records, kept for compatibility; new code reads the records."""
+
+    inputs: FramedInputs
+    """Stage 1: framed image, mask, source camera."""
+    posed: PosedBody
+    """Stage 2: the body, posed and voxelised."""
+    initial_field: FieldQuery
+    """Stage 3: the initial field, queryable at world points ``(1, N, 3)``."""
+    back_view: BackView
+    """Stage 4: coarse back view, its alpha and mask, the warp f, depth (batch of 1)."""
+    refined: RefinedBack | None
+    """Stage 5: the refined back view, or None (no refine stage in the checkpoint)."""
+    fusion_field: FieldQuery | None
+    """Stage 6: the fusion field, or None."""
+    surfaces: Surfaces
+    """Stage 7: the owner of grids and meshes; ``surfaces.mesh(name, tau)`` gives any mesh at any tau."""
+    meshes: Mapping[str, ExtractedMesh]
+    """Meshes by name ("initial", "refined", "fused") at ``threshold``, as the reconstruction made them."""
+    threshold: float = 0.5
+    """The occupancy threshold of ``meshes``."""
+    timings: Mapping[str, float] = field(default_factory=dict)
+    """Seconds per stage run."""
+    missing: tuple[str, ...] = ()
+    """What could not be produced, each with its reason."""
+    notes: tuple[str, ...] = ()
+    """What the reconstruction did that a user should know (mask source, substitutions...)."""
+
+    # Compatibility: the flat names of the record this one replaced (refu_viewer, refu-recon, evaluation).
+    @property
+    def image(self) -> torch.Tensor:
+        """(3, S, S) the framed source image (``inputs.image``)."""
+        return self.inputs.image
+
+    @property
+    def mask(self) -> torch.Tensor:
+        """(1, S, S) its mask (``inputs.mask``)."""
+        return self.inputs.mask
+
+    @property
+    def source_camera(self) -> Camera:
+        """The source camera at resolution S (``inputs.camera``)."""
+        return self.inputs.camera
+
+    @property
+    def framing(self) -> FramedInput | None:
+        """``inputs.framing``."""
+        return self.inputs.framing
+
+    @property
+    def mask_source(self) -> str:
+        """``inputs.mask_source``."""
+        return self.inputs.mask_source
+
+    @property
+    def body(self) -> BodyParams | None:
+        """``posed.params``."""
+        return self.posed.params
+
+    @property
+    def body_estimated(self) -> BodyParams | None:
+        """``posed.estimated``."""
+        return self.posed.estimated
+
+    @property
+    def body_mesh(self) -> BodyMesh:
+        """``posed.mesh``."""
+        return self.posed.mesh
+
+    @property
+    def body_volume(self) -> torch.Tensor:
+        """``posed.volume``."""
+        return self.posed.volume
+
+    @property
+    def keypoints(self) -> KeypointTargets | None:
+        """``posed.keypoints``."""
+        return self.posed.keypoints
+
+    @property
+    def keypoints_used(self) -> bool:
+        """Whether detected keypoints entered body reference optimisation."""
+        return self.posed.keypoints is not None
+
+    @property
+    def refined_back(self) -> torch.Tensor | None:
+        """(3, S, S) ``refined.image``, or None."""
+        return None if self.refined is None else self.refined.image
+
+    @property
+    def grids(self) -> Mapping[str, OccupancyGrid]:
+        """Occupancy grids by field name ("initial", "fusion"): ``surfaces.grids``."""
+        return self.surfaces.grids
+
+    def field_for(self, mesh_name: str) -> FieldQuery | None:
+        """The field whose geometry the mesh ``mesh_name`` has (None: the fused mesh without a fusion stage)."""
+        return self.fusion_field if MESH_FIELDS.get(mesh_name) == "fusion" else self.initial_field
+
+    def extract(self, mesh_name: str, threshold: float) -> ExtractedMesh:
+        """The mesh ``mesh_name`` at another threshold: ``surfaces.mesh`` (by the field-query route unless a
+        cached volume was attached there)."""
+        try:
+            return self.surfaces.mesh(mesh_name, threshold)
+        except KeyError as err:
+            raise ReconstructionError(f"{err.args[0]} ({'; '.join(self.missing) or 'nothing missing'})") from err
+
+
+def gamma_rgb(mesh_name: str, gamma: np.ndarray) -> np.ndarray:
+    """Per-vertex gammas as the paper's Fig. C colours (V, 3): red = predicted colour, green = source
+    image, blue = back view. ``gamma`` is (V, 1) (initial: the source weight) or (V, 3) (fused)."""
+    g = np.asarray(gamma, dtype=np.float32)
+    if g.ndim != 2 or g.shape[1] not in (1, 3):
+        raise ValueError(f"gamma must be (V, 1) or (V, 3), got {g.shape}")
+    if g.shape[1] == 1:
+        return np.concatenate([1.0 - g, g, np.zeros_like(g)], axis=1)
+    return np.stack([g[:, 2], g[:, 0], g[:, 1]], axis=1)

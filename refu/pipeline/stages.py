@@ -1,0 +1,139 @@
+"""The pipeline's stages as functions from the records before them to their own (``refu.pipeline.records``),
+so any stage re-runs from kept results. The body stage, which has several sources, is
+``refu.pipeline.body``; ``Reconstructor`` (``refu.pipeline.reconstructor``) composes them.
+
+    frame_inputs    image, mask                        -> FramedInputs
+    (body)          FramedInputs, body                 -> PosedBody
+    encode_initial  FramedInputs, PosedBody            -> FieldQuery (initial)
+    render_back     FieldQuery (initial)               -> BackView
+    refine_back     FramedInputs, BackView             -> RefinedBack
+    encode_fusion   FramedInputs, PosedBody, BackView, RefinedBack | None -> FieldQuery (fusion)
+    build_surfaces  the fields, FramedInputs, BackView, RefinedBack | None -> Surfaces
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from refu.cameras import Camera
+from refu.extraction.grid import DEFAULT_BAND
+from refu.extraction.mesh import ExtractedMesh
+from refu.extraction.surfaces import Surfaces, reconstruction_rules
+from refu.fields import FieldQuery, ImplicitField
+from refu.pipeline.records import FramedInputs, PosedBody, ReconstructionError, RefinedBack
+from refu.refine.generator import RefineGenerator, composite_refined
+from refu.refine.warp import BackView, estimate_footprint, render_back_view
+from refu.rendering.volume import VolumeRendererConfig
+
+
+def frame_inputs(image: Any, mask: Any, *, camera: Camera, background: tuple[float, float, float],
+                 segmentation: Literal["auto", "mediapipe", "colour"] = "auto") -> FramedInputs:
+    """Stage 1: decode and check ``image`` (a file, an array, or an already framed ``(3, S, S)`` tensor with its
+    mask), find the mask (``refu.inputs.mask``) and frame the person as the training renders are framed, on
+    ``background``, for ``camera`` (the source camera at resolution S)."""
+    from refu.inputs.framing import frame_person, pixels_to_uv, training_framing
+
+    S = camera.resolution
+    if isinstance(image, torch.Tensor):
+        return _framed_tensor(image, mask, camera)
+    from refu.inputs.image import from_array, load_image
+    from refu.inputs.mask import foreground_mask
+
+    loaded = from_array(image) if isinstance(image, np.ndarray) else load_image(image)
+    found = foreground_mask(loaded, mask=mask, segmentation=segmentation)
+    framed = frame_person(loaded.rgb, found.mask, framing=training_framing(camera), background=background,
+                          composite=True)
+    img = torch.from_numpy(np.ascontiguousarray(framed.rgb.transpose(2, 0, 1), dtype=np.float32))
+    msk = torch.from_numpy(np.ascontiguousarray(framed.mask, dtype=np.float32))[None]
+    notes = [f"mask: {found.source}" + (f" ({found.note})" if found.note else "")]
+    if loaded.downscaled_from is not None:
+        notes.append(f"image downscaled from {loaded.downscaled_from[1]}x{loaded.downscaled_from[0]} first")
+    return FramedInputs(image=img, mask=msk, camera=camera, mask_source=found.source, notes=tuple(notes),
+                        framing=framed, person=found.person, mediapipe_tried=found.mediapipe_tried,
+                        detect_rgb=loaded.composited, to_uv=lambda px: pixels_to_uv(framed.to_framed(px), S))
+
+
+def _framed_tensor(image: torch.Tensor, mask: Any, camera: Camera) -> FramedInputs:
+    from refu.inputs.framing import pixels_to_uv
+
+    S = camera.resolution
+    if image.shape != (3, S, S):
+        raise ReconstructionError(f"a tensor image must be the framed (3, {S}, {S}) view this checkpoint "
+                                  f"takes, got {tuple(image.shape)}; pass a file or array to have it framed")
+    if mask is None:
+        raise ReconstructionError("a framed tensor image needs its mask (1, S, S) or (S, S)")
+    m = torch.as_tensor(mask, dtype=torch.float32).reshape(1, S, S)
+    img = image.float()
+    if not torch.isfinite(img).all() or not torch.isfinite(m).all():
+        raise ReconstructionError("the image or mask contains NaN or inf")
+    if float(m.sum()) < 1e-3 * S * S:
+        raise ReconstructionError("the mask is empty: no person to reconstruct")
+    img = img.clamp(0, 1)
+    return FramedInputs(image=img, mask=(m > 0.5).float(), camera=camera, mask_source="given",
+                        detect_rgb=lambda: img.permute(1, 2, 0).cpu().numpy(), to_uv=lambda px: pixels_to_uv(px, S))
+
+
+def encode_initial(field: ImplicitField, inputs: FramedInputs, body: PosedBody) -> FieldQuery:
+    """Stage 3: E_I and E_V of the initial field on the source view and V_O; the field is then queryable."""
+    dev = _device(field)
+    cond = field.encode(inputs.image[None].to(dev), body.volume[None].to(dev), [inputs.camera])
+    return field.query_fn(cond)
+
+
+def render_back(initial: FieldQuery, camera: Camera, renderer: VolumeRendererConfig) -> BackView:
+    """Stage 4: the initial field volume-rendered from the back (coarse I'_trg, mask, warp f), noise-free, on
+    the footprint of a quarter-resolution render; ``camera`` is the source camera at resolution S."""
+    config = renderer.deterministic()
+    footprint = estimate_footprint(initial, camera, resolution=camera.resolution, config=config)
+    return render_back_view(initial, camera, config=config, footprint=footprint)
+
+
+def refine_back(generator: RefineGenerator, inputs: FramedInputs, back: BackView) -> RefinedBack:
+    """Stage 5: the generator's refined back view, noise fixed (deterministic), over the rendered mask."""
+    dev = _device(generator)
+    gen = torch.Generator(device=dev).manual_seed(0)
+    out = generator(inputs.image[None].to(dev), back.coarse_back.clamp(0, 1), back.warp, back.mask,
+                    noise_mode="const", generator=gen)[0].clamp(0, 1)
+    return RefinedBack(image=composite_refined(out, back.coarse_back[0].clamp(0, 1), back.mask[0]))
+
+
+def encode_fusion(field: ImplicitField, inputs: FramedInputs, body: PosedBody, back: BackView,
+                  refined: RefinedBack | None) -> FieldQuery:
+    """Stage 6: the fusion field conditioned on the source view, V_O and the refined back view (the coarse
+    one when ``refined`` is None)."""
+    dev = _device(field)
+    back_image = refined.image if refined is not None else back.coarse_back[0].clamp(0, 1)
+    S = inputs.camera.resolution
+    cond = field.encode(inputs.image[None].to(dev), body.volume[None].to(dev), [inputs.camera],
+                        back_image=back_image[None], back_camera=[back.camera[0].with_resolution(S)])
+    return field.query_fn(cond)
+
+
+def build_surfaces(initial: FieldQuery, fusion: FieldQuery | None, inputs: FramedInputs, back: BackView,
+                   refined: RefinedBack | None, *, resolution: int = 256, band: tuple[float, float] = DEFAULT_BAND,
+                   remove_floaters: bool = False, progress: Callable[[float], None] | None = None) -> Surfaces:
+    """Stage 7: the surfaces' owner: coarse-to-fine grids of both fields and ReFu's three mesh rules (the
+    refined mesh coloured from the source and the refined back view)."""
+    fields = {"initial": initial} | ({"fusion": fusion} if fusion is not None else {})
+    views = None if refined is None else [(inputs.image, inputs.camera), (refined.image, back.camera[0])]
+    rules = reconstruction_rules(fusion=fusion is not None, views=views)
+    return Surfaces.build(fields, rules, resolution=resolution, band=band, remove_floaters=remove_floaters,
+                          progress=progress)
+
+
+def reconstruction_meshes(surfaces: Surfaces, threshold: float) -> dict[str, ExtractedMesh]:
+    """The meshes a reconstruction keeps at ``threshold`` (the refined mesh only when the initial one has
+    faces)."""
+    meshes = surfaces.meshes(threshold)
+    if "initial" in meshes and meshes["initial"].is_empty:
+        meshes.pop("refined", None)
+    return meshes
+
+
+def _device(module: torch.nn.Module) -> torch.device:
+    """Where ``module``'s parameters are (inputs are moved there)."""
+    return next(module.parameters()).device

@@ -1,5 +1,6 @@
 """The pipeline's stages as functions from the records before them to their own (``refu.pipeline.records``),
-so any stage re-runs from kept results. The body stage, which has several sources, is
+so any stage re-runs from kept results (inference only: those that run networks do so under
+``torch.no_grad``). The body stage, which has several sources, is
 ``refu.pipeline.body``; ``Reconstructor`` (``refu.pipeline.reconstructor``) composes them.
 
     frame_inputs    image, mask                        -> FramedInputs
@@ -77,6 +78,7 @@ def _framed_tensor(image: torch.Tensor, mask: Any, camera: Camera) -> FramedInpu
                         detect_rgb=lambda: img.permute(1, 2, 0).cpu().numpy(), to_uv=lambda px: pixels_to_uv(px, S))
 
 
+@torch.no_grad()
 def encode_initial(field: ImplicitField, inputs: FramedInputs, body: PosedBody) -> FieldQuery:
     """Stage 3: E_I and E_V of the initial field on the source view and V_O; the field is then queryable."""
     dev = _device(field)
@@ -84,6 +86,7 @@ def encode_initial(field: ImplicitField, inputs: FramedInputs, body: PosedBody) 
     return field.query_fn(cond)
 
 
+@torch.no_grad()
 def render_back(initial: FieldQuery, camera: Camera, renderer: VolumeRendererConfig) -> BackView:
     """Stage 4: the initial field volume-rendered from the back (coarse I'_trg, mask, warp f), noise-free, on
     the footprint of a quarter-resolution render; ``camera`` is the source camera at resolution S."""
@@ -92,6 +95,7 @@ def render_back(initial: FieldQuery, camera: Camera, renderer: VolumeRendererCon
     return render_back_view(initial, camera, config=config, footprint=footprint)
 
 
+@torch.no_grad()
 def refine_back(generator: RefineGenerator, inputs: FramedInputs, back: BackView) -> RefinedBack:
     """Stage 5: the generator's refined back view, noise fixed (deterministic), over the rendered mask."""
     dev = _device(generator)
@@ -101,6 +105,7 @@ def refine_back(generator: RefineGenerator, inputs: FramedInputs, back: BackView
     return RefinedBack(image=composite_refined(out, back.coarse_back[0].clamp(0, 1), back.mask[0]))
 
 
+@torch.no_grad()
 def encode_fusion(field: ImplicitField, inputs: FramedInputs, body: PosedBody, back: BackView,
                   refined: RefinedBack | None) -> FieldQuery:
     """Stage 6: the fusion field conditioned on the source view, V_O and the refined back view (the coarse
@@ -113,6 +118,7 @@ def encode_fusion(field: ImplicitField, inputs: FramedInputs, body: PosedBody, b
     return field.query_fn(cond)
 
 
+@torch.no_grad()
 def build_surfaces(initial: FieldQuery, fusion: FieldQuery | None, inputs: FramedInputs, back: BackView,
                    refined: RefinedBack | None, *, resolution: int = 256, band: tuple[float, float] = DEFAULT_BAND,
                    remove_floaters: bool = False, progress: Callable[[float], None] | None = None) -> Surfaces:

@@ -1,0 +1,102 @@
+"""The stages compose into ``reconstruct`` and re-run from kept records: by hand, stage by stage, from the
+kept inputs with ``rerun`` (the viewer's body edit), each giving the same meshes; the body model is the one
+passed in; the records are immutable."""
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from refu.body.model import BodyParams
+from refu.pipeline import FramedInputs, PosedBody, ReconstructOptions, Reconstructor
+from refu.pipeline.stages import (build_surfaces, encode_fusion, encode_initial, frame_inputs,
+                                  reconstruction_meshes, refine_back, render_back)
+
+ROOT = Path(__file__).resolve().parents[2]
+SAMPLE = ROOT / "assets" / "samples" / "heldout-subject_00001"
+OPTIONS = ReconstructOptions(resolution=32)
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+class CountingBody:
+    """A body model that wraps another and counts its poses (is it the one used?)."""
+
+    def __init__(self, model):
+        self.model, self.poses = model, 0
+        self.name = model.name
+
+    def __getattr__(self, name):
+        return getattr(self.model, name)
+
+    def pose(self, params):
+        self.poses += 1
+        return self.model.pose(params)
+
+
+@pytest.fixture(scope="module")
+def run():
+    from refu.body.anny_backend import AnnyBody
+
+    body_model = CountingBody(AnnyBody(verbose=False))
+    rec = Reconstructor.from_checkpoint(ROOT / "assets" / "demo.safetensors", body_model=body_model)
+    out = rec.reconstruct(SAMPLE / "image.png", SAMPLE / "mask.png", SAMPLE / "body.json", options=OPTIONS)
+    return rec, out, body_model
+
+
+def same_meshes(a, b):
+    assert set(a) == set(b) == {"initial", "refined", "fused"}
+    for name in a:
+        assert np.array_equal(a[name].vertices, b[name].vertices), name
+        assert np.array_equal(a[name].faces, b[name].faces), name
+        assert np.array_equal(a[name].vertex_colors, b[name].vertex_colors), name
+
+
+def test_the_stages_by_hand_give_what_reconstruct_gives(run):
+    rec, out, _ = run
+    inputs = frame_inputs(SAMPLE / "image.png", SAMPLE / "mask.png", camera=out.source_camera,
+                          background=tuple(rec.preset.renderer.background or (1.0, 1.0, 1.0)))
+    assert torch.equal(inputs.image, out.image) and torch.equal(inputs.mask, out.mask)
+    body = rec.pose(str(SAMPLE / "body.json"), inputs, OPTIONS)
+    assert torch.equal(body.volume, out.body_volume)
+    initial = encode_initial(rec.initial, inputs, body)
+    back = render_back(initial, inputs.camera, rec.preset.renderer)
+    assert torch.equal(back.warp, out.back_view.warp)
+    refined = refine_back(rec.generator, inputs, back)
+    assert torch.equal(refined.image, out.refined_back)
+    fusion = encode_fusion(rec.fusion, inputs, body, back, refined)
+    surfaces = build_surfaces(initial, fusion, inputs, back, refined, resolution=OPTIONS.resolution)
+    same_meshes(reconstruction_meshes(surfaces, OPTIONS.threshold), out.meshes)
+    # A later stage re-runs from the kept records of the earlier ones.
+    assert torch.equal(refine_back(rec.generator, out.inputs, out.back_view).image, out.refined_back)
+
+
+def test_rerun_from_the_kept_inputs_skips_them_and_follows_a_new_body(run):
+    rec, out, body_model = run
+    again = rec.rerun(out.inputs, SAMPLE / "body.json", options=OPTIONS)
+    assert "inputs" not in again.timings and again.inputs is out.inputs
+    same_meshes(again.meshes, out.meshes)
+    assert again.notes == out.notes and again.missing == out.missing
+    params = BodyParams.load(SAMPLE / "body.json")
+    heavier = dataclasses.replace(params, shape={**params.shape, "weight": min(1.0, params.shape["weight"] + 0.4)})
+    edited = rec.rerun(out.inputs, heavier, options=OPTIONS)
+    assert edited.body is heavier and not torch.equal(edited.body_volume, out.body_volume)
+    assert edited.body_volume.sum() > out.body_volume.sum()
+    assert body_model.poses >= 3  # the model passed in posed every body
+
+
+def test_records_are_immutable_and_the_compat_names_read_them(run):
+    _, out, _ = run
+    assert isinstance(out.inputs, FramedInputs) and isinstance(out.posed, PosedBody)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        out.inputs.image = None
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        out.meshes = {}
+    assert out.image is out.inputs.image and out.body_mesh is out.posed.mesh and out.body is out.posed.params
+    assert out.refined_back is out.refined.image and out.mask_source == "file"
+    assert set(out.grids) == {"initial", "fusion"} and out.field_for("fused") is out.fusion_field
+    assert out.surfaces.field_for("refined") is out.initial_field
+    other = out.extract("refined", 0.4)
+    assert other.threshold == 0.4 and np.array_equal(other.vertices, out.extract("initial", 0.4).vertices)

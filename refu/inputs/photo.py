@@ -7,7 +7,7 @@ numpy 2) and is imported lazily inside the functions, so the core install never 
 :func:`detect_person` runs ``mediapipe.solutions.pose.Pose(static_image_mode=True,
 model_complexity=1, enable_segmentation=True)`` (complexity 1 is the only model shipped in the wheel;
 0 and 2 would be downloaded at run time, so it is forced); when the full image yields no one it
-retries on a crop, first around the plain-background mask of :func:`~refu.inputs.mask.
+retries on a crop, first around the plain-background mask of :func:`~refu.inputs.segmentation.
 plain_background_segmentation` (when that mask is plausible), then on a centred crop, because the
 detector misses people who fill little of a cluttered picture. Results are mapped back to the full
 image's pixels (OpenCV convention: pixel (row i, column j) centred at (x, y) = (j, i)).
@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from refu.inputs.mask import MIN_FOREGROUND_FRACTION, plain_background_segmentation
+from refu.inputs.segmentation import MIN_FOREGROUND_FRACTION, plain_background_segmentation
 
 if TYPE_CHECKING:  # torch comes with the body fit; this module stays light to import
     from refu.inputs.body_fit import KeypointTargets

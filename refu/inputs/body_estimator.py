@@ -13,14 +13,14 @@ for a body fit to choose from). Placement mirrors the data's normalisation (``re
 subject is scaled so its vertical extent is ``TARGET_HEIGHT`` units (less if it would be wider than the
 box) and centred on the box, so the network predicts only a log-scale correction and a small offset of
 the posed body's bounding-box centre (clothing, hair and shoes make the clothed box a little larger and
-off-centre). :func:`posed_vertices` is a lean twin of ``AnnyBody.forward`` (vertices only, without
-the per-vertex transforms and keypoints that triple its cost), tested to agree with it.
+off-centre). The rotation maths (``refu.body.rotations``) and the lean posing of Anny
+(``refu.body.posing``: ``posed_vertices``, ``box_placement``, ``canonical_params``) live in ``refu.body`` and
+are re-exported here for older imports.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -29,13 +29,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from refu.body.anny_backend import PHENOTYPES, AnnyBody
-from refu.body.frames import BOX_MARGIN, TARGET_HEIGHT, Normalisation, R_world_anny
+from refu.body.frames import Normalisation
 from refu.body.model import BodyParams
+# Re-exported from their owner in refu.body, where they moved (training and benchmarks import them from here).
+from refu.body.posing import POSED_JOINTS, box_placement, canonical_params, posed_vertices
+from refu.body.rotations import matrix_to_rotvec, rotation_6d_to_matrix, rotation_y, yaw_bin, yaw_of
 
-POSED_JOINTS: tuple[str, ...] = (
-    "spine01", "spine03", "neck01", "head", "upperarm01.L", "upperarm01.R", "lowerarm01.L", "lowerarm01.R",
-    "upperleg01.L", "upperleg01.R", "lowerleg01.L", "lowerleg01.R", "foot.L", "foot.R")
-"""The Anny bones that ``refu.body.sampling`` poses (every other bone stays at rest in the data)."""
+__all__ = ["POSED_JOINTS", "STAGE_NAME", "BodyEstimator", "BodyEstimatorConfig", "BodyPrediction", "box_placement",
+           "canonical_params", "matrix_to_rotvec", "posed_vertices", "rotation_6d_to_matrix", "rotation_y", "yaw_bin",
+           "yaw_of"]
 
 STAGE_NAME = "body"
 """Checkpoint stage name of the estimator."""
@@ -121,79 +123,6 @@ class BodyEstimatorConfig:
         if name not in builders:
             raise ValueError(f"preset name must be one of {tuple(builders)}, got {name!r}")
         return builders[name]()
-
-
-# ------------------------------------------------------------------------------------ math
-def rotation_6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
-    """``(..., 6)`` two stacked columns -> ``(..., 3, 3)`` rotation (Gram-Schmidt, continuous)."""
-    import roma
-
-    return roma.special_gramschmidt(torch.stack([d6[..., :3], d6[..., 3:]], dim=-1), epsilon=1e-8)
-
-
-def rotation_y(angle_deg: torch.Tensor) -> torch.Tensor:
-    """``(...)`` degrees -> ``(..., 3, 3)`` rotations about +Y (``refu.cameras.rotation_y``, batched)."""
-    a = torch.deg2rad(angle_deg)
-    c, s, z, o = torch.cos(a), torch.sin(a), torch.zeros_like(a), torch.ones_like(a)
-    return torch.stack([c, z, s, z, o, z, -s, z, c], dim=-1).reshape(*a.shape, 3, 3)
-
-
-def yaw_of(R: torch.Tensor) -> torch.Tensor:
-    """``(..., 3, 3)`` rotations -> ``(...)`` yaw in degrees of the rotated +Z (the way the body faces)."""
-    return torch.rad2deg(torch.atan2(R[..., 0, 2], R[..., 2, 2]))
-
-
-def yaw_bin(R: torch.Tensor, bins: int) -> torch.Tensor:
-    """``(..., 3, 3)`` rotations -> ``(...)`` int64 index of the nearest of ``bins`` yaw-sector centres."""
-    return torch.round(yaw_of(R) * (bins / 360.0)).long() % bins
-
-
-def matrix_to_rotvec(R: torch.Tensor) -> torch.Tensor:
-    """``(..., 3, 3)`` rotations -> ``(..., 3)`` axis-angle (radians)."""
-    import roma
-
-    return roma.rotmat_to_rotvec(R)
-
-
-def posed_vertices(body: AnnyBody, shape: torch.Tensor, joint_rotations: torch.Tensor,
-                   joint_names: Sequence[str], global_rotation: torch.Tensor) -> torch.Tensor:
-    """Differentiable posed Anny vertices ``(B, V, 3)``: metres, our axes (Y up, facing +Z), no translation.
-
-    shape ``(B, 6)`` phenotypes in ``PHENOTYPES`` order; joint_rotations ``(B, J, 3, 3)`` Anny local-ref
-    rotations of the bones ``joint_names`` (others at rest); global_rotation ``(B, 3, 3)`` in our axes.
-    Equals ``body.forward(...).vertices`` with the same rotations and zero translation."""
-    B = shape.shape[0]
-    if shape.ndim != 2 or shape.shape[1] != len(PHENOTYPES):
-        raise ValueError(f"shape must be (B, {len(PHENOTYPES)}), got {tuple(shape.shape)}")
-    if joint_rotations.shape != (B, len(joint_names), 3, 3):
-        raise ValueError(f"joint_rotations must be (B, {len(joint_names)}, 3, 3), got {tuple(joint_rotations.shape)}")
-    if global_rotation.shape != (B, 3, 3):
-        raise ValueError(f"global_rotation must be (B, 3, 3), got {tuple(global_rotation.shape)}")
-    names = body.joint_names
-    unknown = [n for n in joint_names if n not in names]
-    if unknown:
-        raise ValueError(f"unknown Anny bones {unknown}")
-    index = torch.tensor([names.index(n) for n in joint_names], device=shape.device)
-    T = torch.eye(4, dtype=shape.dtype, device=shape.device).repeat(B, len(names), 1, 1)
-    T[:, index, :3, :3] = joint_rotations.to(shape.dtype)
-    out = body.model(pose_parameters=T, phenotype_kwargs={k: shape[:, i] for i, k in enumerate(PHENOTYPES)})
-    G = global_rotation.to(shape.dtype) @ torch.as_tensor(R_world_anny, dtype=shape.dtype, device=shape.device)
-    return out["vertices"] @ G.transpose(-1, -2)
-
-
-def box_placement(metric_vertices: torch.Tensor, log_scale: torch.Tensor, offset: torch.Tensor
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The data's normalisation rule applied to a posed body, corrected: scale ``(B,)`` world units per
-    metre and translation ``(B, 3)`` such that ``world = scale * metric + translation``.
-
-    metric_vertices ``(B, V, 3)`` (metres, our axes); log_scale ``(B,)`` multiplies the rule's scale by
-    ``exp``; offset ``(B, 3)`` (world units) moves the body's bounding-box centre away from the origin."""
-    lo, hi = metric_vertices.amin(1), metric_vertices.amax(1)
-    extent = hi - lo
-    rule = torch.minimum(TARGET_HEIGHT / extent[:, 1].clamp_min(1e-3),
-                         (2.0 - 2.0 * BOX_MARGIN) / extent.amax(-1).clamp_min(1e-3))
-    scale = rule * torch.exp(log_scale)
-    return scale, offset - scale[:, None] * 0.5 * (lo + hi)
 
 
 @dataclass(frozen=True, eq=False)
@@ -378,21 +307,3 @@ class BodyEstimator(nn.Module):
             raise CheckpointError(f"{path}: invalid '{STAGE_NAME}' stage configuration ({e})") from e
         # Built on the meta device first: a config sized beyond the stored tensors allocates nothing.
         return build_checked(lambda: cls(config), stage, name=f"{path} stage '{STAGE_NAME}'")
-
-
-def canonical_params(params: BodyParams, source_yaw: float) -> BodyParams:
-    """World-frame body parameters -> the source-canonical frame of ``source_yaw`` (degrees): the global
-    rotation and the normalisation's translation turn by ``R_y(-source_yaw)``; vertices then equal
-    ``world vertices @ source_canonical_rotation(source_yaw).T``."""
-    from scipy.spatial.transform import Rotation
-
-    if params.normalisation is None:
-        raise ValueError("params must carry a normalisation into the box")
-    R = Rotation.from_euler("y", -float(source_yaw), degrees=True)
-    rot = (R * Rotation.from_rotvec(params.global_rotation)).as_rotvec()
-    # The translation in metres is applied after the global rotation, so it turns as well.
-    tm = R.apply(params.translation_m)
-    norm = params.normalisation
-    return replace(params, global_rotation=tuple(float(a) for a in rot), translation_m=tuple(float(a) for a in tm),
-                   normalisation=Normalisation(scale=norm.scale,
-                                               translation=tuple(float(a) for a in R.apply(norm.translation))))

@@ -51,7 +51,8 @@ from refu.body.anny_backend import PHENOTYPES, AnnyBody
 from refu.body.frames import Normalisation
 from refu.body.model import BodyParams
 from refu.cameras import Camera
-from refu.inputs.body_estimator import POSED_JOINTS, matrix_to_rotvec, posed_vertices
+from refu.body.posing import POSED_JOINTS, posed_vertices
+from refu.body.rotations import matrix_to_rotvec
 from refu.nets.sampling import sample_image, sample_volume
 
 Occupancy = Callable[[torch.Tensor], object]

@@ -12,7 +12,7 @@ from refu.body.model import BodyParams
 from refu.body.sampling import sample_body, sample_pose
 from refu.data.dataset import source_canonical_rotation
 from refu.inputs.body_estimator import (POSED_JOINTS, BodyEstimator, BodyEstimatorConfig, box_placement,
-                                        canonical_params, posed_vertices, rotation_y, yaw_bin, yaw_of)
+                                        canonical_params, posed_vertices, rotation_y)
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -51,19 +51,6 @@ def test_output_shapes_and_valid_rotations(name):
         eye = torch.eye(3).expand_as(R)
         assert torch.allclose(R @ R.transpose(-1, -2), eye, atol=1e-5)
         assert torch.allclose(torch.linalg.det(R), torch.ones(R.shape[:-2]), atol=1e-5)
-
-
-def test_rotation_y_and_yaw_sectors():
-    from refu.cameras import rotation_y as reference
-
-    angles = torch.tensor([0.0, 30.0, -75.0, 200.0])
-    expected = torch.tensor(np.stack([reference(float(a)) for a in angles]), dtype=torch.float32)
-    assert torch.allclose(rotation_y(angles), expected, atol=1e-6)
-    assert torch.allclose(yaw_of(rotation_y(angles)), torch.tensor([0.0, 30.0, -75.0, -160.0]), atol=1e-4)
-    # Sector k of 8 is centred on k * 45 degrees; a tilt about X does not change the way the body faces.
-    tilt = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.8, -0.6], [0.0, 0.6, 0.8]])
-    R = rotation_y(torch.tensor([0.0, 44.0, 46.0, 180.0, 337.0, -10.0])) @ tilt
-    assert yaw_bin(R, 8).tolist() == [0, 1, 1, 4, 7, 0]
 
 
 def test_forcing_a_yaw_sector_turns_only_the_global_rotation():

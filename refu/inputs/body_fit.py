@@ -310,35 +310,14 @@ def optimise_body(body_model: AnnyBody, initial: BodyParams, *, occupancy: Occup
     subset = skin_vertex_subset(body_model, occupancy_vertices, seed=seed)
     subset_t = torch.from_numpy(subset).to(device)
     dt = outside_distance(mask)[None, None]
-    rng = np.random.default_rng(seed)
-    on = np.argwhere(mask.detach().cpu().numpy() >= 0.5)
-    pick = on[rng.choice(len(on), size=min(coverage_pixels, len(on)), replace=False)]
-    H, W = mask.shape
-    pixels = torch.from_numpy(np.stack([(2 * pick[:, 1] + 1) / W - 1, (2 * pick[:, 0] + 1) / H - 1], -1))
-    pixels = pixels.to(device, dtype)  # (P, 2) centres of mask pixels, image units
+    pixels = _coverage_pixels(mask, coverage_pixels, seed=seed).to(device, dtype)
 
-    as_t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=dtype, device=device)  # noqa: E731
-    shape0 = as_t([initial.shape.get(k, 0.5) for k in PHENOTYPES]).clamp(1e-3, 1 - 1e-3)
-    logit0 = torch.log(shape0) - torch.log1p(-shape0)
-    pose0 = as_t([initial.pose.get(j, (0.0, 0.0, 0.0)) for j in names]).reshape(len(names), 3)
-    G0 = roma.rotvec_to_rotmat(as_t(initial.global_rotation))
-    tm = as_t(initial.translation_m)
-    norm0 = initial.normalisation
-    scale0, tn0 = float(norm0.scale), as_t(norm0.translation)
-
-    d_shape = torch.zeros(6, dtype=dtype, device=device, requires_grad=True)
-    d_pose = torch.zeros(len(names), 3, dtype=dtype, device=device, requires_grad=True)
-    d_global = torch.zeros(3, dtype=dtype, device=device, requires_grad=True)
-    d_log_scale = torch.zeros((), dtype=dtype, device=device, requires_grad=True)
-    d_translation = torch.zeros(3, dtype=dtype, device=device, requires_grad=True)
-    variables = [d_shape, d_pose, d_global, d_log_scale, d_translation]
-    regress = None
-    if keypoints is not None and keypoints.count > 0:
-        kp_names, kp_weights = keypoint_regressor(body_model)
-        unknown = [n for n in keypoints.names if n not in kp_names]
-        if unknown:
-            raise ValueError(f"keypoints name {unknown}, not keypoints of the body model ({kp_names})")
-        regress = kp_weights[[kp_names.index(n) for n in keypoints.names]].to(device, dtype)  # (K, V)
+    shape0, logit0, pose0, G0, tm, scale0, tn0 = _start_values(initial, names, like=mask)
+    # Offsets from the start, all zero at first: shape logits, joint rotvecs, global rotvec, log scale, translation.
+    variables = [torch.zeros(size, dtype=dtype, device=device, requires_grad=True)
+                 for size in (6, (len(names), 3), 3, (), 3)]
+    d_shape, d_pose, d_global, d_log_scale, d_translation = variables
+    regress = _keypoint_rows(body_model, keypoints, like=mask)
     optimizer = torch.optim.Adam(variables, lr=lr)
 
     def evaluate() -> tuple[dict[str, torch.Tensor], tuple]:
@@ -372,6 +351,33 @@ def optimise_body(body_model: AnnyBody, initial: BodyParams, *, occupancy: Occup
         terms["total"] = sum(getattr(weights, k) * v for k, v in terms.items())
         return terms, (shape, pose0 + d_pose, G, scale, translation)
 
+    losses, best_step, state = _minimise(evaluate, optimizer, steps)
+    return BodyFitResult(before=initial, after=_fitted(initial, names, state), losses=losses,
+                         seconds=time.perf_counter() - start, best_step=best_step,
+                         vertex_subset=tuple(int(i) for i in subset))
+
+
+def _start_values(initial: BodyParams, names: Sequence[str], *, like: torch.Tensor) -> tuple:
+    """``initial`` as tensors (dtype/device of ``like``): shape in (0, 1) and its logits, joint rotvecs of
+    ``names`` ``(J, 3)``, global rotation matrix, translation (metres), normalisation scale and translation."""
+    import roma
+
+    def as_t(x) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=like.dtype, device=like.device)
+
+    shape0 = as_t([initial.shape.get(k, 0.5) for k in PHENOTYPES]).clamp(1e-3, 1 - 1e-3)
+    logit0 = torch.log(shape0) - torch.log1p(-shape0)
+    pose0 = as_t([initial.pose.get(j, (0.0, 0.0, 0.0)) for j in names]).reshape(len(names), 3)
+    G0 = roma.rotvec_to_rotmat(as_t(initial.global_rotation))
+    norm0 = initial.normalisation
+    return (shape0, logit0, pose0, G0, as_t(initial.translation_m), float(norm0.scale),
+            as_t(norm0.translation))
+
+
+def _minimise(evaluate, optimizer: torch.optim.Optimizer, steps: int) -> tuple[tuple[dict[str, float], ...], int,
+                                                                                 tuple]:
+    """``steps`` optimiser steps on ``evaluate()``'s total; returns every evaluation's losses, the best step and
+    its (detached) state. The final parameters are evaluated, not updated."""
     losses: list[dict[str, float]] = []
     best: tuple[float, int, tuple] | None = None
     for step in range(steps + 1):
@@ -380,16 +386,42 @@ def optimise_body(body_model: AnnyBody, initial: BodyParams, *, occupancy: Occup
         if best is None or losses[-1]["total"] < best[0]:
             best = (losses[-1]["total"], step, tuple(t.detach().clone() for t in state))
         if step == steps:
-            break  # the final parameters are evaluated, not updated
+            break
         optimizer.zero_grad(set_to_none=True)
         terms["total"].backward()
         optimizer.step()
-    _, best_step, (shape, pose, G, scale, translation) = best
-    after = replace(
+    return tuple(losses), best[1], best[2]
+
+
+def _coverage_pixels(mask: torch.Tensor, count: int, *, seed: int) -> torch.Tensor:
+    """``(P, 2)`` float64 centres (image units) of up to ``count`` mask pixels drawn with ``seed``."""
+    rng = np.random.default_rng(seed)
+    on = np.argwhere(mask.detach().cpu().numpy() >= 0.5)
+    pick = on[rng.choice(len(on), size=min(count, len(on)), replace=False)]
+    H, W = mask.shape
+    return torch.from_numpy(np.stack([(2 * pick[:, 1] + 1) / W - 1, (2 * pick[:, 0] + 1) / H - 1], -1))
+
+
+def _keypoint_rows(body_model: AnnyBody, keypoints: KeypointTargets | None, *, like: torch.Tensor
+                   ) -> torch.Tensor | None:
+    """The keypoint regressor's rows ``(K, V)`` for ``keypoints``' names (dtype/device of ``like``), or None
+    when there are no keypoints."""
+    if keypoints is None or keypoints.count == 0:
+        return None
+    kp_names, kp_weights = keypoint_regressor(body_model)
+    unknown = [n for n in keypoints.names if n not in kp_names]
+    if unknown:
+        raise ValueError(f"keypoints name {unknown}, not keypoints of the body model ({kp_names})")
+    return kp_weights[[kp_names.index(n) for n in keypoints.names]].to(like.device, like.dtype)
+
+
+def _fitted(initial: BodyParams, names: Sequence[str], state: tuple) -> BodyParams:
+    """``initial`` with the optimised ``state`` (shape, joint rotvecs of ``names``, global rotation, scale,
+    translation) written in."""
+    shape, pose, G, scale, translation = state
+    return replace(
         initial,
         shape={k: float(shape[i]) for i, k in enumerate(PHENOTYPES)},
         pose={**initial.pose, **{j: tuple(float(a) for a in pose[i]) for i, j in enumerate(names)}},
         global_rotation=tuple(float(a) for a in matrix_to_rotvec(G)),
         normalisation=Normalisation(scale=float(scale), translation=tuple(float(a) for a in translation)))
-    return BodyFitResult(before=initial, after=after, losses=tuple(losses), seconds=time.perf_counter() - start,
-                         best_step=best_step, vertex_subset=tuple(int(i) for i in subset))

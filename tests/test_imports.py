@@ -16,8 +16,8 @@ def module_name(path: Path) -> str:
 def imports(path: Path, modules: set[str]) -> set[str]:
     """The refu modules ``path`` imports (``from a.b import c`` is ``a.b.c`` when that is a module)."""
     tree = ast.parse(path.read_text())
-    skipped = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)
-               for child in node.body for n in ast.walk(child)}
+    guards = [node for node in ast.walk(tree) if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)]
+    skipped = {id(n) for node in guards for child in node.body for n in ast.walk(child)}
     found = set()
     for node in ast.walk(tree):
         if id(node) in skipped:

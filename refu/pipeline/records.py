@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -121,6 +122,11 @@ class Reconstruction:
     """What could not be produced, each with its reason."""
     notes: tuple[str, ...] = ()
     """What the reconstruction did that a user should know (mask source, substitutions...)."""
+
+    def __post_init__(self) -> None:
+        # Read-only views: the record is a stage result, not a cache (``surfaces`` answers other thresholds).
+        object.__setattr__(self, "meshes", MappingProxyType(dict(self.meshes)))
+        object.__setattr__(self, "timings", MappingProxyType(dict(self.timings)))
 
     # Compatibility: the flat names of the record this one replaced (refu_viewer, refu-recon, evaluation).
     @property

@@ -94,6 +94,8 @@ def test_records_are_immutable_and_the_compat_names_read_them(run):
         out.inputs.image = None
     with pytest.raises(dataclasses.FrozenInstanceError):
         out.meshes = {}
+    with pytest.raises(TypeError):
+        out.meshes["initial"] = None  # read-only: other thresholds come from out.surfaces
     assert out.image is out.inputs.image and out.body_mesh is out.posed.mesh and out.body is out.posed.params
     assert out.refined_back is out.refined.image and out.mask_source == "file"
     assert set(out.grids) == {"initial", "fusion"} and out.field_for("fused") is out.fusion_field

@@ -193,7 +193,8 @@ def extract_region(grid: OccupancyGrid, threshold: float, *, alpha: np.ndarray |
     index, faces, _, _ = marching_cubes(a[block], level=float(threshold), allow_degenerate=False)
     if len(faces) == 0:
         return empty
-    return grid_to_world(index, grid, tuple(s.start for s in block)), faces.astype(np.int64)
+    index = index + np.array([s.start for s in block], dtype=index.dtype)  # as the viewer did: same vertices
+    return grid_to_world(index, grid), faces.astype(np.int64)
 
 
 def keep_large_components(vertices: np.ndarray, faces: np.ndarray, *, min_fraction: float

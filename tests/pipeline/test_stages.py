@@ -102,3 +102,24 @@ def test_records_are_immutable_and_the_compat_names_read_them(run):
     assert out.surfaces.field_for("refined") is out.initial_field
     other = out.extract("refined", 0.4)
     assert other.threshold == 0.4 and np.array_equal(other.vertices, out.extract("initial", 0.4).vertices)
+
+
+def test_the_surfaces_cached_route_is_the_viewers_fast_mesh(run):
+    """``rec.surfaces`` with the viewer's cached volume attached gives what ``refu_viewer.meshes.fast_mesh``
+    gives today, so the viewer can switch to it (delete this test with ``refu_viewer/meshes.py``)."""
+    from refu.rendering.cached import cache_field
+    from refu_viewer.meshes import fast_mesh
+
+    _, out, _ = run
+    for field_name, query in (("initial", out.initial_field), ("fusion", out.fusion_field)):
+        out.surfaces.attach_cache(field_name, cache_field(query, resolution=16, occupancy_grid=out.grids[field_name]))
+    for name in ("initial", "refined", "fused"):
+        for tau in (0.35, 0.5, 0.7):
+            assert out.surfaces.route(name, tau) == "cached"
+            ours = out.surfaces.mesh(name, tau)
+            field_name = "fusion" if name == "fused" else "initial"
+            theirs = fast_mesh(out, name, tau, out.surfaces.cached(field_name))
+            assert np.array_equal(ours.faces, theirs.faces), (name, tau)
+            assert np.array_equal(ours.vertices, theirs.vertices), (name, tau)
+            assert np.array_equal(ours.vertex_colors, theirs.vertex_colors), (name, tau)
+            assert np.array_equal(ours.attributes["gamma"], theirs.attributes["gamma"]), (name, tau)

@@ -61,6 +61,20 @@ Occupancy = Callable[[torch.Tensor], object]
 
 
 @dataclass(frozen=True)
+class BodyFitSettings:
+    """Optimiser and sampling settings of :func:`optimise_body`."""
+
+    lr: float = 0.01
+    """Adam's learning rate."""
+    occupancy_vertices: int = 2000
+    """Skin vertices that feed the occupancy terms (see :func:`skin_vertex_subset`)."""
+    coverage_pixels: int = 500
+    """Mask pixels that feed the coverage term."""
+    seed: int = 0
+    """Picks the vertices and the pixels."""
+
+
+@dataclass(frozen=True)
 class BodyFitWeights:
     """Weights of the body-fit energy (see the module docstring)."""
 
@@ -279,17 +293,18 @@ def skin_vertex_subset(body: AnnyBody, count: int, *, seed: int = 0) -> np.ndarr
 
 
 def optimise_body(body_model: AnnyBody, initial: BodyParams, *, occupancy: Occupancy, mask: torch.Tensor,
-                  camera: Camera, steps: int = 50, lr: float = 0.01, weights: BodyFitWeights = BodyFitWeights(),
-                  joints: Sequence[str] | None = None, occupancy_vertices: int = 2000,
-                  coverage_pixels: int = 500, seed: int = 0,
+                  camera: Camera, steps: int = 50, weights: BodyFitWeights = BodyFitWeights(),
+                  joints: Sequence[str] | None = None, settings: BodyFitSettings = BodyFitSettings(),
                   keypoints: KeypointTargets | None = None) -> BodyFitResult:
     """Refine ``initial`` (normalised into the world box of ``camera`` and ``occupancy``) against the
     occupancy field and the source silhouette ``mask (H, W)`` (1 on the subject) seen by ``camera``,
     and against detected ``keypoints`` when given (None, or no positive weight: the terms are left out).
 
     ``joints``: bones whose rotations are optimised (default: those the synthetic data poses plus any
-    ``initial`` poses). ``occupancy_vertices`` skin vertices feed the occupancy terms (see
-    :func:`skin_vertex_subset`), ``coverage_pixels`` mask pixels the coverage term; ``seed`` picks both."""
+    ``initial`` poses); ``settings``: learning rate and how many skin vertices and mask pixels the terms
+    sample (:class:`BodyFitSettings`)."""
+    lr, occupancy_vertices, coverage_pixels, seed = (settings.lr, settings.occupancy_vertices,
+                                                     settings.coverage_pixels, settings.seed)
     if initial.backend != body_model.name:
         raise ValueError(f"initial is a {initial.backend!r} body, the body model is {body_model.name!r}")
     if initial.normalisation is None:

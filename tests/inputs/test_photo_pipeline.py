@@ -14,7 +14,8 @@ from refu.body.sampling import sample_body
 from refu.cameras import Camera
 from refu.data.mesh import TexturedMesh
 from refu.data.render import MeshRenderer
-from refu.inputs.body_fit import BodyFitWeights, KeypointTargets, VolumeOccupancy, keypoint_regressor, optimise_body
+from refu.inputs.body_fit import (BodyFitSettings, BodyFitWeights, KeypointTargets, VolumeOccupancy, keypoint_regressor,
+                                  optimise_body)
 from refu.inputs.image import InputError, from_array
 from refu.inputs.mask import foreground_mask
 from refu.inputs.photo import CORRESPONDENCES, LANDMARK_NAMES, PhotoPerson, keypoint_targets
@@ -54,8 +55,9 @@ def test_regressor_matches_the_body_models_keypoints(anny_body, scene):
 
 
 def test_shifted_keypoints_pull_the_body_and_none_keep_the_old_energy(anny_body, scene):
-    common = dict(occupancy=scene.occupancy, mask=scene.mask, camera=scene.camera, steps=12, occupancy_vertices=300,
-                  coverage_pixels=100, weights=BodyFitWeights(keypoints=20.0))
+    common = dict(occupancy=scene.occupancy, mask=scene.mask, camera=scene.camera, steps=12,
+                  settings=BodyFitSettings(occupancy_vertices=300, coverage_pixels=100),
+                  weights=BodyFitWeights(keypoints=20.0))
     centre = lambda p: anny_body.pose(p).vertices.mean(0)  # noqa: E731
     plain = optimise_body(anny_body, scene.truth, **common)
     assert "keypoints" not in plain.losses[0] and "bones" not in plain.losses[0]

@@ -137,10 +137,6 @@ def _framed_sample(data, tmp_path):
     return tmp_path / "person.png", tmp_path / "mask.png", dataset.subjects[0].body_path
 
 
-@pytest.mark.xfail(strict=True, raises=DeviceMismatch,
-                   reason="known bug, outside issue 17's files: Reconstructor.body_model() keeps Anny on the CPU "
-                          "while the estimator runs on the device (refu/pipeline.py, refu/inputs/body_estimator.py "
-                          "posed_vertices); refu-recon --device cuda without --body would fail the same way")
 def test_recon_with_an_estimated_body_on_another_device(data, standin_runs, standin_body, tmp_path):
     from refu.checkpoint import merge_checkpoints
     from refu.scripts.recon import main as recon

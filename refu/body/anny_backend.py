@@ -112,6 +112,18 @@ class AnnyBody:
         self._joint_names = tuple(self.model.bone_labels)
         self._R = torch.tensor(R_world_anny, dtype=torch.float32)
 
+    def to(self, device: str | torch.device) -> AnnyBody:
+        """Move the model (and its keypoint regressor) to ``device``, in place; returns ``self``. Parameter
+        records are posed there too (:meth:`forward_params`); meshes come back as numpy arrays."""
+        self.model.to(device)
+        self._keypoints.to(device)
+        return self
+
+    @property
+    def device(self) -> torch.device:
+        """Where the model's tensors live (posing runs there)."""
+        return self.model.vertex_bone_weights.device
+
     # ---------------------------------------------------------------------------- protocol
     @property
     def faces(self) -> np.ndarray:
@@ -200,16 +212,17 @@ class AnnyBody:
 
     def forward_params(self, params: list[BodyParams]) -> PosedTensors:
         """:meth:`forward` on parameter records (no normalisation applied)."""
-        return self.forward(self.shape_tensor(params), self.pose_tensor(params),
-                            torch.tensor([p.global_rotation for p in params], dtype=torch.float32),
-                            torch.tensor([p.translation_m for p in params], dtype=torch.float32))
+        dev = self.device  # records are plain numbers: their tensors are made where the model is
+        return self.forward(self.shape_tensor(params).to(dev), self.pose_tensor(params).to(dev),
+                            torch.tensor([p.global_rotation for p in params], dtype=torch.float32).to(dev),
+                            torch.tensor([p.translation_m for p in params], dtype=torch.float32).to(dev))
 
     def _mesh(self, params: BodyParams, *, rest: bool) -> BodyMesh:
         if rest:
             params = BodyParams(backend=params.backend, shape=params.shape)
         with torch.no_grad():
             t = self.forward_params([params])
-        v, j, k = (x[0].double().numpy() for x in (t.vertices, t.joints, t.keypoints))
+        v, j, k = (x[0].double().cpu().numpy() for x in (t.vertices, t.joints, t.keypoints))
         if params.normalisation is not None and not rest:
             v, j, k = (params.normalisation.apply(x) for x in (v, j, k))
         return BodyMesh(vertices=v, faces=self._faces, joints=j, joint_names=self._joint_names,

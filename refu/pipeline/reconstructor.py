@@ -140,7 +140,8 @@ class Reconstructor:
         if self._body_model is None:
             from refu.body.anny_backend import AnnyBody
 
-            self._body_model = AnnyBody(verbose=False)
+            # On the reconstructor's device: the estimator and body reference optimisation pose it there.
+            self._body_model = AnnyBody(verbose=False).to(self.device)
         return self._body_model
 
     # ------------------------------------------------------------------------------ main entry

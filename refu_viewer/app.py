@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
+import socket
 import tempfile
 import threading
 import time
@@ -28,6 +29,7 @@ import viser
 
 from refu.pipeline import MESH_NAMES, Reconstruction, Reconstructor, ReconstructOptions
 from refu.refine.warp import warp, warp_to_image
+from refu_viewer import access
 from refu_viewer.camera import ViewCamera, named_view, view_rays
 from refu_viewer.frames import ExactRenderer, Frame, RayRenderer, render_cached_frame, render_frame
 from refu_viewer.meshes import fast_mesh
@@ -99,11 +101,21 @@ class ViewerApp:
     """``refu-view``: serve the viewer for ``reconstructor`` on ``host:port`` (the next free port if taken)."""
 
     def __init__(self, reconstructor: Reconstructor, *, samples: list[Sample] = (), host: str = "127.0.0.1",
-                 port: int = 8080, config: ViewerConfig = ViewerConfig(), verbose: bool = False) -> None:
+                 port: int = 8080, config: ViewerConfig = ViewerConfig(), verbose: bool = False,
+                 require_token: bool | None = None, allowed_hosts: tuple[str, ...] = ()) -> None:
+        """``require_token``: None asks for the access token only when ``host`` is not loopback;
+        ``allowed_hosts``: more names the browser may use for this machine (see :mod:`refu_viewer.access`)."""
         self.reconstructor = reconstructor
         self.config = config
         self.samples = {s.name: s for s in samples}
         self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
+        self.access = access.policy_for(host, self.server.get_port(), require_token=require_token,
+                                        extra_hosts=allowed_hosts)
+        try:
+            access.install(self.server, self.access)
+        except RuntimeError:
+            self.server.stop()
+            raise
         self.server.scene.set_up_direction("+y")
         self.server.gui.configure_theme(control_width="large")
         self.scene = SceneView(self.server)
@@ -136,9 +148,24 @@ class ViewerApp:
         return self.server.get_port()
 
     @property
+    def token(self) -> str | None:
+        """The access token browsers need (None when the viewer is loopback-only)."""
+        return self.access.token
+
+    @property
     def url(self) -> str:
-        """Where a browser reaches the viewer."""
-        return f"http://{self.server.get_host()}:{self.port}"
+        """Where a browser reaches the viewer (with the access token when one is needed; for a wildcard
+        bind, this machine's name)."""
+        return self.url_for(self.server.get_host())
+
+    def url_for(self, host: str) -> str:
+        """The viewer's URL through ``host`` (with the token when one is needed)."""
+        if host in access.WILDCARD_HOSTS:
+            host = socket.gethostname()
+        if ":" in host:
+            host = f"[{host}]"
+        query = "" if self.token is None else f"/?{access.TOKEN_PARAM}={self.token}"
+        return f"http://{host}:{self.port}{query}"
 
     @property
     def current(self) -> Current | None:

@@ -3,14 +3,17 @@
 ``refu-view`` alone opens the bundled demo checkpoint (``assets/demo.safetensors``) and the bundled samples
 (``assets/samples/``); ``refu-view --ckpt PATH [--image IMG [--mask M] [--body B]] [--data DIR]`` opens
 another checkpoint with an image of your own and/or subjects of a training-data folder. The server binds
-to 127.0.0.1 unless ``--host`` says otherwise (``0.0.0.0`` shares it with the network, with a warning) and
-prints the URL it actually serves: Viser moves to the next port when the asked one is taken.
+to 127.0.0.1 unless ``--host`` says otherwise (``0.0.0.0`` shares it with the network, with a warning and an
+access token in the URL) and prints the URL it actually serves: Viser moves to the next port when the asked
+one is taken. Every request's Host and Origin are checked (:mod:`refu_viewer.access`). SIGTERM stops it
+like Ctrl-C: the uploads folder goes with it.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -42,7 +45,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--data", type=Path, default=None,
                         help="a refu-synth/scan data folder: its first subjects join the samples (source view)")
     parser.add_argument("--data-count", type=int, default=4, help="how many subjects of --data to offer (default 4)")
-    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; 0.0.0.0: every network interface)")
+    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; 0.0.0.0: every "
+                        "network interface; any address but loopback needs the access token printed in the URL)")
+    parser.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                        help="another name browsers use for this machine (a DNS name, a proxy's Host); repeatable")
+    parser.add_argument("--require-token", action="store_true",
+                        help="require the access token on a loopback address too (other users of this machine)")
     parser.add_argument("--port", type=int, default=8080, help="port to serve (default 8080; the next free one if taken)")
     parser.add_argument("--device", default="cpu", help="torch device of the networks (default cpu)")
     parser.add_argument("--resolution", choices=("64", "128", "256"), default="128",
@@ -90,31 +98,47 @@ def main(argv: list[str] | None = None) -> int:
         print(f"refu-view: {err}", file=sys.stderr)
         return 2
     samples += bundled_samples(SAMPLES)
-    if args.host == "0.0.0.0":
-        print("refu-view: WARNING: --host 0.0.0.0 serves the viewer to every network this machine is on; "
-              "anyone who can reach it can upload images and download meshes", file=sys.stderr)
+    from refu_viewer.access import WILDCARD_HOSTS, is_loopback
+
+    if not is_loopback(args.host):
+        print(f"refu-view: WARNING: --host {args.host or '(all)'} serves the viewer beyond this machine; anyone "
+              f"who can reach it and has the URL with its token can upload images and download meshes",
+              file=sys.stderr)
     if args.smpl_dir is not None and not args.smpl_dir.is_dir():
         print(f"refu-view: --smpl-dir {args.smpl_dir}: no such folder", file=sys.stderr)
         return 2
     config = ViewerConfig(preview_height=args.preview_height, full_height=args.full_height,
                           grid_resolution=args.resolution,
                           smpl_dir=None if args.smpl_dir is None else str(args.smpl_dir))
-    app = ViewerApp(reconstructor, samples=samples, host=args.host, port=args.port, config=config)
+    try:
+        app = ViewerApp(reconstructor, samples=samples, host=args.host, port=args.port, config=config,
+                        require_token=True if args.require_token else None, allowed_hosts=tuple(args.allow_host))
+    except (OSError, RuntimeError) as err:
+        print(f"refu-view: {err}", file=sys.stderr)
+        return 2
     if app.port != args.port:
         print(f"refu-view: port {args.port} is taken; serving on {app.port}")
     print(f"refu-view: {Path(ckpt).name} ({', '.join(reconstructor.checkpoint.available)}) at {app.url}", flush=True)
+    if args.host in WILDCARD_HOSTS:
+        print(f"refu-view: on this machine: {app.url_for('127.0.0.1')}", flush=True)
     if samples and not args.no_start:
         app.submit(samples[0])
     elif not samples:
         print("refu-view: no sample to start with; upload an image in the browser (Input > Upload image)")
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # so the finally below runs: uploads are removed
     try:
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
         pass
     finally:
+        signal.signal(signal.SIGTERM, previous)
         app.close()
     return 0
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 if __name__ == "__main__":

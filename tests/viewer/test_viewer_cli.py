@@ -43,9 +43,12 @@ def test_no_arguments_serves_the_bundled_checkpoint_and_starts_on_the_first_bund
     seen = {}
 
     class Recorder:
-        def __init__(self, reconstructor, *, samples, host, port, config):
-            seen.update(reconstructor=reconstructor, samples=samples, host=host)
+        def __init__(self, reconstructor, *, samples, host, port, config, **access):
+            seen.update(reconstructor=reconstructor, samples=samples, host=host, access=access)
             self.port, self.url = port, f"http://{host}:{port}"
+
+        def url_for(self, host):
+            return f"http://{host}:{self.port}"
 
         def submit(self, sample):
             seen["submitted"] = sample

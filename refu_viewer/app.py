@@ -22,23 +22,22 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 import viser
 
 from refu.pipeline import MESH_NAMES, Reconstruction, Reconstructor, ReconstructOptions
-from refu.refine.warp import warp, warp_to_image
 from refu_viewer import access
 from refu_viewer.camera import ViewCamera, named_view, view_rays
 from refu_viewer.frames import ExactRenderer, Frame, RayRenderer, render_cached_frame, render_frame
 from refu_viewer.meshes import fast_mesh
 from refu_viewer.jobs import Job, ReconstructionJobs, describe_error
-from refu_viewer.panels import (Panels, back_view_strip, build_panels, checkpoint_markdown, histogram_counts,
-                                occupancy_histogram)
+from refu_viewer.panels import (Panels, build_panels, checkpoint_markdown, histogram_counts, occupancy_histogram,
+                                show_reconstruction)
 from refu_viewer.render_loop import Coalescer, Quality, RenderWorker
 from refu_viewer.samples import Sample, uploaded_sample
-from refu_viewer.scene import SceneView, Visibility, image_hwc, meshes_glb, meshes_ply_zip
+from refu_viewer.viser_patches import route_upload_acks
+from refu_viewer.scene import SceneView, Visibility, export_meshes, export_view
 
 
 @dataclass(frozen=True)
@@ -65,6 +64,8 @@ class ViewerConfig:
     """The one selected at start."""
     smpl_dir: str | None = None
     """Folder of the licensed SMPL / SMPL-X model files for SMPL bodies (None: the pipeline's default)."""
+    error_seconds: float = 20.0
+    """How long an error notification stays up (each browser shows one at a time, the newest)."""
 
 
 @dataclass(frozen=True)
@@ -116,6 +117,7 @@ class ViewerApp:
         except RuntimeError:
             self.server.stop()
             raise
+        route_upload_acks(self.server)
         self.server.scene.set_up_direction("+y")
         self.server.gui.configure_theme(control_width="large")
         self.scene = SceneView(self.server)
@@ -128,6 +130,8 @@ class ViewerApp:
         self._current: Current | None = None
         self._workers: dict[int, RenderWorker] = {}
         self._loading: dict[int, Any] = {}
+        self._errors: dict[int, Any] = {}  # client id -> its error notification on screen
+        self._upload_count = 0
         self._uploads: dict[str, tuple[str, bytes]] = {}  # what -> (file name, content), kept for the next image
         self._upload_dir = tempfile.mkdtemp(prefix="refu-view-uploads-")
         self.last_frames: dict[int, Frame] = {}
@@ -135,8 +139,8 @@ class ViewerApp:
         self.jobs = ReconstructionJobs(reconstructor.reconstruct, on_progress=self._on_progress,
                                        on_done=self._on_done, on_error=self._on_error,
                                        on_cancelled=self._on_cancelled)
-        self.thresholds = Coalescer(self._apply_threshold, on_error=lambda e: self.notify("Threshold failed",
-                                                                                          describe_error(e), "red"))
+        self.thresholds = Coalescer(self._apply_threshold,
+                                    on_error=lambda e: self.notify_error("Threshold failed", describe_error(e)))
         self._wire()
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
@@ -200,6 +204,22 @@ class ViewerApp:
         for client in self.server.get_clients().values():
             client.add_notification(title, body, color=color, auto_close_seconds=auto_close)
 
+    def notify_error(self, title: str, body: str) -> None:
+        """An error notification in every connected browser, replacing the one it showed before (errors
+        do not stack up) and closing itself after ``config.error_seconds``."""
+        for client in list(self.server.get_clients().values()):
+            self._show_error(client, title, body)
+
+    def _show_error(self, client: Any, title: str, body: str) -> None:
+        with self._lock:
+            old = self._errors.pop(client.client_id, None)
+        if old is not None:
+            old.remove()
+        handle = client.add_notification(title, body, color="red", with_close_button=True,
+                                         auto_close_seconds=self.config.error_seconds)
+        with self._lock:
+            self._errors[client.client_id] = handle
+
     def close(self) -> None:
         """Stop the jobs, the render workers and the server."""
         self.jobs.close()
@@ -227,9 +247,11 @@ class ViewerApp:
         for control in (p.live, p.live_field, p.live_mode):
             control.on_update(lambda _: self.refresh_views())
         p.warp_density.on_update(lambda _: self._redraw_warp_lines())
-        p.export_glb.on_click(lambda event: self._export_meshes(event.client, "glb"))
-        p.export_ply.on_click(lambda event: self._export_meshes(event.client, "ply"))
-        p.export_view.on_click(lambda event: self._export_view(event.client))
+        p.export_glb.on_click(lambda event: export_meshes(event.client, self.current, self._visibility(),
+                                                          p.colour_mode.value, "glb"))
+        p.export_ply.on_click(lambda event: export_meshes(event.client, self.current, self._visibility(),
+                                                          p.colour_mode.value, "ply"))
+        p.export_view.on_click(lambda event: export_view(event.client))
 
     def _submit_selected(self) -> None:
         name = self.panels.samples.value
@@ -243,15 +265,19 @@ class ViewerApp:
 
     def upload(self, name: str, content: bytes) -> Job | None:
         """An uploaded image (with any mask/body uploaded before it): reconstruct it."""
+        self._upload_count += 1
         try:
-            _, mask = self._uploads.pop("mask", (None, None))
+            mask_name, mask = self._uploads.pop("mask", ("mask", None))
             body_name, body = self._uploads.pop("body", ("body.json", None))
-            sample = uploaded_sample(name, content, mask=mask, body=body, body_name=body_name,
+            sample = uploaded_sample(name, content, mask=mask, body=body, body_name=body_name, mask_name=mask_name,
                                      upload_dir=self._upload_dir)
         except ValueError as err:
-            self.notify("Upload rejected", describe_error(err), "red", auto_close=None)
+            self.panels.upload_state.content = f"Upload {self._upload_count} (**{name}**) rejected."
+            self.notify_error("Upload rejected", describe_error(err))
             return None
-        self.panels.upload_state.content = f"Uploaded **{name}** ({len(content):,} bytes)."
+        # Numbered: uploading the same file again visibly starts again.
+        self.panels.upload_state.content = (f"Upload {self._upload_count}: **{name}** ({len(content):,} bytes) at "
+                                            f"{time.strftime('%H:%M:%S')}.")
         return self.submit(sample)
 
     # ------------------------------------------------------------------------------ reconstruction
@@ -269,9 +295,11 @@ class ViewerApp:
     def _on_error(self, job: Job, err: BaseException) -> None:
         self._clear_loading()
         self.panels.progress.value = 0.0
-        message = describe_error(err)
-        self.panels.status.content = f"**{job.sample.name}** failed: {message}"
-        self.notify("Reconstruction failed", message, "red", auto_close=None)
+        message = describe_error(err, job.sample.aliases)
+        name = job.sample.name
+        reason = message[len(name) + 2:] if message.startswith(f"{name}: ") else message
+        self.panels.status.content = f"**{name}** failed (job {job.number}): {reason}"
+        self.notify_error("Reconstruction failed", f"{name}: {reason}")
 
     def _on_cancelled(self, job: Job) -> None:
         self.panels.status.content = f"**{job.sample.name}** cancelled: a newer request replaced it."
@@ -290,7 +318,9 @@ class ViewerApp:
                           histogram=counts, body_estimated=body_estimated)
         with self._lock:
             self._current = current
-        self._show_panels(current)
+        with self.server.atomic():
+            show_reconstruction(self.panels, rec, histogram=counts, has_estimated_body=body_estimated is not None,
+                                has_fusion="fusion" in exact)
         self.scene.show_reconstruction(rec, body_estimated=body_estimated, mode=self.panels.colour_mode.value,
                                        visibility=self._visibility(), warp_count=int(self.panels.warp_density.value))
         if abs(float(self.panels.threshold.value) - rec.threshold) > 1e-6:
@@ -317,37 +347,6 @@ class ViewerApp:
             grid = current.rec.grids.get(name)
             current.cached[name] = cache_field(current.exact[name].query, resolution=self.config.cache_resolution,
                                                occupancy_grid=grid)
-
-    def _show_panels(self, current: Current) -> None:
-        rec, p = current.rec, self.panels
-        with self.server.atomic():
-            p.input_image.image = image_hwc(rec.image)
-            p.input_mask.image = image_hwc(rec.mask)
-            lines = [f"- {n}" for n in (*rec.notes, *(f"missing: {m}" for m in rec.missing))]
-            p.notes.content = "\n".join(lines)
-            for name in MESH_NAMES:
-                present = name in rec.meshes and not rec.meshes[name].is_empty
-                p.show_mesh[name].disabled = not present
-                p.show_wire[name].disabled = not present
-            p.show_body_optimised.disabled = False
-            p.show_body_estimated.disabled = current.body_estimated is None
-            if not any(p.show_mesh[n].value for n in MESH_NAMES if not p.show_mesh[n].disabled):
-                best = [n for n in MESH_NAMES if not p.show_mesh[n].disabled]
-                if best:
-                    p.show_mesh[best[-1]].value = True
-            if "fusion" not in current.exact:
-                p.live_field.value = "initial"
-            back = rec.back_view
-            strip: list[np.ndarray | None] = [None, None, None]
-            if back is not None:
-                p.warp_image.image = image_hwc(warp_to_image(back.warp, mask=back.mask)[0])
-                warped = warp(rec.image[None].to(back.warp.dtype), back.warp, mask=back.mask)[0]
-                strip[0] = image_hwc(warped + (1.0 - back.mask[0]))
-                strip[1] = image_hwc(back.coarse_back[0])
-            if rec.refined_back is not None:
-                strip[2] = image_hwc(rec.refined_back)
-            p.back_views.image = back_view_strip(strip)
-            p.histogram.image = occupancy_histogram(current.histogram, float(p.threshold.value))
 
     # ------------------------------------------------------------------------------ meshes
     def _visibility(self) -> Visibility:
@@ -418,36 +417,12 @@ class ViewerApp:
         self.scene.show_warp_lines(rec, count=int(self.panels.warp_density.value),
                                    visible=bool(self.panels.show_warp_lines.value))
 
-    # ------------------------------------------------------------------------------ export
-    def _export_meshes(self, client: Any, kind: str) -> None:
-        cur = self.current
-        if cur is None or client is None:
-            return
-        vis, mode = self._visibility(), self.panels.colour_mode.value
-        meshes = {n: m for n, m in cur.meshes.items() if not m.is_empty and vis.meshes.get(n)}
-        if not meshes:
-            client.add_notification("Nothing to export", "Show a mesh first.", auto_close_seconds=4.0)
-            return
-        if kind == "glb":
-            client.send_file_download(f"{_slug(cur.name)}.glb", meshes_glb(meshes, mode))
-        else:
-            client.send_file_download(f"{_slug(cur.name)}_meshes.zip", meshes_ply_zip(meshes))
-
-    def _export_view(self, client: Any) -> None:
-        if client is None:
-            return
-        frame = client.get_render(height=720, width=int(720 * client.camera.aspect), transport_format="png")
-        ok, png = cv2.imencode(".png", np.ascontiguousarray(frame[..., :3][..., ::-1]))
-        if ok:
-            client.send_file_download("refu_view.png", png.tobytes())
-
     # ------------------------------------------------------------------------------ live view
     def _connect(self, client: Any) -> None:
         worker = RenderWorker(lambda req, q, stop: self._render(req, q, stop),
                               lambda frame, req, q: self._deliver(client, frame, req, q),
                               still_after=self.config.still_after, name=f"render-{client.client_id}",
-                              on_error=lambda e: client.add_notification("Render failed", describe_error(e),
-                                                                         color="red", auto_close_seconds=8.0))
+                              on_error=lambda e: self._show_error(client, "Render failed", describe_error(e)))
         with self._lock:
             self._workers[client.client_id] = worker
         client.camera.on_update(lambda _: self._request(client))
@@ -457,6 +432,7 @@ class ViewerApp:
         with self._lock:
             worker = self._workers.pop(client.client_id, None)
             self._loading.pop(client.client_id, None)
+            self._errors.pop(client.client_id, None)
             self.last_frames.pop(client.client_id, None)
         if worker is not None:
             worker.close()
@@ -521,6 +497,3 @@ class ViewerApp:
         self.panels.frame_status.content = (f"{quality}: {W}x{H} {frame.mode} ({frame.renderer}) in "
                                              f"{1000 * frame.seconds:.0f} ms")
 
-
-def _slug(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_" else "_" for c in name) or "reconstruction"

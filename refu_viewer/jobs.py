@@ -141,9 +141,12 @@ class ReconstructionJobs:
                     self._on_error(job, err)
 
 
-def describe_error(err: BaseException) -> str:
-    """A one-paragraph message for a notification (the exception's own message for the user's errors)."""
+def describe_error(err: BaseException, aliases: tuple[tuple[str, str], ...] = ()) -> str:
+    """A one-line message for a notification (the exception's own message for the user's errors), with
+    each ``(text, shown as)`` of ``aliases`` replaced (the pipeline's ``<bytes>`` -> the uploaded file's name)."""
     name = type(err).__name__
-    text = str(err).strip() or name
+    text = " ".join(str(err).split()) or name
+    for raw, shown in aliases:
+        text = text.replace(raw, shown)
     user_errors = ("ReconstructionError", "InputError", "ValueError", "FileNotFoundError", "CheckpointError")
     return text if name in user_errors else f"{name}: {text}"

@@ -184,3 +184,38 @@ def back_view_strip(images: list[np.ndarray | None], *, tile: int = 160) -> np.n
                     0.35, (40, 40, 40), 1, cv2.LINE_AA)
         row.append(np.concatenate([caption, cell], axis=0))
     return np.concatenate(row, axis=1)
+
+
+def show_reconstruction(p: Panels, rec: Any, *, histogram: np.ndarray | None, has_estimated_body: bool,
+                        has_fusion: bool) -> None:
+    """Fill the panel from a landed ``Reconstruction`` (input, notes, mesh toggles, warp pictures, histogram):
+    meshes it lacks are disabled, and one mesh is shown if none would be."""
+    from refu.refine.warp import warp, warp_to_image
+    from refu_viewer.scene import image_hwc
+
+    p.input_image.image = image_hwc(rec.image)
+    p.input_mask.image = image_hwc(rec.mask)
+    p.notes.content = "\n".join(f"- {n}" for n in (*rec.notes, *(f"missing: {m}" for m in rec.missing)))
+    for name in MESH_NAMES:
+        present = name in rec.meshes and not rec.meshes[name].is_empty
+        p.show_mesh[name].disabled = not present
+        p.show_wire[name].disabled = not present
+    p.show_body_optimised.disabled = False
+    p.show_body_estimated.disabled = not has_estimated_body
+    if not any(p.show_mesh[n].value for n in MESH_NAMES if not p.show_mesh[n].disabled):
+        best = [n for n in MESH_NAMES if not p.show_mesh[n].disabled]
+        if best:
+            p.show_mesh[best[-1]].value = True
+    if not has_fusion:
+        p.live_field.value = "initial"
+    back = rec.back_view
+    strip: list[np.ndarray | None] = [None, None, None]
+    if back is not None:
+        p.warp_image.image = image_hwc(warp_to_image(back.warp, mask=back.mask)[0])
+        warped = warp(rec.image[None].to(back.warp.dtype), back.warp, mask=back.mask)[0]
+        strip[0] = image_hwc(warped + (1.0 - back.mask[0]))
+        strip[1] = image_hwc(back.coarse_back[0])
+    if rec.refined_back is not None:
+        strip[2] = image_hwc(rec.refined_back)
+    p.back_views.image = back_view_strip(strip)
+    p.histogram.image = occupancy_histogram(histogram, float(p.threshold.value))

@@ -34,6 +34,9 @@ class Sample:
     body: Any = None
     """``BodyParams``, a ``refu.body/1`` JSON path, an SMPL / SMPL-X parameter file, a posed ``BodyMesh``, or
     None (estimated)."""
+    aliases: tuple[tuple[str, str], ...] = ()
+    """(text, shown as) pairs for messages about this sample: what the pipeline calls an input it was
+    given as bytes or as a server-side copy (``<bytes>``, a temporary path) -> the user's file name."""
 
 
 def bundled_samples(folder: str | Path) -> list[Sample]:
@@ -78,14 +81,17 @@ def dataset_samples(root: str | Path, preset: Any, *, count: int = 4) -> list[Sa
 
 
 def uploaded_sample(name: str, image: bytes, *, mask: bytes | None = None, body: bytes | None = None,
-                    body_name: str = "body.json", upload_dir: str | Path | None = None) -> Sample:
+                    body_name: str = "body.json", upload_dir: str | Path | None = None,
+                    mask_name: str = "mask") -> Sample:
     """A browser upload: encoded image bytes, optional mask bytes and body-parameter bytes. A ``refu.body/1``
     JSON for Anny is parsed here; SMPL / SMPL-X fits (``.npz``, ``.pkl``, or JSON of another backend or with
     raw-fit keys, named by ``body_name``) are written under ``upload_dir`` (a new file, never one the user
-    has) and handed to the pipeline by path, which reads them with the smpl extra."""
+    has) and handed to the pipeline by path, which reads them with the smpl extra. Messages about the
+    inputs name the uploaded files (:attr:`Sample.aliases`)."""
     if not image:
         raise ValueError(f"{name}: the uploaded image is empty")
     params = None
+    aliases = [("<mask bytes>", mask_name), ("<bytes>", name)]
     if body is not None:
         suffix = Path(body_name).suffix.lower()
         if suffix not in (".json", ".npz", ".pkl", ".pickle"):
@@ -107,4 +113,6 @@ def uploaded_sample(name: str, image: bytes, *, mask: bytes | None = None, body:
             with tempfile.NamedTemporaryFile(dir=upload_dir, prefix="body-", suffix=suffix, delete=False) as f:
                 f.write(bytes(body))
             params = Path(f.name)
-    return Sample(name=name, image=bytes(image), mask=None if mask is None else bytes(mask), body=params)
+            aliases.insert(0, (str(params), body_name))
+    return Sample(name=name, image=bytes(image), mask=None if mask is None else bytes(mask), body=params,
+                  aliases=tuple(aliases))

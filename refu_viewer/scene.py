@@ -257,3 +257,30 @@ def default_visibility(rec: Reconstruction | None = None) -> Visibility:
     present = [n for n in MESH_NAMES if rec is not None and n in rec.meshes]
     best = present[-1] if present else "initial"
     return Visibility(meshes={n: n == best for n in MESH_NAMES}, wireframes={n: False for n in MESH_NAMES})
+
+
+def export_meshes(client: Any, current: Any, visibility: Visibility, mode: str, kind: str) -> None:
+    """Send ``client`` the shown meshes of ``current`` (the app's ``Current``) as one GLB or a zip of PLYs."""
+    if current is None or client is None:
+        return
+    meshes = {n: m for n, m in current.meshes.items() if not m.is_empty and visibility.meshes.get(n)}
+    if not meshes:
+        client.add_notification("Nothing to export", "Show a mesh first.", auto_close_seconds=4.0)
+        return
+    slug = "".join(c if c.isalnum() or c in "-_" else "_" for c in current.name) or "reconstruction"
+    if kind == "glb":
+        client.send_file_download(f"{slug}.glb", meshes_glb(meshes, mode))
+    else:
+        client.send_file_download(f"{slug}_meshes.zip", meshes_ply_zip(meshes))
+
+
+def export_view(client: Any) -> None:
+    """Send ``client`` a 720-row PNG of its current view (rendered by the browser)."""
+    if client is None:
+        return
+    import cv2
+
+    frame = client.get_render(height=720, width=int(720 * client.camera.aspect), transport_format="png")
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(frame[..., :3][..., ::-1]))
+    if ok:
+        client.send_file_download("refu_view.png", png.tobytes())

@@ -155,3 +155,68 @@ def test_exports_hold_the_shown_meshes(landed):
     assert len(scene.geometry) == len(meshes)
     names = zipfile.ZipFile(io.BytesIO(meshes_ply_zip(meshes))).namelist()
     assert sorted(names) == sorted(f"{n}.ply" for n in meshes)
+
+
+class _FakeClient:
+    """Records a browser's notifications (what a connected ``ClientHandle`` would show)."""
+
+    client_id = 9001
+
+    def __init__(self):
+        self.shown = []
+
+    def add_notification(self, title, body, **kwargs):
+        note = type("Note", (), {"title": title, "body": body, "kwargs": kwargs, "removed": False})()
+        note.remove = lambda: setattr(note, "removed", True)
+        self.shown.append(note)
+        return note
+
+
+def test_error_notifications_replace_each_other_and_close_themselves(landed, monkeypatch):
+    client = _FakeClient()
+    monkeypatch.setattr(landed.server, "get_clients", lambda: {client.client_id: client})
+    for i in range(3):
+        landed.notify_error("Upload rejected", f"problem {i}")
+    assert [n.removed for n in client.shown] == [True, True, False]  # one on screen: the newest
+    assert all(n.kwargs["auto_close_seconds"] == landed.config.error_seconds > 0 for n in client.shown)
+    landed._disconnect(client)
+    assert client.client_id not in landed._errors
+
+
+def test_messages_name_the_uploaded_files(landed, tmp_path, monkeypatch):
+    client = _FakeClient()
+    monkeypatch.setattr(landed.server, "get_clients", lambda: {client.client_id: client})
+    job = landed.upload("holiday.png", b"garbage")
+    assert landed.jobs.wait(job, 60)
+    status, note = landed.panels.status.content, client.shown[-1].body
+    assert "holiday.png" in note and "<bytes>" not in note and "<bytes>" not in status, (status, note)
+    assert "\n" not in note
+
+    import io
+
+    import numpy as np
+
+    monkeypatch.setenv("REFU_SMPL_DIR", str(tmp_path / "no-models"))
+    buf = io.BytesIO()
+    np.savez(buf, betas=np.zeros(10), global_orient=np.zeros(3), body_pose=np.zeros(63))
+    landed._stash_upload("body", type("Upload", (), {"content": buf.getvalue(), "name": "my_fit.npz"})())
+    job = landed.upload("photo.png", _png_bytes())
+    assert landed.jobs.wait(job, 60)
+    note = client.shown[-1].body
+    assert landed._upload_dir not in note and landed._upload_dir not in landed.panels.status.content, note
+    assert "SMPL" in note, note
+    landed._stash_upload("body", type("Upload", (), {"content": b"garbage", "name": "broken.pkl"})())
+    job = landed.upload("photo.png", _png_bytes())
+    assert landed.jobs.wait(job, 60)
+    note = client.shown[-1].body
+    assert "broken.pkl" in note and landed._upload_dir not in note, note
+
+
+def test_uploading_the_same_file_again_starts_again(landed):
+    before = landed.panels.upload_state.content
+    first = landed.upload("same.png", _png_bytes())
+    first_state = landed.panels.upload_state.content
+    second = landed.upload("same.png", _png_bytes())
+    assert first is not None and second is not None and second.number > first.number
+    assert before != first_state != landed.panels.upload_state.content  # the panel shows a new upload
+    assert landed.jobs.wait(second, 120)

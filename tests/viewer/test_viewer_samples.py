@@ -43,3 +43,15 @@ def test_bad_body_uploads_are_refused(tmp_path):
         uploaded_sample("a.png", b"img", body=b"x", body_name="b.txt", upload_dir=tmp_path)
     with pytest.raises(ValueError, match="empty"):
         uploaded_sample("a.png", b"", upload_dir=tmp_path)
+
+
+def test_messages_about_uploads_use_the_file_names(tmp_path):
+    from refu_viewer.jobs import describe_error
+
+    sample = uploaded_sample("me.jpg", b"img", mask=b"m", mask_name="me_mask.png", body=b"\x80junk",
+                             body_name="fit.pkl", upload_dir=tmp_path)
+    copy = str(sample.body)
+    err = ValueError(f"<bytes>: bad image\n<mask bytes>: bad mask;   {copy}: truncated")
+    text = describe_error(err, sample.aliases)
+    assert text == "me.jpg: bad image me_mask.png: bad mask; fit.pkl: truncated"
+    assert describe_error(RuntimeError("two\nlines")) == "RuntimeError: two lines"

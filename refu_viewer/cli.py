@@ -98,12 +98,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"refu-view: {err}", file=sys.stderr)
         return 2
     samples += bundled_samples(SAMPLES)
-    from refu_viewer.access import WILDCARD_HOSTS, is_loopback
+    from refu_viewer.access import WILDCARD_HOSTS
 
-    if not is_loopback(args.host):
-        print(f"refu-view: WARNING: --host {args.host or '(all)'} serves the viewer beyond this machine; anyone "
-              f"who can reach it and has the URL with its token can upload images and download meshes",
-              file=sys.stderr)
+    warning = exposure_warning(args.host)
+    if warning is not None:
+        print(warning, file=sys.stderr)
     if args.smpl_dir is not None and not args.smpl_dir.is_dir():
         print(f"refu-view: --smpl-dir {args.smpl_dir}: no such folder", file=sys.stderr)
         return 2
@@ -135,6 +134,16 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, previous)
         app.close()
     return 0
+
+
+def exposure_warning(host: str) -> str | None:
+    """The warning for a ``--host`` other machines can reach (any but a loopback address), else None."""
+    from refu_viewer.access import is_loopback
+
+    if is_loopback(host):
+        return None
+    return (f"refu-view: WARNING: --host {host or '(every interface)'} serves the viewer beyond this machine; "
+            f"anyone who can reach it and has the URL with its token can upload images and download meshes")
 
 
 def _interrupt(signum: int, frame: object) -> None:

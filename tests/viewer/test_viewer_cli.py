@@ -67,3 +67,42 @@ def test_no_arguments_serves_the_bundled_checkpoint_and_starts_on_the_first_bund
     names = [s.name for s in seen["samples"]]
     assert len(names) >= 3 and seen["submitted"].name == names[0]
     assert "http://127.0.0.1:8080" in capsys.readouterr().out
+
+
+def test_every_host_but_loopback_warns():
+    for host in ("0.0.0.0", "::", "", "192.168.1.20", "10.0.0.1", "myhost.lan", "[::]"):
+        assert "WARNING" in cli.exposure_warning(host), host
+    for host in ("127.0.0.1", "127.0.1.1", "localhost", "::1", "[::1]"):
+        assert cli.exposure_warning(host) is None, host
+
+
+def test_sigterm_removes_the_uploads_folder(viewer_checkpoint, tmp_path):
+    """``refu-view`` stopped with SIGTERM (as service managers and ``kill`` do) removes its uploads folder,
+    an uploaded SMPL pickle in it included, and exits 0."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from refu_viewer.snapshot import free_port
+
+    env = {**os.environ, "TMPDIR": str(tmp_path), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "refu_viewer", "--ckpt", str(viewer_checkpoint), "--no-start",
+                             "--port", str(free_port())], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 120
+        line = ""
+        while " at http://" not in line and time.monotonic() < deadline and proc.poll() is None:
+            line = proc.stdout.readline()
+        assert " at http://" in line, "refu-view did not start"
+        folders = list(tmp_path.glob("refu-view-uploads-*"))
+        assert len(folders) == 1
+        (folders[0] / "body-upload.pkl").write_bytes(b"an uploaded fit")
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not folders[0].exists()

@@ -30,6 +30,7 @@ from refu.pipeline import MESH_NAMES, Reconstruction, Reconstructor, Reconstruct
 from refu_viewer import access
 from refu_viewer.camera import ViewCamera, named_view, view_rays
 from refu_viewer.frames import ExactRenderer, Frame, RayRenderer, render_cached_frame, render_frame
+from refu_viewer.memory import release_memory
 from refu_viewer.meshes import fast_mesh
 from refu_viewer.jobs import Job, ReconstructionJobs, describe_error
 from refu_viewer.panels import (Panels, build_panels, checkpoint_markdown, histogram_counts, occupancy_histogram,
@@ -436,6 +437,7 @@ class ViewerApp:
             self.last_frames.pop(client.client_id, None)
         if worker is not None:
             worker.close()
+        release_memory()
 
     def _camera_button(self, client: Any, name: str) -> None:
         cur = self.current

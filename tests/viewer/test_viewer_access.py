@@ -145,3 +145,19 @@ def test_a_loopback_viewer_needs_no_token_but_still_checks_origins():
         assert _upgrade(port, headers={"Origin": "http://evil.example"}) == 403
     finally:
         server.stop()
+
+
+def test_a_viewer_on_every_interface_prints_a_token_url_and_requires_it(viewer_checkpoint):
+    from refu.pipeline import Reconstructor
+    from refu_viewer.app import ViewerApp
+
+    app = ViewerApp(Reconstructor.from_checkpoint(viewer_checkpoint), host="0.0.0.0", port=free_port())
+    try:
+        assert app.token and app.url == f"http://{socket.gethostname()}:{app.port}/?token={app.token}"
+        assert app.url_for("127.0.0.1") == f"http://127.0.0.1:{app.port}/?token={app.token}"
+        own = {"Host": f"127.0.0.1:{app.port}"}
+        assert _get(app.port, "/", own).status == 403
+        assert _get(app.port, f"/?token={app.token}", own).status == 303
+        assert _get(app.port, f"/?token={app.token}", {"Host": "evil.example"}).status == 403
+    finally:
+        app.close()

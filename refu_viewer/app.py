@@ -332,6 +332,7 @@ class ViewerApp:
         self.panels.status.content = f"**{job.sample.name}** reconstructed in {total:.1f} s."
         self.notify("Reconstructed", f"{job.sample.name} in {total:.1f} s", "green")
         self.refresh_views()
+        release_memory()  # the replaced reconstruction's tensors
         if self.config.use_cache:
             threading.Thread(target=self._build_caches, args=(current,), daemon=True, name="cache").start()
 

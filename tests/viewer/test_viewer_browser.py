@@ -70,6 +70,9 @@ def test_the_page_shows_the_reconstruction_and_talks_back(viewer_checkpoint, sam
             wait_for(lambda: app.worker_count() == 1, 20, "the first worker to be freed")
             second.close()
             wait_for(lambda: app.worker_count() == 0, 20, "the second worker to be freed")
+            # Nothing of a departed browser stays behind (see benchmarks/bench_soak.py for the memory).
+            wait_for(lambda: not (app._loading or app._errors or app.last_frames), 10, "per-browser state to go")
+            assert not app.server._websock_server._client_state_from_id
             browser.close()
     finally:
         app.close()

@@ -7,7 +7,8 @@ The viewer (``ViewerApp``, bundled demo checkpoint and samples unless ``--ckpt``
 headless Chromium (Debian's, through Playwright) runs the browsers. Each cycle opens ``--browsers`` pages
 (each in its own browser context), waits until every one has its render worker and a frame, clicks
 "Reconstruct sample" in the first (cycling through the samples), waits for the reconstruction to land and
-reach every page, closes the pages and waits until every worker is gone. Then it prints, per cycle, the
+reach every page, closes the pages and waits until every worker and the background cache build are gone
+(so it measures the viewer at rest). Then it prints, per cycle, the
 process's resident memory (VmRSS), Python's live object count, threads, the broadcast-buffer message
 count and what the viewer keeps per browser (workers, loading/error notifications, last frames) - what
 would grow if disconnected browsers leaked.
@@ -59,13 +60,13 @@ def one_cycle(app, browser, *, cycle: int, browsers: int, samples: list[str], ti
     contexts = [browser.new_context(viewport={"width": 1000, "height": 700}) for _ in range(browsers)]
     pages = [c.new_page() for c in contexts]
     for page in pages:
-        page.goto(app.url)
+        page.goto(app.url, timeout=1000 * timeout)
     wait_for(lambda: app.worker_count() == browsers, timeout, f"{browsers} browsers to connect")
     before = -1 if app.current is None else app.current.number
     name = samples[cycle % len(samples)]
     app.panels.samples.value = name
     t0 = time.perf_counter()
-    pages[0].get_by_text("Reconstruct sample").click()
+    pages[0].get_by_text("Reconstruct sample").click(timeout=1000 * timeout)  # 8 pages on 2 cores are slow
     wait_for(lambda: app.current is not None and app.current.number > before and app.jobs.running is None,
              timeout, f"the reconstruction of {name}")
     seconds = time.perf_counter() - t0
@@ -73,6 +74,9 @@ def one_cycle(app, browser, *, cycle: int, browsers: int, samples: list[str], ti
     for context in contexts:
         context.close()
     wait_for(lambda: app.worker_count() == 0, timeout, "every worker to close")
+    # Measure at rest: the cache build of the landed reconstruction and the closing workers finished.
+    wait_for(lambda: not any(t.name == "cache" or t.name.startswith("render-") for t in threading.enumerate()),
+             timeout, "the cache build and the render workers to finish")
     return seconds
 
 

@@ -111,6 +111,15 @@ def policy_for(bind_host: str, port: int, *, require_token: bool | None = None, 
                         token=(token or new_token()) if need else None, cookie_name=f"refu-view-token-{port}")
 
 
+def viewer_url(host: str, port: int, token: str | None) -> str:
+    """``http://host:port`` (this machine's name for a wildcard bind), with ``/?token=`` when one is needed."""
+    if _normal_host(host) in WILDCARD_HOSTS:
+        host = socket.gethostname()
+    if ":" in host and not host.startswith("["):
+        host = f"[{host}]"
+    return f"http://{host}:{port}" + ("" if token is None else f"/?{TOKEN_PARAM}={token}")
+
+
 def check_request(policy: AccessPolicy, path: str, headers: Mapping[str, str], cookies: Iterable[str] = ()
                   ) -> Verdict:
     """Whether a request for ``path`` (with its query) with these ``headers`` may proceed (see the module

@@ -8,14 +8,14 @@ extracted, from the kept grids), and each browser's live background on its own
 :class:`refu_viewer.render_loop.RenderWorker` (a low-resolution preview while the camera moves, the exact
 full-resolution frame once it is still; a disconnected browser's worker is closed). The current
 reconstruction is one immutable :class:`Current` record swapped under a lock, so a worker always renders
-a consistent reconstruction even while a new one lands.
+a consistent reconstruction even while a new one lands. Every request passes the Host / Origin / token
+checks of :mod:`refu_viewer.access` first.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import shutil
-import socket
 import tempfile
 import threading
 import time
@@ -165,12 +165,7 @@ class ViewerApp:
 
     def url_for(self, host: str) -> str:
         """The viewer's URL through ``host`` (with the token when one is needed)."""
-        if host in access.WILDCARD_HOSTS:
-            host = socket.gethostname()
-        if ":" in host:
-            host = f"[{host}]"
-        query = "" if self.token is None else f"/?{access.TOKEN_PARAM}={self.token}"
-        return f"http://{host}:{self.port}{query}"
+        return access.viewer_url(host, self.port, self.token)
 
     @property
     def current(self) -> Current | None:
@@ -349,6 +344,7 @@ class ViewerApp:
             grid = current.rec.grids.get(name)
             current.cached[name] = cache_field(current.exact[name].query, resolution=self.config.cache_resolution,
                                                occupancy_grid=grid)
+        release_memory()  # the build's temporaries (a full grid of queries)
 
     # ------------------------------------------------------------------------------ meshes
     def _visibility(self) -> Visibility:

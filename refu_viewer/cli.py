@@ -98,8 +98,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"refu-view: {err}", file=sys.stderr)
         return 2
     samples += bundled_samples(SAMPLES)
-    from refu_viewer.access import WILDCARD_HOSTS
-
     warning = exposure_warning(args.host)
     if warning is not None:
         print(warning, file=sys.stderr)
@@ -115,17 +113,9 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, RuntimeError) as err:
         print(f"refu-view: {err}", file=sys.stderr)
         return 2
-    if app.port != args.port:
-        print(f"refu-view: port {args.port} is taken; serving on {app.port}")
-    print(f"refu-view: {Path(ckpt).name} ({', '.join(reconstructor.checkpoint.available)}) at {app.url}", flush=True)
-    if args.host in WILDCARD_HOSTS:
-        print(f"refu-view: on this machine: {app.url_for('127.0.0.1')}", flush=True)
-    if samples and not args.no_start:
-        app.submit(samples[0])
-    elif not samples:
-        print("refu-view: no sample to start with; upload an image in the browser (Input > Upload image)")
     previous = signal.signal(signal.SIGTERM, _interrupt)  # so the finally below runs: uploads are removed
     try:
+        _announce(app, args, samples, Path(ckpt).name, reconstructor.checkpoint.available)
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
@@ -134,6 +124,21 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, previous)
         app.close()
     return 0
+
+
+def _announce(app, args: argparse.Namespace, samples: list, ckpt_name: str, stages) -> None:
+    """Print where the viewer serves, and start on the first sample."""
+    from refu_viewer.access import WILDCARD_HOSTS
+
+    if app.port != args.port:
+        print(f"refu-view: port {args.port} is taken; serving on {app.port}")
+    print(f"refu-view: {ckpt_name} ({', '.join(stages)}) at {app.url}", flush=True)
+    if args.host in WILDCARD_HOSTS:
+        print(f"refu-view: on this machine: {app.url_for('127.0.0.1')}", flush=True)
+    if samples and not args.no_start:
+        app.submit(samples[0])
+    elif not samples:
+        print("refu-view: no sample to start with; upload an image in the browser (Input > Upload image)")
 
 
 def exposure_warning(host: str) -> str | None:

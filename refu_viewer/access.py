@@ -18,8 +18,10 @@ rules, applied by :func:`check_request` before Viser sees the request:
   loads come without one; a local program could read the user's files anyway.
 - **Token**, when required (``--host`` not loopback, or ``--require-token``): the ``token`` query
   parameter or the cookie set when the page was first loaded with it. A page load with a good token in
-  its URL is redirected to the same URL without it, with the cookie set (HttpOnly, SameSite=Strict): the
+  its URL is redirected to the same URL without it, with the cookie set (HttpOnly, SameSite=Lax): the
   Viser client builds its WebSocket URL from the page's URL minus the query, and the cookie rides along.
+  Lax rather than Strict: a Strict cookie is not sent on the redirect when the link was followed from
+  another site (a chat, a notebook); cross-site WebSockets never get a Lax cookie, and Origin refuses them.
 
 Anything else is answered ``403 Forbidden`` with a one-line reason, and logged once per reason.
 """
@@ -219,7 +221,7 @@ def guarded(policy: AccessPolicy, inner: Callable | None) -> Callable:
             response = connection.respond(http.HTTPStatus.SEE_OTHER, "")
             response.headers["Location"] = verdict.redirect
             response.headers["Set-Cookie"] = (f"{policy.cookie_name}={policy.token}; Path=/; HttpOnly; "
-                                              f"SameSite=Strict")
+                                              f"SameSite=Lax")
             response.headers["Cache-Control"] = "no-store"
             return response
         return None if inner is None else inner(connection, request)

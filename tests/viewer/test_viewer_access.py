@@ -120,7 +120,7 @@ def test_a_live_server_refuses_foreign_hosts_origins_and_missing_tokens(guarded_
     first = _get(port, "/?token=tok-123", {"Host": own})
     assert first.status == 303 and first.getheader("Location") == "/"
     cookie = first.getheader("Set-Cookie")
-    assert cookie.startswith(f"{policy.cookie_name}=tok-123;") and "HttpOnly" in cookie and "SameSite=Strict" in cookie
+    assert cookie.startswith(f"{policy.cookie_name}=tok-123;") and "HttpOnly" in cookie and "SameSite=Lax" in cookie
     page = _get(port, "/", {"Host": own, "Cookie": cookie.split(";")[0]})
     assert page.status == 200 and page.getheader("Content-Type").startswith("text/html")
 

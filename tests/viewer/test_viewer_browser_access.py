@@ -78,7 +78,7 @@ def test_a_page_on_another_origin_cannot_open_the_viewers_websocket(viewer, othe
 
 
 @pytest.mark.parametrize("viewer", [True], indirect=True)
-def test_with_a_token_the_page_loads_only_through_the_printed_url(viewer, browser):
+def test_with_a_token_the_page_loads_only_through_the_printed_url(viewer, browser, other_site):
     assert viewer.token and viewer.url.endswith(f"/?token={viewer.token}")
     page = browser.new_page()
     refused = page.goto(f"http://127.0.0.1:{viewer.port}/")
@@ -88,5 +88,12 @@ def test_with_a_token_the_page_loads_only_through_the_printed_url(viewer, browse
     wait_for(lambda: viewer.worker_count() == 1, 30, "the page's connection through the cookie")
     page.reload()  # the cookie keeps working without the token in the URL
     wait_for(lambda: viewer.worker_count() == 1, 30, "the reloaded page's connection")
+    page.close()
+    wait_for(lambda: viewer.worker_count() == 0, 30, "the page to go")
     other = browser.new_context().new_page()  # another browser profile: no cookie
     assert other.goto(f"http://127.0.0.1:{viewer.port}/").status == 403
+    # The printed link followed from another site's page (a chat, a notebook): localhost is another site.
+    other.goto(other_site.replace("127.0.0.1", "localhost"))
+    other.set_content(f'<a id="go" href="{viewer.url}">viewer</a>')
+    other.click("#go")
+    wait_for(lambda: viewer.worker_count() == 1, 30, "the connection of the page opened by the link")

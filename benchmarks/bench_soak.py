@@ -16,6 +16,12 @@ would grow if disconnected browsers leaked.
 The verdict compares RSS after ``--warmup`` cycles with the last cycle: within +200 MB passes.
 ``--no-trim`` turns off the viewer's ``malloc_trim`` after a browser leaves (to see glibc's retention).
 Defaults (5 cycles of 2 browsers at grid 64) take a few minutes on 2 cores.
+
+Measured (2 shared cores, bundled demo checkpoint, grid 64, 4 browsers a cycle): 25 cycles at rest
+883-970 MB, cycle 2 -> 25: 962 -> 931 MB (PASS); with ``--no-trim`` 8 cycles 1217 -> 1528 MB, rising then
+levelling as the issue saw. Live Python objects (~390.6 k, +1 a cycle), threads (9), the broadcast buffer
+(99 messages) and the per-browser state (0 after each cycle) stay flat in both: the growth was glibc
+keeping freed memory in its per-thread arenas, not a leak.
 """
 
 from __future__ import annotations

@@ -6,6 +6,7 @@ browser. Modules in data-flow order: ``camera`` (browser camera -> rays in refu'
 field rendered through those rays, exactly or from the cached grids), ``render_loop`` (latest-wins
 workers), ``samples`` and ``jobs`` (inputs and background reconstructions), ``meshes`` (the threshold
 slider's query-free re-extraction), ``scene`` and ``panels`` (what Viser shows), ``app`` (the wiring),
-``cli`` (``refu-view``) and ``snapshot`` (headless-Chromium screenshots). The viewer uses only refu's
-public API; refu never imports it.
+``cli`` (``refu-view``) and ``snapshot`` (headless-Chromium screenshots); around them ``access`` (Host,
+Origin and token checks on every request), ``viser_patches`` (upload acks to the uploader only) and
+``memory`` (heap trimming). The viewer uses only refu's public API; refu never imports it.
 """

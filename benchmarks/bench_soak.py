@@ -19,7 +19,8 @@ Defaults (5 cycles of 2 browsers at grid 64) take a few minutes on 2 cores.
 
 Measured (2 shared cores, bundled demo checkpoint, grid 64, 4 browsers a cycle): 25 cycles at rest
 883-970 MB, cycle 2 -> 25: 962 -> 931 MB (PASS); with ``--no-trim`` 8 cycles 1217 -> 1528 MB, rising then
-levelling as the issue saw. Live Python objects (~390.6 k, +1 a cycle), threads (9), the broadcast buffer
+levelling as the issue saw. 8 browsers a cycle: 8 cycles 1044-1168 MB (cycle 2 -> 8: +48 MB); without
+the trim (measured before it waited for rest) 1859 -> 2421 -> 2294 MB in 3 cycles. Live Python objects (~390.6 k, +1 a cycle), threads (9), the broadcast buffer
 (99 messages) and the per-browser state (0 after each cycle) stay flat in both: the growth was glibc
 keeping freed memory in its per-thread arenas, not a leak.
 """

@@ -26,6 +26,7 @@ about X first.
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
@@ -190,14 +191,21 @@ def read_smpl_file(path: str | Path, *, backend: Backend | None = None) -> SMPLF
     elif suffix == ".npz":
         mapping = {}
         try:
-            with np.load(path, allow_pickle=False) as z:
+            loaded = np.load(path, allow_pickle=False)
+        except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
+            # ValueError: a pickle or a .npy of objects under an .npz name; BadZipFile: a damaged archive.
+            raise ValueError(f"{path}: not a readable .npz file ({type(err).__name__}: {err})") from None
+        if not isinstance(loaded, np.lib.npyio.NpzFile):
+            raise ValueError(f"{path}: a single .npy array, not an .npz archive of named arrays")
+        try:
+            with loaded as z:
                 for key in z.files:
                     try:
                         mapping[key] = z[key]
                     except ValueError:
                         notes.append(f"{key} skipped: stored as Python objects, which refu does not unpickle")
-        except (OSError, EOFError) as err:
-            raise ValueError(f"{path}: not a readable .npz file ({err})") from None
+        except (OSError, EOFError, zipfile.BadZipFile) as err:
+            raise ValueError(f"{path}: not a readable .npz file ({type(err).__name__}: {err})") from None
     elif suffix in (".pkl", ".pickle"):
         mapping = restricted_unpickle(path)
         if not isinstance(mapping, dict):

@@ -494,3 +494,28 @@ def test_refu_recon_reads_an_smplx_fit_with_smpl_dir(checkpoint, model_dir, tmp_
     assert "--smpl-dir" in capsys.readouterr().err
     assert main(args + ["--overwrite", "--smpl-dir", str(tmp_path)]) == 2
     assert "SMPLX_NEUTRAL.npz" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("content", [b"PK\x03\x04 not really a zip archive", b"\x80\x04K\x01.", b"garbage bytes"],
+                         ids=["damaged-zip", "pickle", "garbage"])
+def test_unreadable_npz_files_are_one_line_naming_the_file(tmp_path, content):
+    from refu.body.smpl_params import read_smpl_file
+
+    path = tmp_path / "fit.npz"
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=r"fit\.npz: not a readable \.npz file") as err:
+        read_smpl_file(path)
+    assert "\n" not in str(err.value)
+
+
+def test_a_single_npy_array_under_an_npz_name_is_refused(tmp_path):
+    import io
+
+    from refu.body.smpl_params import read_smpl_file
+
+    buf = io.BytesIO()
+    np.save(buf, np.zeros(3))
+    path = tmp_path / "fit.npz"
+    path.write_bytes(buf.getvalue())
+    with pytest.raises(ValueError, match=r"fit\.npz: a single \.npy array"):
+        read_smpl_file(path)

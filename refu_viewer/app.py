@@ -19,11 +19,10 @@ import shutil
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 import viser
 
 from refu.pipeline import MESH_NAMES, Reconstruction, Reconstructor, ReconstructOptions
@@ -31,7 +30,6 @@ from refu_viewer import access
 from refu_viewer.camera import ViewCamera, named_view, view_rays
 from refu_viewer.frames import ExactRenderer, Frame, RayRenderer, render_cached_frame, render_frame
 from refu_viewer.memory import release_memory
-from refu_viewer.meshes import fast_mesh
 from refu_viewer.jobs import Job, ReconstructionJobs, describe_error
 from refu_viewer.panels import (Panels, build_panels, checkpoint_markdown, histogram_counts, occupancy_histogram,
                                 show_reconstruction)
@@ -91,12 +89,8 @@ class Current:
     """Mesh name -> ExtractedMesh at the threshold last applied (starts as ``rec.meshes``)."""
     exact: dict[str, RayRenderer]
     """Field name ("initial", "fusion") -> exact renderer."""
-    cached: dict[str, Any] = field(default_factory=dict)
-    """Field name -> ``refu.rendering.cached.CachedVolume``, filled in by a background thread once built."""
     histogram: np.ndarray | None = None
     body_estimated: Any = None
-    alphas: dict[str, np.ndarray] = field(default_factory=dict)
-    """Grid name -> its alpha as a float32 array (for the threshold fast path), filled in on first use."""
 
 
 class ViewerApp:
@@ -332,18 +326,13 @@ class ViewerApp:
             threading.Thread(target=self._build_caches, args=(current,), daemon=True, name="cache").start()
 
     def _build_caches(self, current: Current) -> None:
-        """Cache the fields for previews (the grids' alpha is reused: only occupied vertices are queried)."""
-        try:
-            from refu.rendering.cached import cache_field
-        except ImportError:
-            return  # previews then use the exact renderer at low resolution
+        """Cache the fields for previews and the threshold's cached route (``rec.surfaces`` keeps them; the
+        grids' alpha is reused: only occupied vertices are queried)."""
         order = sorted(current.exact, key=lambda n: n != self.panels.live_field.value)
         for name in order:
             if self.current is not current:
                 return  # a newer reconstruction replaced this one
-            grid = current.rec.grids.get(name)
-            current.cached[name] = cache_field(current.exact[name].query, resolution=self.config.cache_resolution,
-                                               occupancy_grid=grid)
+            current.rec.surfaces.build_cache(name, resolution=self.config.cache_resolution)
         release_memory()  # the build's temporaries (a full grid of queries)
 
     # ------------------------------------------------------------------------------ meshes
@@ -397,15 +386,10 @@ class ViewerApp:
         self.last_threshold_seconds = seconds
 
     def _extract(self, cur: Current, name: str, threshold: float) -> tuple[Any, str]:
-        """The mesh at ``threshold``: from the kept grid and the cached field when both cover it (no field
-        query), else through ``Reconstruction.extract`` (queries colours, refines the grid outside its band)."""
-        grid_name = "fusion" if name == "fused" else "initial"
-        grid, volume = cur.rec.grids.get(grid_name), cur.cached.get(grid_name)
-        if grid is None or volume is None or not grid.covers(threshold):
-            return cur.rec.extract(name, threshold), "field query"
-        if grid_name not in cur.alphas:
-            cur.alphas[grid_name] = grid.alpha.detach().to(device="cpu", dtype=torch.float32).numpy()
-        return fast_mesh(cur.rec, name, threshold, volume, alpha=cur.alphas[grid_name]), "cached"
+        """The mesh at ``threshold`` and how it was made: ``rec.surfaces`` decides (its cached route when the
+        field's cache is built and the grid covers ``threshold``, else a field query, widening the band)."""
+        route = cur.rec.surfaces.route(name, threshold)  # before mesh(): a field query may widen the grid
+        return cur.rec.surfaces.mesh(name, threshold), route
 
     def _redraw_warp_lines(self) -> None:
         cur = self.current
@@ -473,7 +457,7 @@ class ViewerApp:
             return None
         name = request.field if request.field in cur.exact else "initial"
         if quality == "preview":
-            volume = cur.cached.get(name)
+            volume = cur.rec.surfaces.cached(name)
             if volume is not None:
                 frame = render_cached_frame(volume, request.view, height=self.config.cached_height, mode=request.mode)
                 if frame is not None:

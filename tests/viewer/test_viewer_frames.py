@@ -12,12 +12,9 @@ import pytest
 import torch
 
 from refu.cameras import Camera
-from refu.extraction.grid import evaluate_dense
-from refu.extraction.mesh import extract_mesh
 from refu.rendering.volume import VolumeRendererConfig
 from refu_viewer.camera import named_view, view_of_camera, view_rays
 from refu_viewer.frames import FAR_DEPTH, ExactRenderer, Interrupted, colour, render_frame
-from refu_viewer.meshes import crossing_block, extract_region, lookup
 
 RADIUS = 0.5
 CONFIG = VolumeRendererConfig(n_coarse=48, n_fine=16, chunk_rays=512)
@@ -79,24 +76,3 @@ def test_the_cached_renderer_agrees_with_the_exact_one_on_orbiting_views():
         assert diff.mean() < 12.0
     panned = dataclasses.replace(view, position=tuple(np.asarray(view.position) + (0.3, 0.0, 0.0)))
     assert render_cached_frame(volume, panned, height=16, mode="c'") is None
-
-
-def test_the_region_marching_cubes_is_extract_mesh_and_lookups_read_the_cache():
-    grid = evaluate_dense(sphere, 40)
-    alpha = grid.alpha.numpy()
-    block = crossing_block(alpha, 0.5)
-    assert block is not None and all(s.stop - s.start < 41 for s in block)  # smaller than the grid
-    assert crossing_block(np.zeros((4, 4, 4), np.float32), 0.5) is None
-    for tau in (0.3, 0.5, 0.8):
-        v, f = extract_region(grid, tau, alpha=alpha)
-        ref = extract_mesh(grid, tau)
-        assert len(f) == len(ref.faces)
-        assert np.allclose(np.sort(v, axis=0), np.sort(ref.vertices, axis=0), atol=1e-5)
-        # Outward winding kept: face normals point away from the centre.
-        n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-        assert (np.einsum("ij,ij->i", n, v[f].mean(1)) > 0).mean() > 0.99
-    cached = pytest.importorskip("refu.rendering.cached", reason="refu.rendering.cached is not installed yet")
-    volume = cached.cache_field(sphere, resolution=32)
-    v, _ = extract_region(grid, 0.5, alpha=alpha)
-    assert np.allclose(lookup(volume, "rgb", v), (v + 1) / 2, atol=0.03)
-    assert np.allclose(lookup(volume, "gamma", v), 0.75, atol=1e-4)

@@ -40,6 +40,7 @@ from refu.fields import FieldConfig, Stage
 from refu.refine.generator import RefineConfig
 from refu.rendering.volume import VolumeRendererConfig
 from refu.serialization import config_from_dict
+from refu.training.schedule import cosine_lr
 
 PresetName = Literal["paper", "demo", "test"]
 PRESET_NAMES: tuple[PresetName, ...] = ("paper", "demo", "test")
@@ -87,8 +88,7 @@ class FieldTrainingConfig:
         """Learning rate of optimiser step ``step`` (0-based) in a run of ``total`` steps."""
         if self.lr_schedule == "constant" or total <= 1:
             return self.lr
-        t = min(max(step / (total - 1), 0.0), 1.0)
-        return self.lr * (self.lr_final + (1.0 - self.lr_final) * 0.5 * (1.0 + math.cos(math.pi * t)))
+        return cosine_lr(self.lr, self.lr_final, step, total)
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "iterations"):

@@ -26,7 +26,6 @@ A run folder holds ``body.safetensors`` (stage ``body`` with the stages carried 
 from __future__ import annotations
 
 import csv
-import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -38,17 +37,17 @@ from safetensors.torch import save as safetensors_bytes
 
 from refu.body.anny_backend import PHENOTYPES, AnnyBody
 from refu.body.model import BodyParams
-from refu.checkpoint import (CheckpointError, StageState, capture_rng, load_checkpoint, load_into,
-                             load_training_state, provenance, save_checkpoint, save_training_state,
-                             training_state_path)
+from refu.checkpoint import StageState, load_into
 from refu.configs import PresetName, preset
 from refu.data.dataset import RefuDataset
 from refu.data.scans import load_scan, read_body_params
 from refu.inputs.body_estimator import (STAGE_NAME, BodyEstimator, BodyEstimatorConfig, BodyPrediction, rotation_y,
                                         yaw_bin)
 from refu.serialization import atomic_write
-from refu.training.state import (SETTINGS_KEY, check_settings, plain_settings, remove_orphan_temporaries,
-                                 require_finite_terms, require_finite_weights, restore_state, start_log)
+from refu.training.scaffold import RunParts, load_init_from, resume_run, run_meta, save_run
+from refu.training.schedule import cosine_lr
+from refu.training.state import (plain_settings, remove_orphan_temporaries, require_finite_terms,
+                                 require_finite_weights, start_log)
 
 CHECKPOINT_NAME = "body.safetensors"
 LOG_FIELDS = ("step", "seconds", "lr", "total", "vertex", "vertex_cm", "yaw", "yaw_accuracy", "rotation", "joints",
@@ -98,8 +97,7 @@ class BodyTrainingConfig:
 
     def lr_at(self, step: int, total: int) -> float:
         """Cosine from ``lr`` to ``lr * lr_final`` over ``total`` steps."""
-        t = min(max(step / max(total - 1, 1), 0.0), 1.0)
-        return self.lr * (self.lr_final + (1.0 - self.lr_final) * 0.5 * (1.0 + math.cos(math.pi * t)))
+        return cosine_lr(self.lr, self.lr_final, step, total)
 
     @classmethod
     def for_preset(cls, name: PresetName) -> BodyTrainingConfig:
@@ -425,10 +423,7 @@ class BodyTrainer:
     def _carried_stages(self) -> dict[str, StageState]:
         if self.run.init_from is None:
             return {}
-        ckpt = load_checkpoint(self.run.init_from)
-        if ckpt.meta.get("preset") != self.run.preset:
-            raise CheckpointError(f"--from {self.run.init_from} is a {ckpt.meta.get('preset')!r} checkpoint, this "
-                                  f"run trains the {self.run.preset!r} preset; pass a checkpoint of the same preset")
+        ckpt = load_init_from(self.run.init_from, self.run.preset)
         if STAGE_NAME in ckpt.stages:
             load_into(self.model, ckpt.stages[STAGE_NAME], name=f"{self.run.init_from} stage '{STAGE_NAME}'")
         return {name: st for name, st in ckpt.stages.items() if name != STAGE_NAME}
@@ -439,23 +434,17 @@ class BodyTrainer:
         require_finite_weights({STAGE_NAME: self.model}, self.step_index)
         info = {"steps": self.step_index, "metrics": metrics, "training": asdict(self.train_config),
                 "init_from": None if self.run.init_from is None else str(self.run.init_from)}
-        meta = {"preset": self.run.preset, "preset_config": asdict(self.preset),
-                "provenance": provenance(data=str(self.run.data), metrics=metrics, steps=self.step_index,
-                                         seed=self.run.seed)}
-        save_checkpoint(self.checkpoint_path, stages={**self.carried, STAGE_NAME: StageState.from_module(
-            self.model, config=self.model.config, info=info)}, meta=meta)
-        save_training_state(training_state_path(self.checkpoint_path), step=self.step_index,
-                            optimizers={STAGE_NAME: self.optimizer}, models={STAGE_NAME: self.model},
-                            rng=capture_rng(), extra={SETTINGS_KEY: self.settings()})
+        meta = run_meta(self.preset, data=self.run.data, metrics=metrics, steps=self.step_index, seed=self.run.seed)
+        save_run(self.checkpoint_path, stages={**self.carried, STAGE_NAME: StageState.from_module(
+                     self.model, config=self.model.config, info=info)}, meta=meta, step=self.step_index,
+                 parts=self._parts(), settings=self.settings())
+
+    def _parts(self) -> RunParts:
+        return RunParts(models={STAGE_NAME: self.model}, optimizers={STAGE_NAME: self.optimizer})
 
     def _resume(self) -> None:
-        path = training_state_path(self.checkpoint_path)
-        if not path.is_file():
-            raise FileNotFoundError(f"--resume: no training state at {path}; start without --resume")
-        state = load_training_state(path)
-        check_settings(state, self.settings(), force=self.run.force_resume)
-        restore_state(state, models={STAGE_NAME: self.model}, optimizers={STAGE_NAME: self.optimizer})
-        self.step_index = state.step
+        self.step_index = resume_run(self.checkpoint_path, parts=self._parts(), settings=self.settings(),
+                                     force=self.run.force_resume).step
 
     def settings(self) -> dict:
         """What decides this run's results beyond its step count (compared on resume)."""

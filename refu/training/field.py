@@ -23,15 +23,13 @@ sync (gloo on CPU, NCCL on GPUs).
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from refu.checkpoint import (CheckpointError, StageState, capture_rng, load_checkpoint, load_training_state,
-                             provenance, save_checkpoint, save_training_state, training_state_path)
+from refu.checkpoint import StageState
 from refu.configs import Preset
 from refu.data.dataset import RefuDataset, TrainingBatch, collate
 from refu.data.thuman import ScanOptions
@@ -41,8 +39,8 @@ from refu.training import distributed as dist_utils
 from refu.training import loader
 from refu.training.precision import MixedPrecision, PrecisionConfig
 from refu.training.loop import run_training
-from refu.training.state import (SETTINGS_KEY, check_settings, extra_int, plain_settings, require_finite_weights,
-                                 restore_state)
+from refu.training.scaffold import RunParts, epoch_order, load_init_from, resume_run, run_meta, save_run
+from refu.training.state import extra_int, plain_settings, require_finite_weights
 from refu.training.losses import TERMS, initial_losses
 
 VIEWS_PER_SUBJECT = 360
@@ -149,12 +147,7 @@ class FieldTrainer:
     # ----------------------------------------------------------------------------------- data
     def _epoch_order(self, epoch: int) -> list[list[int]]:
         """Global batches of dataset indices for ``epoch`` (the same on every rank)."""
-        n = len(self.dataset)
-        order = np.random.default_rng([self.run.seed, epoch]).permutation(n)
-        per_step = self.train.batch_size * self.world
-        reps = max(1, math.ceil(per_step / n))
-        order = np.concatenate([order] * reps) if reps > 1 else order
-        return [order[i:i + per_step].tolist() for i in range(0, len(order) - per_step + 1, per_step)]
+        return epoch_order(len(self.dataset), self.train.batch_size * self.world, (self.run.seed, epoch))
 
     def _next_batch(self) -> TrainingBatch:
         while True:
@@ -182,10 +175,7 @@ class FieldTrainer:
         """The stages of ``init_from`` other than the one trained here (checked to be the same preset)."""
         if self.run.init_from is None:
             return {}
-        ckpt = load_checkpoint(self.run.init_from)
-        if ckpt.meta.get("preset") != self.run.preset.name:
-            raise CheckpointError(f"--from {self.run.init_from} is a {ckpt.meta.get('preset')!r} checkpoint, this run "
-                                  f"trains the {self.run.preset.name!r} preset; pass a checkpoint of the same preset")
+        ckpt = load_init_from(self.run.init_from, self.run.preset.name)
         return {name: st for name, st in ckpt.stages.items() if name != self.stage}
 
     def _init_from_initial(self, initial: StageState) -> None:
@@ -247,26 +237,19 @@ class FieldTrainer:
         info = {"steps": self.step_index, "volume_loss": self.run.volume_loss, "metrics": metrics or {},
                 "body_model": self.dataset.conditioning, "precision": self.precision.describe(),
                 "init_from": None if self.run.init_from is None else str(self.run.init_from)}
-        meta = {"preset": self.run.preset.name, "preset_config": dataclasses.asdict(self.run.preset),
-                "provenance": provenance(data=str(self.run.data), metrics=metrics or {},
-                                         steps=self.step_index, seed=self.run.seed)}
-        save_checkpoint(self.checkpoint_path,
-                        stages={**self.carried, self.stage: StageState.from_module(
-                            self.field, config=self.field.config, info=info)}, meta=meta)
-        save_training_state(training_state_path(self.checkpoint_path), step=self.step_index,
-                            optimizers={self.stage: self.optimizer}, models={self.stage: self.field},
-                            rng=capture_rng(), extra={"epoch": self.epoch, "offset": self.offset,
-                                                      "render_generator": self.render_generator.get_state(),
-                                                      SETTINGS_KEY: self.settings()})
+        meta = run_meta(self.run.preset, data=self.run.data, metrics=metrics, steps=self.step_index,
+                        seed=self.run.seed)
+        save_run(self.checkpoint_path, stages={**self.carried, self.stage: StageState.from_module(
+                     self.field, config=self.field.config, info=info)}, meta=meta, step=self.step_index,
+                 parts=self._parts(), settings=self.settings(), extra={"epoch": self.epoch, "offset": self.offset})
+
+    def _parts(self) -> RunParts:
+        return RunParts(models={self.stage: self.field}, optimizers={self.stage: self.optimizer},
+                        generators={"render_generator": self.render_generator})
 
     def _resume(self) -> None:
-        path = training_state_path(self.checkpoint_path)
-        if not path.is_file():
-            raise FileNotFoundError(f"--resume: no training state at {path}; start without --resume")
-        state = load_training_state(path, map_location=self.device)
-        check_settings(state, self.settings(), force=self.run.force_resume)
-        restore_state(state, models={self.stage: self.field}, optimizers={self.stage: self.optimizer},
-                      generators={"render_generator": self.render_generator})
+        state = resume_run(self.checkpoint_path, parts=self._parts(), settings=self.settings(),
+                           force=self.run.force_resume, map_location=self.device)
         self.step_index, self.epoch, self.offset = state.step, extra_int(state, "epoch"), extra_int(state, "offset")
 
     def settings(self) -> dict:

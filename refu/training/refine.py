@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -51,9 +50,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from refu.checkpoint import (CheckpointError, StageState, capture_rng, load_checkpoint, load_into,
-                             load_training_state, provenance, save_checkpoint, save_training_state,
-                             training_state_path)
+from refu.checkpoint import CheckpointError, StageState, load_into
 from refu.configs import Preset
 from refu.data.dataset import RefuDataset
 from refu.data.thuman import ScanOptions
@@ -64,8 +61,8 @@ from refu.refine.warp import render_back_view
 from refu.training import distributed as dist_utils
 from refu.training.loop import run_training
 from refu.training.precision import MixedPrecision, PrecisionConfig
-from refu.training.state import (SETTINGS_KEY, check_settings, extra_int, plain_settings, require_finite_weights,
-                                 restore_state)
+from refu.training.scaffold import RunParts, epoch_order, load_init_from, resume_run, run_meta, save_run
+from refu.training.state import extra_int, plain_settings, require_finite_weights
 from refu.training.refine_losses import (discriminator_adv_loss, generator_adv_loss, generator_total, masked_l1,
                                          perceptual_loss_from, r1_penalty)
 
@@ -119,10 +116,7 @@ class RefineRunConfig:
 # ------------------------------------------------------------------------------------------ inputs
 def load_initial_field(path: Path, preset: Preset, device: torch.device) -> tuple[ImplicitField, dict]:
     """The frozen initial field of checkpoint ``path`` and every stage the file holds (to carry over)."""
-    ckpt = load_checkpoint(path)
-    if ckpt.meta.get("preset") != preset.name:
-        raise CheckpointError(f"--from {path} is a {ckpt.meta.get('preset')!r} checkpoint, this run trains the "
-                              f"{preset.name!r} preset; pass a checkpoint of the same preset")
+    ckpt = load_init_from(path, preset.name)
     if not ckpt.has("initial"):
         raise CheckpointError(f"--from {path} holds no initial stage ({', '.join(ckpt.available) or 'nothing'}); "
                               "train it first with refu-train initial")
@@ -319,12 +313,8 @@ class RefineTrainer:
             path.write_text(json.dumps(manifest, indent=1))
 
     def _epoch_order(self, epoch: int) -> list[list[int]]:
-        n = len(self.dataset)
-        order = np.random.default_rng([self.run.seed, epoch, 1]).permutation(n)
-        per_step = self.train.batch_size * self.world
-        reps = max(1, math.ceil(per_step / n))
-        order = np.concatenate([order] * reps) if reps > 1 else order
-        return [order[i:i + per_step].tolist() for i in range(0, len(order) - per_step + 1, per_step)]
+        """Global batches of view indices for ``epoch`` (the same on every rank)."""
+        return epoch_order(len(self.dataset), self.train.batch_size * self.world, (self.run.seed, epoch, 1))
 
     def _next_batch(self) -> dict[str, torch.Tensor]:
         while True:
@@ -426,30 +416,23 @@ class RefineTrainer:
                            f"ramp-up {self.train.ema_rampup})",
                 "perceptual_message": self.perceptual_message, "metrics": metrics or {},
                 "views_per_subject": self.views_per_subject, "init_from": str(self.run.init_from)}
-        meta = {"preset": self.run.preset.name, "preset_config": dataclasses.asdict(self.run.preset),
-                "provenance": provenance(data=str(self.run.data), metrics=metrics or {}, steps=self.step_index,
-                                         seed=self.run.seed)}
+        meta = run_meta(self.run.preset, data=self.run.data, metrics=metrics, steps=self.step_index,
+                        seed=self.run.seed)
         stages = {**self.carried, "refine": StageState.from_module(self.generator_ema, config=self.run.preset.refine,
                                                                    info=info)}
-        save_checkpoint(self.checkpoint_path, stages=stages, meta=meta)
-        save_training_state(training_state_path(self.checkpoint_path), step=self.step_index,
-                            optimizers={"generator": self.opt_g, "discriminator": self.opt_d},
-                            models={"generator": self.generator, "generator_ema": self.generator_ema,
-                                    "discriminator": self.discriminator},
-                            rng=capture_rng(), extra={"epoch": self.epoch, "offset": self.offset,
-                                                      "noise": self.noise.get_state(), SETTINGS_KEY: self.settings()})
+        save_run(self.checkpoint_path, stages=stages, meta=meta, step=self.step_index, parts=self._parts(),
+                 settings=self.settings(), extra={"epoch": self.epoch, "offset": self.offset})
+
+    def _parts(self) -> RunParts:
+        # A run saved before the average existed starts it from its trained weights.
+        return RunParts(models={"generator": self.generator, "generator_ema": self.generator_ema,
+                                "discriminator": self.discriminator},
+                        optimizers={"generator": self.opt_g, "discriminator": self.opt_d},
+                        generators={"noise": self.noise}, fallbacks={"generator_ema": "generator"})
 
     def _resume(self) -> None:
-        path = training_state_path(self.checkpoint_path)
-        if not path.is_file():
-            raise FileNotFoundError(f"--resume: no training state at {path}; start without --resume")
-        state = load_training_state(path, map_location=self.device)
-        check_settings(state, self.settings(), force=self.run.force_resume)
-        # A run saved before the average existed starts it from its trained weights.
-        restore_state(state, models={"generator": self.generator, "discriminator": self.discriminator,
-                                     "generator_ema": self.generator_ema},
-                      optimizers={"generator": self.opt_g, "discriminator": self.opt_d},
-                      generators={"noise": self.noise}, fallbacks={"generator_ema": "generator"})
+        state = resume_run(self.checkpoint_path, parts=self._parts(), settings=self.settings(),
+                           force=self.run.force_resume, map_location=self.device)
         self.step_index, self.epoch, self.offset = state.step, extra_int(state, "epoch"), extra_int(state, "offset")
 
     def settings(self) -> dict:

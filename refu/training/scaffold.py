@@ -1,0 +1,94 @@
+"""Scaffolding every stage's trainer shares, so each trainer holds only what its stage does differently
+(the learning-rate schedule is :mod:`refu.training.schedule`):
+
+- **Data order.** :func:`epoch_order`, the global batches of an epoch (the same on every rank; each rank
+  takes its share of every batch).
+- **Save/resume.** :class:`RunParts` names what a trainer saves and restores (models, optimisers, torch
+  generators); :func:`run_meta` is the checkpoint's metadata, :func:`save_run` writes the checkpoint and the
+  training state, :func:`resume_run` reads the state back through :mod:`refu.training.state`'s checks, and
+  :func:`load_init_from` reads an ``--from`` checkpoint, refusing one of another preset.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from refu.checkpoint import (Checkpoint, CheckpointError, StageState, TrainingState, capture_rng, load_checkpoint,
+                             load_training_state, provenance, save_checkpoint, save_training_state,
+                             training_state_path)
+from refu.training.state import SETTINGS_KEY, check_settings, restore_state
+
+
+# ---------------------------------------------------------------------------------- data order
+def epoch_order(n: int, per_step: int, seed: Sequence[int]) -> list[list[int]]:
+    """Global batches of ``per_step`` indices into ``n`` items for one epoch: a permutation drawn from
+    ``np.random.default_rng(seed)`` (``seed`` names the run, the epoch and the stage), repeated when one
+    batch needs more items than there are; the last incomplete batch is dropped."""
+    order = np.random.default_rng(list(seed)).permutation(n)
+    reps = max(1, math.ceil(per_step / n))
+    order = np.concatenate([order] * reps) if reps > 1 else order
+    return [order[i:i + per_step].tolist() for i in range(0, len(order) - per_step + 1, per_step)]
+
+
+# --------------------------------------------------------------------------------- save/resume
+@dataclass(frozen=True)
+class RunParts:
+    """What a trainer's training state holds, by name."""
+
+    models: Mapping[str, nn.Module]
+    """Modules whose weights are saved and restored."""
+    optimizers: Mapping[str, torch.optim.Optimizer]
+    """Optimisers whose state is saved and restored."""
+    generators: Mapping[str, torch.Generator] = field(default_factory=dict)
+    """Torch generators whose states are saved (in ``extra``, under their names) and restored."""
+    fallbacks: Mapping[str, str] = field(default_factory=dict)
+    """A model missing from an older state -> the saved model that starts it."""
+
+
+def load_init_from(path: Path, preset_name: str) -> Checkpoint:
+    """The ``--from`` checkpoint ``path``, refused when it was trained for another preset."""
+    ckpt = load_checkpoint(path)
+    if ckpt.meta.get("preset") != preset_name:
+        raise CheckpointError(f"--from {path} is a {ckpt.meta.get('preset')!r} checkpoint, this run trains the "
+                              f"{preset_name!r} preset; pass a checkpoint of the same preset")
+    return ckpt
+
+
+def run_meta(preset: Any, *, data: Path, metrics: Mapping[str, float] | None, steps: int, seed: int) -> dict:
+    """A trainer's checkpoint metadata: the preset (name and configuration) and the provenance."""
+    return {"preset": preset.name, "preset_config": dataclasses.asdict(preset),
+            "provenance": provenance(data=str(data), metrics=metrics or {}, steps=steps, seed=seed)}
+
+
+def save_run(path: Path, *, stages: Mapping[str, StageState], meta: Mapping[str, Any], step: int,
+             parts: RunParts, settings: Mapping[str, Any], extra: Mapping[str, Any] | None = None) -> None:
+    """Write the checkpoint ``path`` (``stages``, ``meta``) and its training state: ``parts``, the RNG
+    states, ``extra`` (e.g. the data position), the generators' states and the run's ``settings``."""
+    save_checkpoint(path, stages=stages, meta=meta)
+    extra = {**(extra or {}), **{name: g.get_state() for name, g in parts.generators.items()},
+             SETTINGS_KEY: settings}
+    save_training_state(training_state_path(path), step=step, optimizers=parts.optimizers, models=parts.models,
+                        rng=capture_rng(), extra=extra)
+
+
+def resume_run(path: Path, *, parts: RunParts, settings: Mapping[str, Any], force: bool,
+               map_location: str | torch.device = "cpu") -> TrainingState:
+    """Restore ``parts`` and the RNG states from checkpoint ``path``'s training state after checking that
+    it was saved with ``settings`` (unless ``force``); returns the state (step, ``extra``)."""
+    state_path = training_state_path(path)
+    if not state_path.is_file():
+        raise FileNotFoundError(f"--resume: no training state at {state_path}; start without --resume")
+    state = load_training_state(state_path, map_location=map_location)
+    check_settings(state, settings, force=force)
+    restore_state(state, models=parts.models, optimizers=parts.optimizers, generators=parts.generators,
+                  fallbacks=parts.fallbacks)
+    return state

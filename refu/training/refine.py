@@ -41,14 +41,12 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from refu.checkpoint import CheckpointError, StageState, load_into
 from refu.configs import Preset
@@ -57,17 +55,16 @@ from refu.data.thuman import ScanOptions
 from refu.fields import ImplicitField
 from refu.nets.discriminator import Discriminator
 from refu.refine.generator import RefineGenerator
-from refu.refine.warp import render_back_view
 from refu.training import distributed as dist_utils
 from refu.training.loop import run_training
 from refu.training.precision import MixedPrecision, PrecisionConfig
+from refu.training.refine_data import BackViewCache, ConcatViews, RefineInputs, mirror_views, render_inputs
 from refu.training.scaffold import RunParts, epoch_order, load_init_from, resume_run, run_meta, save_run
 from refu.training.state import extra_int, plain_settings, require_finite_weights
 from refu.training.refine_losses import (discriminator_adv_loss, generator_adv_loss, generator_total, masked_l1,
                                          perceptual_loss_from, r1_penalty)
 
 CHECKPOINT_NAME = "refine.safetensors"
-INPUT_KEYS = ("source", "target", "target_mask", "coarse", "warp", "rendered_mask")
 LOG_FIELDS = ("step", "seconds", "g_total", "l1", "vgg", "adv", "d_adv", "r1")
 
 
@@ -124,106 +121,6 @@ def load_initial_field(path: Path, preset: Preset, device: torch.device) -> tupl
     load_into(field, ckpt.stages["initial"], name=f"{path} initial stage")
     field.to(device).eval().requires_grad_(False)
     return field, ckpt.stages
-
-
-@torch.no_grad()
-def render_inputs(field: ImplicitField, sample, *, preset: Preset, dilation: int, device: torch.device
-                  ) -> dict[str, torch.Tensor]:
-    """One view's refinement inputs (``INPUT_KEYS``, each ``(C, H, W)`` float32 on the CPU) from a
-    ``refine``-stage :class:`~refu.data.dataset.TrainingSample`: the initial field renders I'_trg, the
-    warp and its mask from the sample's source view, on the ground-truth back mask dilated by ``dilation``."""
-    image, volume = sample.image[None].to(device), sample.body_volume[None].to(device)
-    cond = field.encode(image, volume, [sample.source_camera])
-    mask = sample.back_mask[None].to(device)
-    footprint = F.max_pool2d(mask, 2 * dilation + 1, stride=1, padding=dilation) > 0.5 if dilation else mask > 0.5
-    view = render_back_view(field.query_fn(cond), sample.source_camera, config=preset.renderer.deterministic(),
-                            footprint=footprint)
-    return {"source": sample.image, "target": sample.back_image, "target_mask": sample.back_mask,
-            "coarse": view.coarse_back[0].clamp(0, 1).cpu(), "warp": view.warp[0].cpu(),
-            "rendered_mask": view.mask[0].cpu()}
-
-
-class BackViewCache:
-    """``folder/<index>.safetensors``: the refinement inputs of dataset item ``index`` (float16)."""
-
-    def __init__(self, folder: Path, size: int) -> None:
-        self.folder = Path(folder)
-        self.size = int(size)
-
-    def path(self, index: int) -> Path:
-        return self.folder / f"{index:06d}.safetensors"
-
-    def missing(self, indices) -> list[int]:
-        return [i for i in indices if not self.path(i).is_file()]
-
-    def write(self, index: int, inputs: dict[str, torch.Tensor]) -> None:
-        from safetensors.torch import save_file
-
-        self.folder.mkdir(parents=True, exist_ok=True)
-        final = self.path(index)
-        tmp = final.with_suffix(f".tmp{os.getpid()}")
-        save_file({k: inputs[k].to(torch.float16).contiguous() for k in INPUT_KEYS}, str(tmp))
-        os.replace(tmp, final)
-
-    def read(self, index: int) -> dict[str, torch.Tensor]:
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
-
-        try:
-            data = load_file(str(self.path(index)))
-        except (SafetensorError, OSError) as err:
-            raise CheckpointError(f"cached refinement input {self.path(index)} is unreadable ({err}); delete it and "
-                                  "rerun with --resume to render it again") from err
-        return {k: data[k].float() for k in INPUT_KEYS}
-
-
-class ConcatViews:
-    """Several :class:`~refu.data.dataset.RefuDataset` as one list of views: index ``i`` runs through the
-    first part's views, then the next part's (so a cache of the first part alone keeps its indices)."""
-
-    def __init__(self, parts: list[RefuDataset]) -> None:
-        if not parts:
-            raise ValueError("ConcatViews needs at least one dataset")
-        self.parts = tuple(parts)
-        self.starts = np.cumsum([0] + [len(p) for p in parts])
-
-    def __len__(self) -> int:
-        return int(self.starts[-1])
-
-    @property
-    def subjects(self) -> tuple:
-        return tuple(s for p in self.parts for s in p.subjects)
-
-    def set_epoch(self, epoch: int) -> None:
-        for part in self.parts:
-            part.set_epoch(epoch)
-
-    def assemble(self, index: int):
-        if not 0 <= index < len(self):
-            raise IndexError(f"view {index} out of range for {len(self)} views")
-        k = int(np.searchsorted(self.starts, index, side="right")) - 1
-        return self.parts[k].assemble(index - int(self.starts[k]))
-
-
-# ----------------------------------------------------------------------------------------- trainer
-def mirror_views(batch: dict[str, torch.Tensor], flips: torch.Tensor) -> dict[str, torch.Tensor]:
-    """The items of ``batch`` where ``flips`` ``(B,)`` is True mirrored left-right: every image and mask
-    flipped along x, and the warp flipped with its x coordinate negated, so it still points at the same
-    (mirrored) source pixel. That is the same subject mirrored through the plane x = 0 seen by mirrored
-    cameras, a valid training view (off-mask warp values stay outside [-1, 1]). ``batch``: INPUT_KEYS,
-    ``(B, C, H, W)`` each; returns a new dict."""
-    if flips.shape != (len(batch["source"]),):
-        raise ValueError(f"flips must be ({len(batch['source'])},), got {tuple(flips.shape)}")
-    if not bool(flips.any()):
-        return batch
-    out = {}
-    pick = flips.view(-1, 1, 1, 1)
-    for key, value in batch.items():
-        mirrored = value.flip(-1)
-        if key == "warp":
-            mirrored = torch.cat([-mirrored[:, :1], mirrored[:, 1:]], dim=1)
-        out[key] = torch.where(pick, mirrored, value)
-    return out
 
 
 class RefineTrainer:
@@ -316,7 +213,7 @@ class RefineTrainer:
         """Global batches of view indices for ``epoch`` (the same on every rank)."""
         return epoch_order(len(self.dataset), self.train.batch_size * self.world, (self.run.seed, epoch, 1))
 
-    def _next_batch(self) -> dict[str, torch.Tensor]:
+    def _next_batch(self) -> RefineInputs:
         while True:
             if self._batches is None:
                 self._batches = iter(self._epoch_order(self.epoch)[self.offset:])
@@ -326,13 +223,12 @@ class RefineTrainer:
                 self._batches, self.epoch, self.offset = None, self.epoch + 1, 0
                 continue
             self.offset += 1
-            items = [self.cache.read(i) for i in indices]
-            return {k: torch.stack([it[k] for it in items]).to(self.device) for k in INPUT_KEYS}
+            return RefineInputs.stack([self.cache.read(i) for i in indices]).to(self.device)
 
     # ------------------------------------------------------------------------------------ step
-    def refine(self, batch: dict[str, torch.Tensor], mask: torch.Tensor, **kw) -> torch.Tensor:
+    def refine(self, batch: RefineInputs, mask: torch.Tensor, **kw) -> torch.Tensor:
         """The generator's refined view of ``batch`` with target mask ``mask`` ``(B, 1, H, W)``."""
-        return self.generator(batch["source"], batch["coarse"], batch["warp"], mask, **kw)
+        return self.generator(batch.source, batch.coarse, batch.warp, mask, **kw)
 
     def _composite(self, image: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """``image`` over the renderer's background colour with ``mask`` (what D and the viewer see)."""
@@ -344,10 +240,10 @@ class RefineTrainer:
         """One discriminator step and one generator step; returns the loss terms (this rank's)."""
         batch = self._next_batch()
         if self.train.mirror:
-            flips = torch.rand(len(batch["source"]), generator=torch.Generator().manual_seed(
+            flips = torch.rand(len(batch), generator=torch.Generator().manual_seed(
                 self.run.seed * 1_000_003 + 7919 * self.rank + self.step_index)) < 0.5
             batch = mirror_views(batch, flips.to(self.device))
-        mask, target, coarse = batch["target_mask"], batch["target"], batch["coarse"]
+        mask, target, coarse = batch.target_mask, batch.target, batch.coarse
         real = self._composite(target, mask)
         self.generator.train()
         self.discriminator.train()
@@ -448,11 +344,10 @@ class RefineTrainer:
         """Save source | coarse | refined | ground truth of cached view ``index``."""
         import cv2
 
-        item = {k: v[None].to(self.device) for k, v in self.cache.read(index).items()}
-        refined = self.generator_ema(item["source"], item["coarse"], item["warp"], item["target_mask"],
-                                     noise_mode="const")
-        refined = self._composite(refined.clamp(0, 1), item["target_mask"])
-        tiles = [item["source"], item["coarse"], refined, item["target"]]
+        item = RefineInputs.stack([self.cache.read(index)]).to(self.device)
+        refined = self.generator_ema(item.source, item.coarse, item.warp, item.target_mask, noise_mode="const")
+        refined = self._composite(refined.clamp(0, 1), item.target_mask)
+        tiles = [item.source, item.coarse, refined, item.target]
         strip = torch.cat([t[0] for t in tiles], dim=2).permute(1, 2, 0).clamp(0, 1).cpu().numpy()
         path.parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(path), cv2.cvtColor((strip * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR))

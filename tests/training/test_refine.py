@@ -6,7 +6,8 @@ import torch
 from refu.checkpoint import CheckpointError, load_checkpoint
 from refu.configs import preset
 from refu.training.field import FieldRunConfig, train_field
-from refu.training.refine import INPUT_KEYS, RefineRunConfig, RefineTrainer, mirror_views, train_refine
+from refu.training.refine import RefineRunConfig, RefineTrainer, train_refine
+from refu.training.refine_data import INPUT_KEYS, RefineInputs, mirror_views
 
 
 @pytest.fixture(scope="module")
@@ -34,8 +35,8 @@ def test_cache_holds_the_inputs_and_training_writes_checkpoint_log_preview(initi
     assert len(cached) == views
     trainer = RefineTrainer(_run(data, ckpt, tmp_path / "r2", steps=1))
     item = trainer.cache.read(0)
-    assert set(item) == set(INPUT_KEYS) and item["coarse"].shape == (3, 64, 64) and item["warp"].shape == (2, 64, 64)
-    assert 0 <= float(item["coarse"].min()) and float(item["coarse"].max()) <= 1
+    assert isinstance(item, RefineInputs) and item.coarse.shape == (3, 64, 64) and item.warp.shape == (2, 64, 64)
+    assert 0 <= float(item.coarse.min()) and float(item.coarse.max()) <= 1
     got = load_checkpoint(path)
     assert got.has("refine") and got.has("initial")
     info = got.stages["refine"].info
@@ -109,18 +110,18 @@ def test_mirror_views_keeps_the_warp_pointing_at_the_same_mirrored_pixel():
     from refu.refine.warp import OUTSIDE_FLOW, warp
 
     g = torch.Generator().manual_seed(3)
-    batch = {k: torch.rand(2, 3 if k in ("source", "target", "coarse") else 1, 16, 16, generator=g) for k in INPUT_KEYS}
+    parts = {k: torch.rand(2, 3 if k in ("source", "target", "coarse") else 1, 16, 16, generator=g) for k in INPUT_KEYS}
     flow = torch.rand(2, 2, 16, 16, generator=g) * 2 - 1
     flow[:, :, :3] = OUTSIDE_FLOW
-    batch["warp"] = flow
+    batch = RefineInputs(**{**parts, "warp": flow})
     out = mirror_views(batch, torch.tensor([True, False]))
     # The mirrored item: warping the mirrored source along the mirrored warp is the mirror of the warp.
-    want = warp(batch["source"], batch["warp"])
-    got = warp(out["source"], out["warp"])
+    want = warp(batch.source, batch.warp)
+    got = warp(out.source, out.warp)
     torch.testing.assert_close(got[0], want[0].flip(-1), atol=1e-5, rtol=0)
     torch.testing.assert_close(got[1], want[1])
-    assert torch.equal(out["target_mask"][0], batch["target_mask"][0].flip(-1))
-    assert torch.equal(out["coarse"][1], batch["coarse"][1])
+    assert torch.equal(out.target_mask[0], batch.target_mask[0].flip(-1))
+    assert torch.equal(out.coarse[1], batch.coarse[1])
     assert mirror_views(batch, torch.tensor([False, False])) is batch
     with pytest.raises(ValueError, match="flips"):
         mirror_views(batch, torch.tensor([True]))
@@ -174,9 +175,9 @@ def test_extra_data_joins_the_cache_after_the_first_folders_views(initial, tmp_p
     per = preset("test").refine_training.views_per_subject
     assert len(both.dataset) == len(plain.dataset) + per
     for k in INPUT_KEYS:  # the first folder's views keep their indices
-        assert torch.equal(both.cache.read(0)[k], plain.cache.read(0)[k])
+        assert torch.equal(getattr(both.cache.read(0), k), getattr(plain.cache.read(0), k))
     last = both.cache.read(len(both.dataset) - 1)
-    assert not torch.equal(last["source"], plain.cache.read(len(plain.dataset) - 1)["source"])
+    assert not torch.equal(last.source, plain.cache.read(len(plain.dataset) - 1).source)
     manifest = json.loads((tmp_path / "b" / "cache" / "manifest.json").read_text())
     assert manifest["extra_data"] == [str(extra.resolve())] and manifest["subjects"][-1].startswith("1/")
     assert "extra_data" not in json.loads((tmp_path / "p" / "cache" / "manifest.json").read_text())

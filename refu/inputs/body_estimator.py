@@ -116,14 +116,6 @@ class BodyEstimatorConfig:
         return cls(image_size=64, stem_channels=8, stage_channels=(8, 16, 16), blocks_per_stage=1,
                    pooled_size=2, hidden=32)
 
-    @classmethod
-    def for_preset(cls, name: str) -> BodyEstimatorConfig:
-        """The config matching the preset ``name`` (paper, demo, test)."""
-        builders = {"paper": cls.paper, "demo": cls.demo, "test": cls.test}
-        if name not in builders:
-            raise ValueError(f"preset name must be one of {tuple(builders)}, got {name!r}")
-        return builders[name]()
-
 
 @dataclass(frozen=True, eq=False)
 class BodyPrediction:

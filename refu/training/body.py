@@ -41,11 +41,10 @@ from refu.checkpoint import StageState, load_into
 from refu.configs import PresetName, preset
 from refu.data.dataset import RefuDataset
 from refu.data.scans import load_scan, read_body_params
-from refu.inputs.body_estimator import (STAGE_NAME, BodyEstimator, BodyEstimatorConfig, BodyPrediction, rotation_y,
-                                        yaw_bin)
+from refu.inputs.body_estimator import STAGE_NAME, BodyEstimator, BodyPrediction, rotation_y, yaw_bin
 from refu.serialization import atomic_write
+from refu.training.body_config import BodyTrainingConfig, body_stage
 from refu.training.scaffold import RunParts, load_init_from, resume_run, run_meta, save_run
-from refu.training.schedule import cosine_lr
 from refu.training.state import (plain_settings, remove_orphan_temporaries, require_finite_terms,
                                  require_finite_weights, start_log)
 
@@ -53,64 +52,6 @@ CHECKPOINT_NAME = "body.safetensors"
 LOG_FIELDS = ("step", "seconds", "lr", "total", "vertex", "vertex_cm", "yaw", "yaw_accuracy", "rotation", "joints",
               "shape", "prior")
 _CACHE_VERSION = 1
-
-
-@dataclass(frozen=True)
-class BodyTrainingConfig:
-    """Training numbers of the body estimator per preset."""
-
-    batch_size: int = 32
-    """Images per step."""
-    lr: float = 5e-4
-    """Adam learning rate at the start of the cosine schedule."""
-    lr_final: float = 0.05
-    """Final learning rate as a fraction of ``lr``."""
-    iterations: int = 100_000
-    """Optimiser steps."""
-    cache_views: int = 0
-    """Views per subject rendered once and cached (0: fresh views every step)."""
-    weight_yaw: float = 0.1
-    """Cross-entropy of the yaw-sector scores."""
-    weight_rotation: float = 0.1
-    """Squared Frobenius distance of the global rotation (in the true sector) to the truth."""
-    weight_joints: float = 0.1
-    """Mean squared Frobenius distance of the joint rotations to the truth."""
-    weight_shape: float = 0.01
-    """L1 on the phenotypes."""
-    weight_prior: float = 1e-3
-    """Mean squared Frobenius distance of the joint rotations to rest."""
-    colour_jitter: float = 0.15
-    """Per-channel gain in [1 - j, 1 + j] on the subject's pixels (textures vary more than 39 subjects show)."""
-
-    def __post_init__(self) -> None:
-        for name in ("batch_size", "iterations"):
-            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
-                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
-        if int(self.cache_views) != self.cache_views or self.cache_views < 0:
-            raise ValueError(f"cache_views must be a non-negative integer, got {self.cache_views!r}")
-        if not self.lr > 0 or not 0 < self.lr_final <= 1:
-            raise ValueError(f"lr must be positive and lr_final in (0, 1], got {self.lr}, {self.lr_final}")
-        if min(self.weight_yaw, self.weight_rotation, self.weight_joints, self.weight_shape, self.weight_prior) < 0:
-            raise ValueError("loss weights must be non-negative")
-        if not 0 <= self.colour_jitter < 1:
-            raise ValueError(f"colour_jitter must be in [0, 1), got {self.colour_jitter}")
-
-    def lr_at(self, step: int, total: int) -> float:
-        """Cosine from ``lr`` to ``lr * lr_final`` over ``total`` steps."""
-        return cosine_lr(self.lr, self.lr_final, step, total)
-
-    @classmethod
-    def for_preset(cls, name: PresetName) -> BodyTrainingConfig:
-        """paper: GPU, fresh views, batch 32; demo: 2500 steps of 8 on 16 cached views per subject (measured
-        on 39 subjects of a busy 2-core machine, one thread: ~10 min of rendering, 22 min of training,
-        19 cm mean / 16 cm median held-out error); test: a few steps."""
-        if name == "paper":
-            return cls()
-        if name == "demo":
-            return cls(batch_size=8, lr=1e-3, iterations=2500, cache_views=16)
-        if name == "test":
-            return cls(batch_size=2, lr=1e-3, iterations=4, cache_views=2)
-        raise ValueError(f"preset name must be paper, demo or test, got {name!r}")
 
 
 @dataclass(frozen=True)
@@ -156,7 +97,7 @@ class BodyRunConfig:
         """The preset's training numbers with this run's overrides."""
         from dataclasses import replace
 
-        base = BodyTrainingConfig.for_preset(self.preset)
+        base = body_stage(self.preset).training
         overrides = {k: v for k, v in (("iterations", self.steps), ("lr", self.lr), ("batch_size", self.batch),
                                        ("cache_views", self.cache_views)) if v is not None}
         return replace(base, **overrides)
@@ -347,7 +288,7 @@ class BodyTrainer:
         self.device = torch.device(run.device)
         self.total_steps = int(self.train_config.iterations)
         torch.manual_seed(run.seed)
-        self.model = BodyEstimator(BodyEstimatorConfig.for_preset(run.preset)).to(self.device)
+        self.model = BodyEstimator(body_stage(run.preset).estimator).to(self.device)
         self.body = AnnyBody(verbose=progress)
         self.carried = self._carried_stages()
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.train_config.lr)

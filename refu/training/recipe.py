@@ -189,7 +189,8 @@ def run_recipe(config: RecipeConfig, *, only: Sequence[str] | None = None, progr
     """Run the recipe's steps (all, or those named in ``only``, in recipe order); returns the checkpoint."""
     from refu.checkpoint import merge_checkpoints
     from refu.configs import preset as preset_named
-    from refu.training.body import BodyRunConfig, BodyTrainingConfig, train_body
+    from refu.training.body import BodyRunConfig, train_body
+    from refu.training.body_config import body_stage
     from refu.training.field import FieldRunConfig, train_field
     from refu.training.refine import RefineRunConfig, train_refine
 
@@ -230,7 +231,7 @@ def run_recipe(config: RecipeConfig, *, only: Sequence[str] | None = None, progr
                             force_resume=config.force_resume),
                             resume=resume, progress=progress))
         elif step == "body":
-            train_or_resume("body", out / "body", "body", BodyTrainingConfig.for_preset(config.preset).iterations,
+            train_or_resume("body", out / "body", "body", body_stage(config.preset).training.iterations,
                         lambda resume: train_body(BodyRunConfig(
                             data=config.train_data, out=out / "body", preset=config.preset, seed=config.seed,
                             device=config.device, force_resume=config.force_resume), resume=resume, progress=progress))

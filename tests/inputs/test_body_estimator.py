@@ -34,7 +34,7 @@ def test_posed_joints_are_exactly_the_bones_the_sampler_poses():
 
 @pytest.mark.parametrize("name", ["test", "demo", "paper"])
 def test_output_shapes_and_valid_rotations(name):
-    config = BodyEstimatorConfig.for_preset(name)
+    config = getattr(BodyEstimatorConfig, name)()
     assert config.image_size == {"test": 64, "demo": 256, "paper": 512}[name]
     torch.manual_seed(0)
     model = BodyEstimator(config)

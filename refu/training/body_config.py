@@ -1,0 +1,80 @@
+"""The body estimator's stage presets (``refu.training.body``): for each preset name the estimator's
+architecture and its training numbers, picked in one place (:func:`body_stage`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from refu.configs import PRESET_NAMES, PresetName
+from refu.inputs.body_estimator import BodyEstimatorConfig
+from refu.training.schedule import cosine_lr
+
+
+@dataclass(frozen=True)
+class BodyTrainingConfig:
+    """Training numbers of the body estimator per preset."""
+
+    batch_size: int = 32
+    """Images per step."""
+    lr: float = 5e-4
+    """Adam learning rate at the start of the cosine schedule."""
+    lr_final: float = 0.05
+    """Final learning rate as a fraction of ``lr``."""
+    iterations: int = 100_000
+    """Optimiser steps."""
+    cache_views: int = 0
+    """Views per subject rendered once and cached (0: fresh views every step)."""
+    weight_yaw: float = 0.1
+    """Cross-entropy of the yaw-sector scores."""
+    weight_rotation: float = 0.1
+    """Squared Frobenius distance of the global rotation (in the true sector) to the truth."""
+    weight_joints: float = 0.1
+    """Mean squared Frobenius distance of the joint rotations to the truth."""
+    weight_shape: float = 0.01
+    """L1 on the phenotypes."""
+    weight_prior: float = 1e-3
+    """Mean squared Frobenius distance of the joint rotations to rest."""
+    colour_jitter: float = 0.15
+    """Per-channel gain in [1 - j, 1 + j] on the subject's pixels (textures vary more than 39 subjects show)."""
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "iterations"):
+            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        if int(self.cache_views) != self.cache_views or self.cache_views < 0:
+            raise ValueError(f"cache_views must be a non-negative integer, got {self.cache_views!r}")
+        if not self.lr > 0 or not 0 < self.lr_final <= 1:
+            raise ValueError(f"lr must be positive and lr_final in (0, 1], got {self.lr}, {self.lr_final}")
+        if min(self.weight_yaw, self.weight_rotation, self.weight_joints, self.weight_shape, self.weight_prior) < 0:
+            raise ValueError("loss weights must be non-negative")
+        if not 0 <= self.colour_jitter < 1:
+            raise ValueError(f"colour_jitter must be in [0, 1), got {self.colour_jitter}")
+
+    def lr_at(self, step: int, total: int) -> float:
+        """Cosine from ``lr`` to ``lr * lr_final`` over ``total`` steps."""
+        return cosine_lr(self.lr, self.lr_final, step, total)
+
+
+@dataclass(frozen=True)
+class BodyStage:
+    """The body stage of one preset."""
+
+    estimator: BodyEstimatorConfig
+    """The estimator's architecture (stored with the checkpoint's ``body`` stage)."""
+    training: BodyTrainingConfig
+    """Its training numbers."""
+
+
+def body_stage(name: PresetName) -> BodyStage:
+    """The body stage of preset ``name``. paper: GPU, fresh views, batch 32; demo: 2500 steps of 8 on 16
+    cached views per subject (measured on 39 subjects of a busy 2-core machine, one thread: ~10 min of
+    rendering, 22 min of training, 19 cm mean / 16 cm median held-out error); test: a few steps."""
+    if name == "paper":
+        return BodyStage(BodyEstimatorConfig.paper(), BodyTrainingConfig())
+    if name == "demo":
+        return BodyStage(BodyEstimatorConfig.demo(),
+                         BodyTrainingConfig(batch_size=8, lr=1e-3, iterations=2500, cache_views=16))
+    if name == "test":
+        return BodyStage(BodyEstimatorConfig.test(),
+                         BodyTrainingConfig(batch_size=2, lr=1e-3, iterations=4, cache_views=2))
+    raise ValueError(f"preset name must be one of {PRESET_NAMES}, got {name!r}")

@@ -21,6 +21,9 @@ Measured on this 2-core CPU (float32, one subject, model only: no data loading, 
 ~40 min plus data loading (1.0-1.5 s a step in practice). ``paper`` encodes in 3.2 s, answers ~24k points/s and takes ~30 s per
 single-subject step (~90 s at batch 3): it is a GPU setting.
 
+The stages' training numbers are defined beside their trainers (``refu.training.field_config``,
+``refu.training.refine_config``, ``refu.training.body_config``); a preset picks their values.
+
 Presets round-trip through ``dataclasses.asdict`` (and JSON): :meth:`Preset.from_dict` rebuilds one,
 so a checkpoint stores ``asdict(preset)`` and loads it without pickling.
 """
@@ -28,7 +31,6 @@ so a checkpoint stores ``asdict(preset)`` and loads it without pickling.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -40,7 +42,8 @@ from refu.fields import FieldConfig, Stage
 from refu.refine.generator import RefineConfig
 from refu.rendering.volume import VolumeRendererConfig
 from refu.serialization import config_from_dict
-from refu.training.schedule import cosine_lr
+from refu.training.field_config import FieldTrainingConfig
+from refu.training.refine_config import RefineLossWeights, RefineTrainingConfig
 
 PresetName = Literal["paper", "demo", "test"]
 PRESET_NAMES: tuple[PresetName, ...] = ("paper", "demo", "test")
@@ -50,168 +53,6 @@ MAX_BODY_RESOLUTION = 512
 """Largest body-volume side a preset may ask for (the paper's is 128)."""
 MAX_RAY_SAMPLES = 1024
 """Most samples per ray (coarse + fine) a preset's renderer may take (the paper's 48)."""
-
-@dataclass(frozen=True)
-class FieldTrainingConfig:
-    """Training numbers of an implicit-field stage (paper 4.1; the fusion stage differs in batch size)."""
-
-    batch_size: int = 3
-    """Subjects per step (paper: 3 in the initial stage)."""
-    n_occupancy: int = 5000
-    """Occupancy query points per subject (L_R's alpha term)."""
-    n_color: int = 5000
-    """Near-surface colour query points per subject (L_R's c and c' terms)."""
-    n_rays: int = 1000
-    """Rays from one random view per subject (L_vol)."""
-    lr: float = 2e-4
-    """Adam learning rate."""
-    betas: tuple[float, float] = (0.9, 0.999)
-    """Adam (beta_1, beta_2)."""
-    iterations: int = 200_000
-    """Optimiser steps."""
-    lr_schedule: Literal["constant", "cosine"] = "constant"
-    """``constant`` (the paper) or ``cosine``: anneal from ``lr`` to ``lr * lr_final`` over the run's steps."""
-    lr_final: float = 1.0
-    """Final learning rate as a fraction of ``lr`` under the cosine schedule."""
-    weight_occupancy: float = 1.0
-    """Weight of L_R's occupancy MSE (paper: none given, 1.0)."""
-    weight_color: float = 1.0
-    """Weight of L_R's L1 on the predicted colour c."""
-    weight_color_composited: float = 1.0
-    """Weight of L_R's L1 on the gamma-composited colour c'."""
-    weight_volume: float = 1.0
-    """Weight of L_vol's L1 on the volume-rendered c (0 gives the 3D-only, PaMIR-like baseline)."""
-    weight_volume_composited: float = 1.0
-    """Weight of L_vol's L1 on the volume-rendered c'."""
-
-    def lr_at(self, step: int, total: int) -> float:
-        """Learning rate of optimiser step ``step`` (0-based) in a run of ``total`` steps."""
-        if self.lr_schedule == "constant" or total <= 1:
-            return self.lr
-        return cosine_lr(self.lr, self.lr_final, step, total)
-
-    def __post_init__(self) -> None:
-        for name in ("batch_size", "iterations"):
-            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
-                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
-        for name in ("n_occupancy", "n_color", "n_rays"):
-            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 0:
-                raise ValueError(f"{name} must be a non-negative integer, got {getattr(self, name)!r}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be positive, got {self.lr}")
-        if self.lr_schedule not in ("constant", "cosine"):
-            raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
-        if not 0.0 < self.lr_final <= 1.0:
-            raise ValueError(f"lr_final must be in (0, 1], got {self.lr_final}")
-        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
-            raise ValueError(f"betas must be two values in [0, 1), got {self.betas!r}")
-        object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
-        weights = [f.name for f in dataclasses.fields(self) if f.name.startswith("weight_")]
-        if any(getattr(self, w) < 0 for w in weights):
-            raise ValueError(f"loss weights must be non-negative, got {[getattr(self, w) for w in weights]}")
-
-
-@dataclass(frozen=True)
-class RefineLossWeights:
-    """Weights of eq. 11 and the R1 schedule (our choice; the paper gives none, see
-    ``refu.training.refine_losses``)."""
-
-    l1: float = 1.0
-    """lambda_l1: weight of the masked L1 loss (eq. 8) in the generator's objective."""
-    vgg: float = 1.0
-    """lambda_vgg: weight of the perceptual loss (eq. 9); treated as 0 when no VGG weights are given."""
-    adv: float = 1.0
-    """Weight of the non-saturating adversarial term (1 in eq. 11)."""
-    r1_gamma: float = 10.0
-    """R1 gamma: the discriminator adds (gamma / 2) * R1; 0 turns R1 off."""
-    r1_every: int = 16
-    """Lazy regularisation interval in discriminator steps (1 = every step; StyleGAN2 uses 16)."""
-    adv_warmup: int = 0
-    """Generator steps over which the adversarial weight ramps linearly from 0 to ``adv`` (0: from the
-    first step, as the paper). The discriminator trains from the first step either way."""
-
-    def __post_init__(self) -> None:
-        if not (isinstance(self.adv_warmup, int) and self.adv_warmup >= 0):
-            raise ValueError(f"RefineLossWeights.adv_warmup must be an integer >= 0, got {self.adv_warmup!r}")
-        for name in ("l1", "vgg", "adv", "r1_gamma"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"RefineLossWeights.{name} must be a finite number >= 0, got {value!r}")
-        if not (isinstance(self.r1_every, int) and self.r1_every >= 1):
-            raise ValueError(f"RefineLossWeights.r1_every must be an integer >= 1, got {self.r1_every!r}")
-
-    def adv_at(self, step: int) -> float:
-        """Adversarial weight of generator step ``step`` (counted from 0) under the warm-up ramp."""
-        if self.adv_warmup == 0:
-            return self.adv
-        return self.adv * min(1.0, (step + 1) / self.adv_warmup)
-
-    def r1_due(self, step: int) -> bool:
-        """Whether discriminator step ``step`` (counted from 0) adds the R1 term."""
-        return self.r1_gamma > 0 and step % self.r1_every == 0
-
-    @property
-    def r1_scale(self) -> float:
-        """Factor of :func:`r1_penalty` on the steps where it is due: (gamma / 2) * r1_every, the interval
-        compensating for the skipped steps (StyleGAN2's lazy regularisation)."""
-        return self.r1_gamma / 2 * self.r1_every
-
-    def without_perceptual(self) -> RefineLossWeights:
-        """These weights with ``vgg`` = 0 (what a run without VGG weights trains with)."""
-        return dataclasses.replace(self, vgg=0.0)
-
-
-@dataclass(frozen=True)
-class RefineTrainingConfig:
-    """Training numbers of the refinement stage (paper 4.1, last paragraph)."""
-
-    batch_size: int = 1
-    """Subjects per step (paper: 1)."""
-    lr: float = 2e-3
-    """Base learning rate; each network takes ``lr * ratio`` (paper: 2e-3)."""
-    generator_ratio: float = 4 / 5
-    """The generator's ratio (paper 4/5): lr * ratio, Adam betas (0, 0.99 ** ratio)."""
-    discriminator_ratio: float = 16 / 17
-    """The discriminator's ratio (paper 16/17, i.e. StyleGAN2's lazy-R1 interval 16)."""
-    iterations: int = 100_000
-    """Optimiser steps of each network (the paper does not give the count; ours)."""
-    losses: RefineLossWeights = RefineLossWeights()
-    """Weights of eq. 11 and the R1 schedule."""
-    views_per_subject: int = 8
-    """Source views per training subject whose coarse back views are rendered once and cached (the
-    initial field is frozen while the refiner trains)."""
-    mirror: bool = False
-    """Mirror half the training views left-right (images, masks and warp together; our addition for small
-    data sets, the paper does not augment)."""
-    ema_half_life: float = 10_000.0
-    """Images over which the exported generator's running average of the trained weights halves its
-    memory (StyleGAN2's G_ema, 10 kimg; 0 exports the trained weights themselves)."""
-    ema_rampup: float | None = 0.05
-    """Cap the half-life at this fraction of the images seen so far (StyleGAN2-ADA's ramp-up, so a short
-    run's average does not hold on to its untrained start); None: no cap."""
-
-    def __post_init__(self) -> None:
-        if not self.ema_half_life >= 0 or (self.ema_rampup is not None and not self.ema_rampup > 0):
-            raise ValueError(f"ema_half_life must be >= 0 and ema_rampup positive or None, got "
-                             f"{self.ema_half_life!r}, {self.ema_rampup!r}")
-        for name in ("batch_size", "iterations", "views_per_subject"):
-            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
-                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
-        if not self.lr > 0 or not 0 < self.generator_ratio <= 1 or not 0 < self.discriminator_ratio <= 1:
-            raise ValueError("lr must be positive and the ratios in (0, 1]")
-
-    def adam(self, network: Literal["generator", "discriminator"]) -> tuple[float, tuple[float, float]]:
-        """(learning rate, betas) of ``network``: lr * ratio, (0, 0.99 ** ratio)."""
-        ratio = self.generator_ratio if network == "generator" else self.discriminator_ratio
-        return self.lr * ratio, (0.0, 0.99 ** ratio)
-
-    def ema_beta(self, images_seen: int, batch_images: int) -> float:
-        """Weight kept by the running average after a step of ``batch_images`` images that brings the count to
-        ``images_seen``: ``0.5 ** (batch_images / half_life)`` with the half-life capped by the ramp-up."""
-        half_life = self.ema_half_life
-        if self.ema_rampup is not None:
-            half_life = min(half_life, images_seen * self.ema_rampup)
-        return 0.5 ** (batch_images / half_life) if half_life > 0 else 0.0
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,9 @@ import pytest
 import torch
 
 from refu import configs
-from refu.configs import PRESET_NAMES, FieldTrainingConfig, Preset, preset
+from refu.configs import PRESET_NAMES, Preset, preset
 from refu.fields import ImplicitField
+from refu.training.field_config import FieldTrainingConfig
 
 
 @pytest.mark.parametrize("stage", ["initial", "fusion"])
@@ -103,13 +104,13 @@ def test_inconsistent_presets_are_refused():
 
 
 def test_cosine_schedule_runs_from_lr_to_lr_final_and_constant_stays():
-    cfg = configs.FieldTrainingConfig(lr=2e-3, lr_schedule="cosine", lr_final=0.05)
+    cfg = FieldTrainingConfig(lr=2e-3, lr_schedule="cosine", lr_final=0.05)
     lrs = [cfg.lr_at(s, 100) for s in range(100)]
     assert lrs[0] == pytest.approx(2e-3) and lrs[-1] == pytest.approx(1e-4)
     assert all(a >= b for a, b in zip(lrs, lrs[1:]))
-    assert configs.FieldTrainingConfig(lr=3e-4).lr_at(57, 100) == 3e-4
+    assert FieldTrainingConfig(lr=3e-4).lr_at(57, 100) == 3e-4
     with pytest.raises(ValueError, match="lr_schedule"):
-        configs.FieldTrainingConfig(lr_schedule="step")
+        FieldTrainingConfig(lr_schedule="step")
 
 
 @pytest.mark.parametrize("field,value", [("image_size", 100_000), ("body_resolution", 100_000)])

@@ -17,8 +17,8 @@ with g(x) = softplus(x) = log(1 + exp(x)): the discriminator minimises softplus(
 softplus(-D(real)) + (gamma / 2) ||grad_x D(real)||^2 (:func:`discriminator_adv_loss` + :func:`r1_penalty`),
 and the generator minimises the non-saturating softplus(-D(fake)) (:func:`generator_adv_loss`), which is
 the generator's part of eq. 10 with the paper's g (-E[g(D(fake))]). Eq. 11 (:func:`generator_total`) is
-adv * L_adv + vgg * L_vgg + l1 * L_l1 with the weights of :class:`refu.configs.RefineLossWeights`
-(defined with the presets, re-exported here).
+adv * L_adv + vgg * L_vgg + l1 * L_l1 with the weights of
+:class:`refu.training.refine_config.RefineLossWeights` (re-exported here).
 
 The paper gives no values for lambda_l1, lambda_vgg and the R1 lambda. Our defaults (l1 = 1, vgg = 1, adv = 1,
 R1 gamma = 10 applied lazily every 16 discriminator steps) are those of Pose with Style (AlBahar et al. 2021),
@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from refu.configs import RefineLossWeights
+from refu.training.refine_config import RefineLossWeights
 from refu.nets.vgg import VGGFeatures, layer_names, load_vgg
 
 PAPER_VGG_LAYERS = (1, 6, 11, 20, 29)

@@ -128,7 +128,7 @@ def test_mirror_views_keeps_the_warp_pointing_at_the_same_mirrored_pixel():
 
 
 def test_ema_half_life_ramps_up_then_holds():
-    from refu.configs import RefineTrainingConfig
+    from refu.training.refine_config import RefineTrainingConfig
 
     cfg = RefineTrainingConfig()  # 10,000 images, ramp-up 0.05
     assert cfg.ema_beta(1000, 1) == pytest.approx(0.5 ** (1 / 50))  # capped at 5 % of the images seen

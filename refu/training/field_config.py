@@ -1,0 +1,70 @@
+"""Training numbers of the implicit-field stages (paper 4.1), beside their trainer (``refu.training.field``);
+the presets that use them are in ``refu.configs``."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Literal
+
+from refu.training.schedule import cosine_lr
+
+
+@dataclass(frozen=True)
+class FieldTrainingConfig:
+    """Training numbers of an implicit-field stage (paper 4.1; the fusion stage differs in batch size)."""
+
+    batch_size: int = 3
+    """Subjects per step (paper: 3 in the initial stage)."""
+    n_occupancy: int = 5000
+    """Occupancy query points per subject (L_R's alpha term)."""
+    n_color: int = 5000
+    """Near-surface colour query points per subject (L_R's c and c' terms)."""
+    n_rays: int = 1000
+    """Rays from one random view per subject (L_vol)."""
+    lr: float = 2e-4
+    """Adam learning rate."""
+    betas: tuple[float, float] = (0.9, 0.999)
+    """Adam (beta_1, beta_2)."""
+    iterations: int = 200_000
+    """Optimiser steps."""
+    lr_schedule: Literal["constant", "cosine"] = "constant"
+    """``constant`` (the paper) or ``cosine``: anneal from ``lr`` to ``lr * lr_final`` over the run's steps."""
+    lr_final: float = 1.0
+    """Final learning rate as a fraction of ``lr`` under the cosine schedule."""
+    weight_occupancy: float = 1.0
+    """Weight of L_R's occupancy MSE (paper: none given, 1.0)."""
+    weight_color: float = 1.0
+    """Weight of L_R's L1 on the predicted colour c."""
+    weight_color_composited: float = 1.0
+    """Weight of L_R's L1 on the gamma-composited colour c'."""
+    weight_volume: float = 1.0
+    """Weight of L_vol's L1 on the volume-rendered c (0 gives the 3D-only, PaMIR-like baseline)."""
+    weight_volume_composited: float = 1.0
+    """Weight of L_vol's L1 on the volume-rendered c'."""
+
+    def lr_at(self, step: int, total: int) -> float:
+        """Learning rate of optimiser step ``step`` (0-based) in a run of ``total`` steps."""
+        if self.lr_schedule == "constant" or total <= 1:
+            return self.lr
+        return cosine_lr(self.lr, self.lr_final, step, total)
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "iterations"):
+            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        for name in ("n_occupancy", "n_color", "n_rays"):
+            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 0:
+                raise ValueError(f"{name} must be a non-negative integer, got {getattr(self, name)!r}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be positive, got {self.lr}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
+        if not 0.0 < self.lr_final <= 1.0:
+            raise ValueError(f"lr_final must be in (0, 1], got {self.lr_final}")
+        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ValueError(f"betas must be two values in [0, 1), got {self.betas!r}")
+        object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
+        weights = [f.name for f in dataclasses.fields(self) if f.name.startswith("weight_")]
+        if any(getattr(self, w) < 0 for w in weights):
+            raise ValueError(f"loss weights must be non-negative, got {[getattr(self, w) for w in weights]}")

@@ -1,0 +1,112 @@
+"""Training numbers of the refinement stage (paper 4.1, last paragraph; eq. 11's weights and the R1 schedule),
+beside its trainer (``refu.training.refine``); the presets that use them are in ``refu.configs``."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+
+@dataclass(frozen=True)
+class RefineLossWeights:
+    """Weights of eq. 11 and the R1 schedule (our choice; the paper gives none, see
+    ``refu.training.refine_losses``)."""
+
+    l1: float = 1.0
+    """lambda_l1: weight of the masked L1 loss (eq. 8) in the generator's objective."""
+    vgg: float = 1.0
+    """lambda_vgg: weight of the perceptual loss (eq. 9); treated as 0 when no VGG weights are given."""
+    adv: float = 1.0
+    """Weight of the non-saturating adversarial term (1 in eq. 11)."""
+    r1_gamma: float = 10.0
+    """R1 gamma: the discriminator adds (gamma / 2) * R1; 0 turns R1 off."""
+    r1_every: int = 16
+    """Lazy regularisation interval in discriminator steps (1 = every step; StyleGAN2 uses 16)."""
+    adv_warmup: int = 0
+    """Generator steps over which the adversarial weight ramps linearly from 0 to ``adv`` (0: from the
+    first step, as the paper). The discriminator trains from the first step either way."""
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.adv_warmup, int) and self.adv_warmup >= 0):
+            raise ValueError(f"RefineLossWeights.adv_warmup must be an integer >= 0, got {self.adv_warmup!r}")
+        for name in ("l1", "vgg", "adv", "r1_gamma"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"RefineLossWeights.{name} must be a finite number >= 0, got {value!r}")
+        if not (isinstance(self.r1_every, int) and self.r1_every >= 1):
+            raise ValueError(f"RefineLossWeights.r1_every must be an integer >= 1, got {self.r1_every!r}")
+
+    def adv_at(self, step: int) -> float:
+        """Adversarial weight of generator step ``step`` (counted from 0) under the warm-up ramp."""
+        if self.adv_warmup == 0:
+            return self.adv
+        return self.adv * min(1.0, (step + 1) / self.adv_warmup)
+
+    def r1_due(self, step: int) -> bool:
+        """Whether discriminator step ``step`` (counted from 0) adds the R1 term."""
+        return self.r1_gamma > 0 and step % self.r1_every == 0
+
+    @property
+    def r1_scale(self) -> float:
+        """Factor of :func:`r1_penalty` on the steps where it is due: (gamma / 2) * r1_every, the interval
+        compensating for the skipped steps (StyleGAN2's lazy regularisation)."""
+        return self.r1_gamma / 2 * self.r1_every
+
+    def without_perceptual(self) -> RefineLossWeights:
+        """These weights with ``vgg`` = 0 (what a run without VGG weights trains with)."""
+        return dataclasses.replace(self, vgg=0.0)
+
+
+@dataclass(frozen=True)
+class RefineTrainingConfig:
+    """Training numbers of the refinement stage (paper 4.1, last paragraph)."""
+
+    batch_size: int = 1
+    """Subjects per step (paper: 1)."""
+    lr: float = 2e-3
+    """Base learning rate; each network takes ``lr * ratio`` (paper: 2e-3)."""
+    generator_ratio: float = 4 / 5
+    """The generator's ratio (paper 4/5): lr * ratio, Adam betas (0, 0.99 ** ratio)."""
+    discriminator_ratio: float = 16 / 17
+    """The discriminator's ratio (paper 16/17, i.e. StyleGAN2's lazy-R1 interval 16)."""
+    iterations: int = 100_000
+    """Optimiser steps of each network (the paper does not give the count; ours)."""
+    losses: RefineLossWeights = RefineLossWeights()
+    """Weights of eq. 11 and the R1 schedule."""
+    views_per_subject: int = 8
+    """Source views per training subject whose coarse back views are rendered once and cached (the
+    initial field is frozen while the refiner trains)."""
+    mirror: bool = False
+    """Mirror half the training views left-right (images, masks and warp together; our addition for small
+    data sets, the paper does not augment)."""
+    ema_half_life: float = 10_000.0
+    """Images over which the exported generator's running average of the trained weights halves its
+    memory (StyleGAN2's G_ema, 10 kimg; 0 exports the trained weights themselves)."""
+    ema_rampup: float | None = 0.05
+    """Cap the half-life at this fraction of the images seen so far (StyleGAN2-ADA's ramp-up, so a short
+    run's average does not hold on to its untrained start); None: no cap."""
+
+    def __post_init__(self) -> None:
+        if not self.ema_half_life >= 0 or (self.ema_rampup is not None and not self.ema_rampup > 0):
+            raise ValueError(f"ema_half_life must be >= 0 and ema_rampup positive or None, got "
+                             f"{self.ema_half_life!r}, {self.ema_rampup!r}")
+        for name in ("batch_size", "iterations", "views_per_subject"):
+            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        if not self.lr > 0 or not 0 < self.generator_ratio <= 1 or not 0 < self.discriminator_ratio <= 1:
+            raise ValueError("lr must be positive and the ratios in (0, 1]")
+
+    def adam(self, network: Literal["generator", "discriminator"]) -> tuple[float, tuple[float, float]]:
+        """(learning rate, betas) of ``network``: lr * ratio, (0, 0.99 ** ratio)."""
+        ratio = self.generator_ratio if network == "generator" else self.discriminator_ratio
+        return self.lr * ratio, (0.0, 0.99 ** ratio)
+
+    def ema_beta(self, images_seen: int, batch_images: int) -> float:
+        """Weight kept by the running average after a step of ``batch_images`` images that brings the count to
+        ``images_seen``: ``0.5 ** (batch_images / half_life)`` with the half-life capped by the ramp-up."""
+        half_life = self.ema_half_life
+        if self.ema_rampup is not None:
+            half_life = min(half_life, images_seen * self.ema_rampup)
+        return 0.5 ** (batch_images / half_life) if half_life > 0 else 0.0

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
+
+from refu.configs import PRESET_NAMES
+from refu.scripts.options import add_options, options_from
 
 FIELD_STAGES = {
     "initial": ("the initial stage: implicit field with L_R + L_vol",
@@ -22,38 +24,52 @@ FIELD_STAGES = {
 }
 
 
-def _add_common(q: argparse.ArgumentParser, stage: str) -> None:
-    from refu.data.thuman import add_scan_arguments
+# The options of each subcommand are generated from its run config's fields (refu.scripts.options); these
+# are the fields each one exposes, and where the command line differs from the dataclass.
+FIELD_OPTIONS = ("data", "out", "steps", "init_from", "force_resume", "seed", "workers", "cache_subjects", "device",
+                 "checkpoint_every", "log_every", "volume_loss", "preview_every", "preview_size")
+REFINE_OPTIONS = ("data", "out", "steps", "init_from", "force_resume", "seed", "device", "checkpoint_every",
+                  "log_every", "vgg_weights", "views_per_subject", "extra_data", "footprint_dilation", "preview_every")
+BODY_OPTIONS = ("data", "out", "preset", "steps", "lr", "batch", "init_from", "force_resume", "seed", "device",
+                "checkpoint_every", "log_every", "cache_views", "workers", "threads", "cache_subjects")
+RECIPE_OPTIONS = ("out", "data", "preset", "seed", "train_subjects", "test_subjects", "refine_subjects",
+                  "synth_workers", "voxel_size", "eval_views", "eval_resolution", "eval_estimated", "assets", "samples",
+                  "device", "workers", "force_resume")
+_FLAGS = {"init_from": "--from"}
+_METAVARS = {"init_from": "CKPT", "vgg_weights": "FILE", "extra_data": "DIR", "cache_subjects": "N"}
 
-    q.add_argument("--data", required=True, type=Path, help="refu-synth folder, or a THUman2.0 scan folder "
-                   "(with --splits, and --smpl-dir for its SMPL-X fits)")
-    add_scan_arguments(q)
-    q.add_argument("--out", required=True, type=Path, help="run folder (must be new unless --resume)")
-    q.add_argument("--preset", choices=("paper", "demo", "test"), default="demo", help="default: demo")
-    q.add_argument("--steps", type=int, default=None, help="optimiser steps in all (default: the preset's)")
-    q.add_argument("--from", dest="init_from", type=Path, default=None, metavar="CKPT",
-                   help="checkpoint of the same preset whose stages this run carries" +
-                        (" (and whose initial stage starts the encoders)" if stage == "fusion" else ""))
+
+def _add_resume(q: argparse.ArgumentParser) -> None:
     q.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
-    q.add_argument("--force-resume", action="store_true", help="with --resume: continue even though the settings "
-                   "differ from the saved run's (a resume refuses that by default)")
-    q.add_argument("--seed", type=int, default=0)
-    if stage != "refine":  # the refiner reads its cached inputs in the training process
-        q.add_argument("--workers", type=int, default=None,
-                       help="data-loader worker processes per rank (default: sized to the cores: cores / ranks - 1 "
-                            "on CUDA, a quarter of them, at most 2, on the CPU)")
-        q.add_argument("--cache-subjects", type=int, default=None, metavar="N",
-                       help="subjects each data process keeps loaded (default: what half the free memory holds)")
-    q.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 ... (default: cpu)")
-    q.add_argument("--amp", choices=("off", "bf16", "fp16"), default="off",
-                   help="mixed precision on CUDA: bf16 autocast, or fp16 with loss scaling (default: off; ignored "
-                        "on the CPU)")
-    q.add_argument("--tf32", action="store_true", help="TF32 tensor cores for float32 maths on CUDA")
-    q.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints (default: 200)")
-    q.add_argument("--log-every", type=int, default=10, help="steps between rows of log.csv")
+
+
+def _add_stage(q: argparse.ArgumentParser, stage: str) -> None:
+    """The options of a field or refine stage: its run config's, the preset name, the scan reading and the
+    precision."""
+    from refu.data.thuman import add_scan_arguments
+    from refu.training.field import FieldRunConfig
+    from refu.training.precision import PrecisionConfig
+    from refu.training.refine import RefineRunConfig
+
+    if stage == "refine":
+        # --from is checked in _train_refine, with advice, rather than by argparse.
+        add_options(q, RefineRunConfig, REFINE_OPTIONS, flags=_FLAGS, metavars=_METAVARS,
+                    defaults={"init_from": None})
+    else:
+        # None: sized to the machine (see the fields' docstrings), the command line's defaults.
+        add_options(q, FieldRunConfig, FIELD_OPTIONS, flags=_FLAGS, metavars=_METAVARS,
+                    defaults={"workers": None, "cache_subjects": None})
+    q.add_argument("--preset", choices=PRESET_NAMES, default="demo", help="sizes, architecture and training "
+                   "numbers (default: demo)")
+    _add_resume(q)
+    add_scan_arguments(q)
+    add_options(q, PrecisionConfig, ("amp", "tf32"))
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from refu.training.body import BodyRunConfig
+    from refu.training.recipe import RecipeConfig
+
     p = argparse.ArgumentParser(prog="refu-train", description="Train ReFu's stages on a refu data folder.")
     sub = p.add_subparsers(dest="stage", required=True, metavar="STAGE")
     for stage, (short, long) in FIELD_STAGES.items():
@@ -61,10 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
                            description=f"{long} Writes OUT/{stage}.safetensors, OUT/{stage}.training.safetensors, "
                                        f"OUT/log.csv and OUT/previews/. Multi-process: torchrun --nproc_per_node N "
                                        f"-m refu.scripts.train {stage} ...")
-        _add_common(q, stage)
-        q.add_argument("--no-volume-loss", action="store_true",
-                       help="3D supervision only (the paper's PaMIR-like baseline)")
-        q.add_argument("--preview-every", type=int, default=500, help="steps between preview images, 0 = never")
+        _add_stage(q, stage)
     q = sub.add_parser("refine", help="the refinement stage: StyleGAN2 generator on coarse back views",
                        description="Train the refinement generator and its discriminator (non-saturating GAN + R1, "
                                    "masked L1, VGG perceptual loss with --vgg-weights) on coarse back views, warps "
@@ -72,70 +85,26 @@ def build_parser() -> argparse.ArgumentParser:
                                    "OUT/refine.safetensors (with --from's stages), OUT/refine.training.safetensors, "
                                    "OUT/log.csv and OUT/previews/. Multi-process: torchrun --nproc_per_node N -m "
                                    "refu.scripts.train refine ...")
-    _add_common(q, "refine")
-    q.add_argument("--vgg-weights", type=Path, default=None, metavar="FILE",
-                   help="torchvision VGG19 state dict (.pth or .safetensors) for the perceptual loss; without it "
-                        "the perceptual term is off and the checkpoint records that")
+    _add_stage(q, "refine")
     q.add_argument("--modulation", choices=("warped", "coarse_target", "adain"), default="warped",
                    help="style-block modulation: warped source features (the paper), or the Table 3 ablations "
                         "(a) coarse_target: features of the coarse back view, (b) adain: a pooled source style vector")
-    q.add_argument("--views-per-subject", type=int, default=None,
-                   help="source views per subject rendered into the cache (default: the preset's)")
-    q.add_argument("--extra-data", type=Path, action="append", default=None, metavar="DIR",
-                   help="another refu-synth folder whose training split joins --data's (repeatable); best made of "
-                        "subjects the initial stage never saw, so the coarse views carry its test-time errors")
-    q.add_argument("--preview-every", type=int, default=250, help="steps between preview images, 0 = never")
     q = sub.add_parser("all", help="the recipe: data, every stage, merge, evaluation, bundled assets",
                        description="Generate the synthetic data (train and held-out test folders), train the "
                                    "initial, refine, fusion and body stages, merge them into "
                                    "OUT/checkpoint.safetensors, evaluate it on the test subjects and (with "
                                    "--assets) copy it and sample inputs there. Seeded; run it again after an "
                                    "interruption and it skips finished steps and resumes the others.")
-    q.add_argument("--out", type=Path, default=Path("runs/demo"), help="run folder (default: runs/demo)")
-    q.add_argument("--data", type=Path, default=Path("data/demo"), help="holds train/ and test/ (default: data/demo)")
-    q.add_argument("--preset", choices=("paper", "demo", "test"), default="demo", help="default: demo")
-    q.add_argument("--seed", type=int, default=0, help="training subjects' and stages' seed (test: seed + 1)")
-    q.add_argument("--train-subjects", type=int, default=40)
-    q.add_argument("--test-subjects", type=int, default=6)
-    q.add_argument("--refine-subjects", type=int, default=80,
-                   help="subjects (seed + 2, in DATA/refine) only the refiner trains on, beside the training "
-                        "folder's (0: none; default: 80)")
-    q.add_argument("--synth-workers", type=int, default=2, help="processes building subjects (default: 2)")
-    q.add_argument("--eval-views", type=int, default=4, help="source views per test subject (default: 4)")
-    q.add_argument("--eval-resolution", type=int, default=256, help="occupancy grid of the evaluation (default 256)")
-    q.add_argument("--no-eval-estimated", action="store_true", help="evaluate with ground-truth bodies only")
-    q.add_argument("--assets", type=Path, default=None, help="copy the checkpoint and samples here (the "
-                   "repository's bundled ones: --assets assets)")
-    q.add_argument("--samples", type=int, default=3, help="test subjects written as samples (default: 3)")
+    add_options(q, RecipeConfig, RECIPE_OPTIONS)
     q.add_argument("--only", default=None, help="comma-separated steps to run, of: data, initial, refine, fusion, "
                    "body, merge, eval, assets (default: all, in that order)")
-    q.add_argument("--device", default="cpu", help="cpu, cuda, ... (default: cpu)")
-    q.add_argument("--workers", type=int, default=1, help="data-loader processes of the field stages (default: 1)")
-    q.add_argument("--force-resume", action="store_true", help="resume interrupted stages even though their "
-                   "settings differ from the saved runs' (a resume refuses that by default)")
     q = sub.add_parser("body", help="the body estimator: image + mask -> Anny pose, shape and placement",
                        description="Train the body estimator on synthetic renders with a per-vertex loss through "
                                    "the differentiable body model (the inference pipeline follows it with body "
                                    "reference optimisation). Writes OUT/body.safetensors (with --from's stages), "
                                    "OUT/body.training.safetensors, OUT/log.csv and OUT/cache/.")
-    q.add_argument("--data", required=True, type=Path, help="refu-synth folder (train split)")
-    q.add_argument("--out", required=True, type=Path, help="run folder (must be new unless --resume)")
-    q.add_argument("--preset", choices=("paper", "demo", "test"), default="demo", help="default: demo")
-    q.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the preset's)")
-    q.add_argument("--lr", type=float, default=None, help="starting learning rate (default: the preset's)")
-    q.add_argument("--batch", type=int, default=None, help="images per step (default: the preset's)")
-    q.add_argument("--from", dest="init_from", type=Path, default=None, metavar="CKPT",
-                   help="checkpoint of the same preset whose stages this run carries (its body stage is fine-tuned)")
-    q.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
-    q.add_argument("--force-resume", action="store_true", help="with --resume: continue even though the settings "
-                   "differ from the saved run's (a resume refuses that by default)")
-    q.add_argument("--seed", type=int, default=0)
-    q.add_argument("--device", default="cpu", help="cpu, cuda, ... (default: cpu)")
-    q.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints (default: 500)")
-    q.add_argument("--log-every", type=int, default=10, help="steps between rows of log.csv")
-    q.add_argument("--cache-views", type=int, default=None, help="views per subject to cache (0: fresh views)")
-    q.add_argument("--workers", type=int, default=0, help="data-loader processes for fresh views (default: 0)")
-    q.add_argument("--threads", type=int, default=None, help="torch CPU threads (1 on a busy 2-core machine)")
+    add_options(q, BodyRunConfig, BODY_OPTIONS, flags=_FLAGS, metavars=_METAVARS)
+    _add_resume(q)
     return p
 
 
@@ -177,13 +146,9 @@ def main(argv: list[str] | None = None) -> int:
         return _train_refine(args)
     if args.stage == "body":
         return _train_body(args)
-    run = FieldRunConfig(data=args.data, out=args.out, preset=preset(args.preset), steps=args.steps,
-                         volume_loss=not args.no_volume_loss, seed=args.seed, workers=args.workers,
-                         checkpoint_every=args.checkpoint_every, preview_every=args.preview_every,
-                         log_every=args.log_every, device=args.device, stage=args.stage, init_from=args.init_from,
-                         scans=scan_options_from(args), cache_subjects=args.cache_subjects,
-                         precision=PrecisionConfig(amp=args.amp, tf32=args.tf32),
-                         force_resume=args.force_resume)
+    run = FieldRunConfig(preset=preset(args.preset), stage=args.stage, scans=scan_options_from(args),
+                         precision=PrecisionConfig(**options_from(args, PrecisionConfig, ("amp", "tf32"))),
+                         **options_from(args, FieldRunConfig, FIELD_OPTIONS))
     try:
         path = train_field(run, resume=args.resume)
     except (FileNotFoundError, ValueError, CheckpointError, ImportError) as err:
@@ -196,11 +161,7 @@ def _train_body(args: argparse.Namespace) -> int:
     from refu.checkpoint import CheckpointError
     from refu.training.body import BodyRunConfig, train_body
 
-    run = BodyRunConfig(data=args.data, out=args.out, preset=args.preset, steps=args.steps, lr=args.lr,
-                        batch=args.batch, seed=args.seed, checkpoint_every=args.checkpoint_every,
-                        log_every=args.log_every, device=args.device, init_from=args.init_from,
-                        cache_views=args.cache_views, workers=args.workers, threads=args.threads,
-                        force_resume=args.force_resume)
+    run = BodyRunConfig(**options_from(args, BodyRunConfig, BODY_OPTIONS))
     try:
         path = train_body(run, resume=args.resume)
     except (FileNotFoundError, ValueError, CheckpointError) as err:
@@ -227,14 +188,9 @@ def _train_refine(args: argparse.Namespace) -> int:
 
     chosen = preset(args.preset)
     chosen = dataclasses.replace(chosen, refine=dataclasses.replace(chosen.refine, modulation=args.modulation))
-    run = RefineRunConfig(data=args.data, out=args.out, preset=chosen, init_from=args.init_from,
-                          extra_data=tuple(args.extra_data or ()),
-                          steps=args.steps, views_per_subject=args.views_per_subject, vgg_weights=args.vgg_weights,
-                          seed=args.seed,
-                          checkpoint_every=args.checkpoint_every, preview_every=args.preview_every,
-                          log_every=args.log_every, device=args.device, scans=scan_options_from(args),
-                          precision=PrecisionConfig(amp=args.amp, tf32=args.tf32),
-                          force_resume=args.force_resume)
+    run = RefineRunConfig(preset=chosen, scans=scan_options_from(args),
+                          precision=PrecisionConfig(**options_from(args, PrecisionConfig, ("amp", "tf32"))),
+                          **options_from(args, RefineRunConfig, REFINE_OPTIONS))
     try:
         path = train_refine(run, resume=args.resume)
     except (FileNotFoundError, ValueError, CheckpointError, WeightsFileError, ImportError) as err:
@@ -255,13 +211,7 @@ def _train_all(args: argparse.Namespace) -> int:
             return _fail(f"--{key.replace('_', '-')} must be at least 1")
     if args.refine_subjects < 0:
         return _fail("--refine-subjects must be 0 or more")
-    config = RecipeConfig(out=args.out, data=args.data, preset=args.preset, seed=args.seed,
-                          train_subjects=args.train_subjects, test_subjects=args.test_subjects,
-                          refine_subjects=args.refine_subjects,
-                          synth_workers=args.synth_workers, eval_views=args.eval_views,
-                          eval_resolution=args.eval_resolution, eval_estimated=not args.no_eval_estimated,
-                          assets=args.assets, samples=args.samples, device=args.device, workers=args.workers,
-                          force_resume=args.force_resume)
+    config = RecipeConfig(**options_from(args, RecipeConfig, RECIPE_OPTIONS))
     try:
         path = run_recipe(config, only=only)
     except (FileNotFoundError, ValueError, RuntimeError, CheckpointError) as err:

@@ -25,8 +25,6 @@ A run folder holds ``body.safetensors`` (stage ``body`` with the stages carried 
 
 from __future__ import annotations
 
-import csv
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -44,9 +42,9 @@ from refu.data.scans import load_scan, read_body_params
 from refu.inputs.body_estimator import STAGE_NAME, BodyEstimator, BodyPrediction, rotation_y, yaw_bin
 from refu.serialization import atomic_write
 from refu.training.body_config import BodyTrainingConfig, body_stage
+from refu.training.loop import run_training
 from refu.training.scaffold import RunParts, load_init_from, resume_run, run_meta, save_run
-from refu.training.state import (plain_settings, remove_orphan_temporaries, require_finite_terms,
-                                 require_finite_weights, start_log)
+from refu.training.state import plain_settings, require_finite_weights
 
 CHECKPOINT_NAME = "body.safetensors"
 LOG_FIELDS = ("step", "seconds", "lr", "total", "vertex", "vertex_cm", "yaw", "yaw_accuracy", "rotation", "joints",
@@ -300,6 +298,8 @@ class BodyTrainer:
         self.body.model.to(self.device)  # after the truths: AnnyBody.pose builds its inputs on the CPU
         self.views = cached_views(self.dataset, views, run.out / "cache", progress=progress) if views else None
         self.step_index = 0
+        self.rank = 0  # one process (run_training's logging rank)
+        self.recent: list[dict[str, float]] = []  # the last steps' terms, for checkpoint_metrics
         if resume:
             self._resume()
         self._loader = None
@@ -354,7 +354,18 @@ class BodyTrainer:
         terms["total"].backward()
         self.optimizer.step()
         self.step_index += 1
-        return {"lr": lr, **{k: float(v.detach()) for k, v in terms.items()}}
+        out = {"lr": lr, **{k: float(v.detach()) for k, v in terms.items()}}
+        self.recent = (self.recent + [out])[-50:]
+        return out
+
+    def checkpoint_metrics(self, terms: dict[str, float]) -> dict[str, float]:
+        """What a checkpoint records: the vertex error and the loss averaged over the last (up to) 50
+        steps of this process (``terms``, the last step's, are among them)."""
+        return {f"{k}_last{len(self.recent)}": round(float(np.mean([r[k] for r in self.recent])), 6)
+                for k in ("vertex_cm", "total")}
+
+    def preview(self, path: Path) -> None:
+        """No previews for the body stage (``run_training`` never asks: its preview interval is 0)."""
 
     # -------------------------------------------------------------------------- save/load
     @property
@@ -405,31 +416,11 @@ def train_body(run: BodyRunConfig, *, resume: bool = False, progress: bool = Tru
 
 
 def _train(run: BodyRunConfig, *, resume: bool, progress: bool) -> Path:
-    from tqdm import tqdm
-
     run.out.mkdir(parents=True, exist_ok=True)
     trainer = BodyTrainer(run, resume=resume, progress=progress)
-    log_path = run.out / "log.csv"
-    remove_orphan_temporaries(run.out, run.out / "cache")
-    start_log(log_path, LOG_FIELDS, resume=resume, step=trainer.step_index)
-    bar = tqdm(total=trainer.total_steps, initial=trainer.step_index, desc="body", unit="step", disable=not progress)
-    start = time.perf_counter()
-    recent: list[dict[str, float]] = []
-    while trainer.step_index < trainer.total_steps:
-        terms = trainer.step()
-        s = trainer.step_index
-        require_finite_terms(terms, s)
-        recent = (recent + [terms])[-50:]
-        bar.update(1)
-        bar.set_postfix(cm=f"{terms['vertex_cm']:.2f}", total=f"{terms['total']:.4f}")
-        if s % run.log_every == 0 or s == trainer.total_steps:
-            with open(log_path, "a", newline="") as f:
-                csv.writer(f).writerow([s, f"{time.perf_counter() - start:.2f}"]
-                                       + [f"{terms.get(k, float('nan')):.6f}" for k in LOG_FIELDS[2:]])
-        if s % run.checkpoint_every == 0 or s == trainer.total_steps:
-            trainer.save({f"{k}_last{len(recent)}": round(float(np.mean([r[k] for r in recent])), 6)
-                          for k in ("vertex_cm", "total")})
-    bar.close()
-    if not trainer.checkpoint_path.is_file():
+    path = run_training(trainer, out=run.out, resume=resume, progress=progress, desc="body", log_fields=LOG_FIELDS,
+                        postfix=("vertex_cm", "total"), log_every=run.log_every, preview_every=0,
+                        checkpoint_every=run.checkpoint_every, metrics=trainer.checkpoint_metrics)
+    if not path.is_file():
         trainer.save()
-    return trainer.checkpoint_path
+    return path

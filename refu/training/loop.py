@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import csv
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Protocol
 
@@ -33,9 +33,10 @@ class Trainer(Protocol):
 
 def run_training(trainer: Trainer, *, out: Path, resume: bool, progress: bool, desc: str,
                  log_fields: Sequence[str], postfix: Sequence[str], log_every: int, preview_every: int,
-                 checkpoint_every: int) -> Path:
+                 checkpoint_every: int, metrics: Callable[[dict[str, float]], dict[str, float]] | None = None) -> Path:
     """Step ``trainer`` to its ``total_steps``; ``log_fields`` are the CSV columns (``step``, ``seconds``,
-    then loss terms), ``postfix`` the terms shown on the bar. Returns the checkpoint path."""
+    then loss terms), ``postfix`` the terms shown on the bar; ``metrics`` turns the last step's terms into
+    the metrics a checkpoint records (default: those terms, rounded). Returns the checkpoint path."""
     from tqdm import tqdm
 
     log_path = out / "log.csv"
@@ -61,7 +62,7 @@ def run_training(trainer: Trainer, *, out: Path, resume: bool, progress: bool, d
             if preview_every and s % preview_every == 0:
                 trainer.preview(out / "previews" / f"step_{s:07d}.png")
         if s % checkpoint_every == 0 or s == trainer.total_steps:
-            trainer.save({k: round(v, 6) for k, v in terms.items()})
+            trainer.save(metrics(terms) if metrics is not None else {k: round(v, 6) for k, v in terms.items()})
     bar.close()
     dist_utils.barrier()
     return trainer.checkpoint_path

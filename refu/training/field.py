@@ -39,8 +39,8 @@ from refu.training import distributed as dist_utils
 from refu.training import loader
 from refu.training.precision import MixedPrecision, PrecisionConfig
 from refu.training.loop import run_training
-from refu.training.scaffold import RunParts, epoch_order, load_init_from, resume_run, run_meta, save_run
-from refu.training.state import extra_int, plain_settings, require_finite_weights
+from refu.training.scaffold import DataPosition, RunParts, epoch_order, load_init_from, resume_run, run_meta, save_run
+from refu.training.state import plain_settings, require_finite_weights
 from refu.training.losses import TERMS, initial_losses
 
 VIEWS_PER_SUBJECT = 360
@@ -136,33 +136,23 @@ class FieldTrainer:
         if run.cache_subjects is None:  # before any worker copies the dataset
             self.dataset.cache_size = loader.cache_subjects(self.dataset, workers=self.workers)
         self.step_index = 0
-        self.epoch = 0
-        self.offset = 0  # batches of the current epoch already consumed
+        self.position = DataPosition(self._epoch_order, rank=self.rank, world=self.world, make=self._loader)
         # On the field's device: torch.rand(device=cuda) refuses a CPU generator.
         self.render_generator = torch.Generator(device=self.device).manual_seed(run.seed + 7919 * self.rank)
         if resume:
             self._resume()
-        self._batches = None
 
     # ----------------------------------------------------------------------------------- data
     def _epoch_order(self, epoch: int) -> list[list[int]]:
         """Global batches of dataset indices for ``epoch`` (the same on every rank)."""
         return epoch_order(len(self.dataset), self.train.batch_size * self.world, (self.run.seed, epoch))
 
+    def _loader(self, epoch: int, batches: list[list[int]]):
+        self.dataset.set_epoch(epoch)
+        return loader.make_loader(self.dataset, batches, workers=self.workers, device=self.device)
+
     def _next_batch(self) -> TrainingBatch:
-        while True:
-            if self._batches is None:
-                batches = self._epoch_order(self.epoch)[self.offset:]
-                mine = [b[self.rank::self.world] for b in batches]
-                self.dataset.set_epoch(self.epoch)
-                self._batches = iter(loader.make_loader(self.dataset, mine, workers=self.workers, device=self.device))
-            try:
-                batch = next(self._batches)
-            except StopIteration:
-                self._batches, self.epoch, self.offset = None, self.epoch + 1, 0
-                continue
-            self.offset += 1
-            return batch.to(self.device)
+        return self.position.next().to(self.device)
 
     def _encode(self, batch: TrainingBatch):
         if self.stage == "fusion":
@@ -241,7 +231,7 @@ class FieldTrainer:
                         seed=self.run.seed)
         save_run(self.checkpoint_path, stages={**self.carried, self.stage: StageState.from_module(
                      self.field, config=self.field.config, info=info)}, meta=meta, step=self.step_index,
-                 parts=self._parts(), settings=self.settings(), extra={"epoch": self.epoch, "offset": self.offset})
+                 parts=self._parts(), settings=self.settings(), extra=self.position.state())
 
     def _parts(self) -> RunParts:
         return RunParts(models={self.stage: self.field}, optimizers={self.stage: self.optimizer},
@@ -250,7 +240,8 @@ class FieldTrainer:
     def _resume(self) -> None:
         state = resume_run(self.checkpoint_path, parts=self._parts(), settings=self.settings(),
                            force=self.run.force_resume, map_location=self.device)
-        self.step_index, self.epoch, self.offset = state.step, extra_int(state, "epoch"), extra_int(state, "offset")
+        self.step_index = state.step
+        self.position.restore(state)
 
     def settings(self) -> dict:
         """What decides this run's results beyond its step count (compared on resume)."""

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,8 +58,8 @@ from refu.training import distributed as dist_utils
 from refu.training.loop import run_training
 from refu.training.precision import MixedPrecision, PrecisionConfig
 from refu.training.refine_data import BackViewCache, ConcatViews, RefineInputs, mirror_views, render_inputs
-from refu.training.scaffold import RunParts, epoch_order, load_init_from, resume_run, run_meta, save_run
-from refu.training.state import extra_int, plain_settings, require_finite_weights
+from refu.training.scaffold import DataPosition, RunParts, epoch_order, load_init_from, resume_run, run_meta, save_run
+from refu.training.state import plain_settings, require_finite_weights
 from refu.training.refine_losses import (discriminator_adv_loss, generator_adv_loss, generator_total, masked_l1,
                                          perceptual_loss_from, r1_penalty)
 
@@ -159,12 +158,11 @@ class RefineTrainer:
         self._check_cache_manifest()
         self.build_cache(progress=progress)
         self.step_index = 0
-        self.epoch = 0
-        self.offset = 0
+        self.position = DataPosition(self._epoch_order, rank=self.rank, world=self.world,
+                                     make=lambda epoch, batches: batches)
         self.noise = torch.Generator(device=self.device).manual_seed(run.seed + 7919 * self.rank)
         if resume:
             self._resume()
-        self._batches: Iterator[list[int]] | None = None
 
     # ------------------------------------------------------------------------------------ data
     def build_cache(self, *, progress: bool = False) -> None:
@@ -214,16 +212,7 @@ class RefineTrainer:
         return epoch_order(len(self.dataset), self.train.batch_size * self.world, (self.run.seed, epoch, 1))
 
     def _next_batch(self) -> RefineInputs:
-        while True:
-            if self._batches is None:
-                self._batches = iter(self._epoch_order(self.epoch)[self.offset:])
-            try:
-                indices = next(self._batches)[self.rank::self.world]
-            except StopIteration:
-                self._batches, self.epoch, self.offset = None, self.epoch + 1, 0
-                continue
-            self.offset += 1
-            return RefineInputs.stack([self.cache.read(i) for i in indices]).to(self.device)
+        return RefineInputs.stack([self.cache.read(i) for i in self.position.next()]).to(self.device)
 
     # ------------------------------------------------------------------------------------ step
     def refine(self, batch: RefineInputs, mask: torch.Tensor, **kw) -> torch.Tensor:
@@ -317,7 +306,7 @@ class RefineTrainer:
         stages = {**self.carried, "refine": StageState.from_module(self.generator_ema, config=self.run.preset.refine,
                                                                    info=info)}
         save_run(self.checkpoint_path, stages=stages, meta=meta, step=self.step_index, parts=self._parts(),
-                 settings=self.settings(), extra={"epoch": self.epoch, "offset": self.offset})
+                 settings=self.settings(), extra=self.position.state())
 
     def _parts(self) -> RunParts:
         # A run saved before the average existed starts it from its trained weights.
@@ -329,7 +318,8 @@ class RefineTrainer:
     def _resume(self) -> None:
         state = resume_run(self.checkpoint_path, parts=self._parts(), settings=self.settings(),
                            force=self.run.force_resume, map_location=self.device)
-        self.step_index, self.epoch, self.offset = state.step, extra_int(state, "epoch"), extra_int(state, "offset")
+        self.step_index = state.step
+        self.position.restore(state)
 
     def settings(self) -> dict:
         """What decides this run's results beyond its step count (compared on resume)."""

@@ -2,7 +2,8 @@
 (the learning-rate schedule is :mod:`refu.training.schedule`):
 
 - **Data order.** :func:`epoch_order`, the global batches of an epoch (the same on every rank; each rank
-  takes its share of every batch).
+  takes its share of every batch), and :class:`DataPosition`, where a run is in that order (epoch, batches
+  of it consumed), which a training state saves so a resumed run continues with the next batch.
 - **Save/resume.** :class:`RunParts` names what a trainer saves and restores (models, optimisers, torch
   generators); :func:`run_meta` is the checkpoint's metadata, :func:`save_run` writes the checkpoint and the
   training state, :func:`resume_run` reads the state back through :mod:`refu.training.state`'s checks, and
@@ -13,10 +14,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 import torch
@@ -25,7 +26,9 @@ from torch import nn
 from refu.checkpoint import (Checkpoint, CheckpointError, StageState, TrainingState, capture_rng, load_checkpoint,
                              load_training_state, provenance, save_checkpoint, save_training_state,
                              training_state_path)
-from refu.training.state import SETTINGS_KEY, check_settings, restore_state
+from refu.training.state import SETTINGS_KEY, check_settings, extra_int, restore_state
+
+T = TypeVar("T")
 
 
 # ---------------------------------------------------------------------------------- data order
@@ -37,6 +40,42 @@ def epoch_order(n: int, per_step: int, seed: Sequence[int]) -> list[list[int]]:
     reps = max(1, math.ceil(per_step / n))
     order = np.concatenate([order] * reps) if reps > 1 else order
     return [order[i:i + per_step].tolist() for i in range(0, len(order) - per_step + 1, per_step)]
+
+
+class DataPosition(Generic[T]):
+    """A run's place in its data: the epoch and the batches of it consumed. :meth:`next` hands out this
+    rank's share of the next global batch of ``order(epoch)``, through ``make(epoch, batches)``, which turns
+    this rank's remaining batches of an epoch into an iterator of items (a DataLoader, or the batches
+    themselves)."""
+
+    def __init__(self, order: Callable[[int], list[list[int]]], *, rank: int, world: int,
+                 make: Callable[[int, list[list[int]]], Iterable[T]]) -> None:
+        self.order, self.rank, self.world, self.make = order, rank, world, make
+        self.epoch = 0
+        self.offset = 0  # batches of the current epoch already consumed
+        self._items: Iterator[T] | None = None
+
+    def next(self) -> T:
+        """The next batch's item (a new epoch starts when one runs out)."""
+        while True:
+            if self._items is None:
+                mine = [b[self.rank::self.world] for b in self.order(self.epoch)[self.offset:]]
+                self._items = iter(self.make(self.epoch, mine))
+            try:
+                item = next(self._items)
+            except StopIteration:
+                self._items, self.epoch, self.offset = None, self.epoch + 1, 0
+                continue
+            self.offset += 1
+            return item
+
+    def state(self) -> dict[str, int]:
+        """What a training state saves (``extra``)."""
+        return {"epoch": self.epoch, "offset": self.offset}
+
+    def restore(self, state: TrainingState) -> None:
+        """Continue from the position saved in ``state`` (a damaged one is a CheckpointError)."""
+        self.epoch, self.offset, self._items = extra_int(state, "epoch"), extra_int(state, "offset"), None
 
 
 # --------------------------------------------------------------------------------- save/resume

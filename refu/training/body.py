@@ -42,7 +42,7 @@ from refu.data.scans import load_scan, read_body_params
 from refu.inputs.body_estimator import STAGE_NAME, BodyEstimator, BodyPrediction, rotation_y, yaw_bin
 from refu.serialization import atomic_write
 from refu.training.body_config import BodyTrainingConfig, body_stage
-from refu.training.loop import run_training
+from refu.training.loop import Intervals, run_training
 from refu.training.scaffold import RunParts, load_init_from, resume_run, run_meta, save_run
 from refu.training.state import plain_settings, require_finite_weights
 
@@ -419,8 +419,8 @@ def _train(run: BodyRunConfig, *, resume: bool, progress: bool) -> Path:
     run.out.mkdir(parents=True, exist_ok=True)
     trainer = BodyTrainer(run, resume=resume, progress=progress)
     path = run_training(trainer, out=run.out, resume=resume, progress=progress, desc="body", log_fields=LOG_FIELDS,
-                        postfix=("vertex_cm", "total"), log_every=run.log_every, preview_every=0,
-                        checkpoint_every=run.checkpoint_every, metrics=trainer.checkpoint_metrics)
+                        postfix=("vertex_cm", "total"), every=Intervals(run.log_every, run.checkpoint_every),
+                        metrics=trainer.checkpoint_metrics)
     if not path.is_file():
         trainer.save()
     return path

@@ -38,7 +38,7 @@ from refu.rendering.volume import render_image, render_rays
 from refu.training import distributed as dist_utils
 from refu.training import loader
 from refu.training.precision import MixedPrecision, PrecisionConfig
-from refu.training.loop import run_training
+from refu.training.loop import Intervals, run_training
 from refu.training.scaffold import DataPosition, RunParts, epoch_order, load_init_from, resume_run, run_meta, save_run
 from refu.training.state import plain_settings, require_finite_weights
 from refu.training.losses import TERMS, initial_losses
@@ -282,5 +282,5 @@ def train_field(run: FieldRunConfig, *, resume: bool = False, progress: bool = T
         print(f"refu-train {run.stage}: {trainer.workers} data workers, {trainer.dataset.cache_size} subjects cached "
               f"per data process, {trainer.precision.describe()}, bodies: {trainer.dataset.conditioning}", flush=True)
     return run_training(trainer, out=run.out, resume=resume, progress=progress, desc=run.stage, log_fields=LOG_FIELDS,
-                        postfix=("total", "occupancy", "volume"), log_every=run.log_every, preview_every=run.preview_every,
-                        checkpoint_every=run.checkpoint_every)
+                        postfix=("total", "occupancy", "volume"),
+                        every=Intervals(run.log_every, run.checkpoint_every, run.preview_every))

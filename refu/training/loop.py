@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
@@ -31,12 +32,25 @@ class Trainer(Protocol):
     def save(self, metrics: dict[str, float] | None = None) -> None: ...
 
 
+@dataclass(frozen=True)
+class Intervals:
+    """Steps between the loop's outputs."""
+
+    log_every: int
+    """Steps between rows of log.csv."""
+    checkpoint_every: int
+    """Steps between checkpoints (and at the end)."""
+    preview_every: int = 0
+    """Steps between preview images (0: never)."""
+
+
 def run_training(trainer: Trainer, *, out: Path, resume: bool, progress: bool, desc: str,
-                 log_fields: Sequence[str], postfix: Sequence[str], log_every: int, preview_every: int,
-                 checkpoint_every: int, metrics: Callable[[dict[str, float]], dict[str, float]] | None = None) -> Path:
+                 log_fields: Sequence[str], postfix: Sequence[str], every: Intervals,
+                 metrics: Callable[[dict[str, float]], dict[str, float]] | None = None) -> Path:
     """Step ``trainer`` to its ``total_steps``; ``log_fields`` are the CSV columns (``step``, ``seconds``,
-    then loss terms), ``postfix`` the terms shown on the bar; ``metrics`` turns the last step's terms into
-    the metrics a checkpoint records (default: those terms, rounded). Returns the checkpoint path."""
+    then loss terms), ``postfix`` the terms shown on the bar, ``every`` the log, preview and checkpoint
+    intervals; ``metrics`` turns the last step's terms into the metrics a checkpoint records (default:
+    those terms, rounded). Returns the checkpoint path."""
     from tqdm import tqdm
 
     log_path = out / "log.csv"
@@ -55,13 +69,13 @@ def run_training(trainer: Trainer, *, out: Path, resume: bool, progress: bool, d
         if trainer.rank == 0:
             bar.update(1)
             bar.set_postfix({k: f"{v:.4f}" for k, v in terms.items() if k in postfix})
-            if s % log_every == 0 or s == trainer.total_steps:
+            if s % every.log_every == 0 or s == trainer.total_steps:
                 with open(log_path, "a", newline="") as f:
                     csv.writer(f).writerow([s, f"{time.perf_counter() - start:.2f}"]
                                            + [f"{terms.get(k, float('nan')):.6f}" for k in log_fields[2:]])
-            if preview_every and s % preview_every == 0:
+            if every.preview_every and s % every.preview_every == 0:
                 trainer.preview(out / "previews" / f"step_{s:07d}.png")
-        if s % checkpoint_every == 0 or s == trainer.total_steps:
+        if s % every.checkpoint_every == 0 or s == trainer.total_steps:
             trainer.save(metrics(terms) if metrics is not None else {k: round(v, 6) for k, v in terms.items()})
     bar.close()
     dist_utils.barrier()

@@ -55,7 +55,7 @@ from refu.fields import ImplicitField
 from refu.nets.discriminator import Discriminator
 from refu.refine.generator import RefineGenerator
 from refu.training import distributed as dist_utils
-from refu.training.loop import run_training
+from refu.training.loop import Intervals, run_training
 from refu.training.precision import MixedPrecision, PrecisionConfig
 from refu.training.refine_data import BackViewCache, ConcatViews, RefineInputs, mirror_views, render_inputs
 from refu.training.scaffold import DataPosition, RunParts, epoch_order, load_init_from, resume_run, run_meta, save_run
@@ -352,5 +352,5 @@ def train_refine(run: RefineRunConfig, *, resume: bool = False, progress: bool =
         for note in trainer.precision.notes:
             print(f"refu-train refine: {note}", flush=True)
     return run_training(trainer, out=run.out, resume=resume, progress=progress, desc="refine", log_fields=LOG_FIELDS,
-                        postfix=("l1", "adv", "d_adv"), log_every=run.log_every, preview_every=run.preview_every,
-                        checkpoint_every=run.checkpoint_every)
+                        postfix=("l1", "adv", "d_adv"),
+                        every=Intervals(run.log_every, run.checkpoint_every, run.preview_every))

@@ -25,9 +25,6 @@ A run folder holds ``body.safetensors`` (stage ``body`` with the stages carried 
 
 from __future__ import annotations
 
-import csv
-import math
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -38,81 +35,21 @@ from safetensors.torch import save as safetensors_bytes
 
 from refu.body.anny_backend import PHENOTYPES, AnnyBody
 from refu.body.model import BodyParams
-from refu.checkpoint import (CheckpointError, StageState, capture_rng, load_checkpoint, load_into,
-                             load_training_state, provenance, save_checkpoint, save_training_state,
-                             training_state_path)
+from refu.checkpoint import StageState, load_into
 from refu.configs import PresetName, preset
 from refu.data.dataset import RefuDataset
 from refu.data.scans import load_scan, read_body_params
-from refu.inputs.body_estimator import (STAGE_NAME, BodyEstimator, BodyEstimatorConfig, BodyPrediction, rotation_y,
-                                        yaw_bin)
+from refu.inputs.body_estimator import STAGE_NAME, BodyEstimator, BodyPrediction, rotation_y, yaw_bin
 from refu.serialization import atomic_write
-from refu.training.state import (SETTINGS_KEY, check_settings, plain_settings, remove_orphan_temporaries,
-                                 require_finite_terms, require_finite_weights, restore_state, start_log)
+from refu.training.body_config import BodyTrainingConfig, body_stage
+from refu.training.loop import Intervals, run_training
+from refu.training.scaffold import RunParts, load_init_from, resume_run, run_meta, save_run
+from refu.training.state import plain_settings, require_finite_weights
 
 CHECKPOINT_NAME = "body.safetensors"
 LOG_FIELDS = ("step", "seconds", "lr", "total", "vertex", "vertex_cm", "yaw", "yaw_accuracy", "rotation", "joints",
               "shape", "prior")
 _CACHE_VERSION = 1
-
-
-@dataclass(frozen=True)
-class BodyTrainingConfig:
-    """Training numbers of the body estimator per preset."""
-
-    batch_size: int = 32
-    """Images per step."""
-    lr: float = 5e-4
-    """Adam learning rate at the start of the cosine schedule."""
-    lr_final: float = 0.05
-    """Final learning rate as a fraction of ``lr``."""
-    iterations: int = 100_000
-    """Optimiser steps."""
-    cache_views: int = 0
-    """Views per subject rendered once and cached (0: fresh views every step)."""
-    weight_yaw: float = 0.1
-    """Cross-entropy of the yaw-sector scores."""
-    weight_rotation: float = 0.1
-    """Squared Frobenius distance of the global rotation (in the true sector) to the truth."""
-    weight_joints: float = 0.1
-    """Mean squared Frobenius distance of the joint rotations to the truth."""
-    weight_shape: float = 0.01
-    """L1 on the phenotypes."""
-    weight_prior: float = 1e-3
-    """Mean squared Frobenius distance of the joint rotations to rest."""
-    colour_jitter: float = 0.15
-    """Per-channel gain in [1 - j, 1 + j] on the subject's pixels (textures vary more than 39 subjects show)."""
-
-    def __post_init__(self) -> None:
-        for name in ("batch_size", "iterations"):
-            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
-                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
-        if int(self.cache_views) != self.cache_views or self.cache_views < 0:
-            raise ValueError(f"cache_views must be a non-negative integer, got {self.cache_views!r}")
-        if not self.lr > 0 or not 0 < self.lr_final <= 1:
-            raise ValueError(f"lr must be positive and lr_final in (0, 1], got {self.lr}, {self.lr_final}")
-        if min(self.weight_yaw, self.weight_rotation, self.weight_joints, self.weight_shape, self.weight_prior) < 0:
-            raise ValueError("loss weights must be non-negative")
-        if not 0 <= self.colour_jitter < 1:
-            raise ValueError(f"colour_jitter must be in [0, 1), got {self.colour_jitter}")
-
-    def lr_at(self, step: int, total: int) -> float:
-        """Cosine from ``lr`` to ``lr * lr_final`` over ``total`` steps."""
-        t = min(max(step / max(total - 1, 1), 0.0), 1.0)
-        return self.lr * (self.lr_final + (1.0 - self.lr_final) * 0.5 * (1.0 + math.cos(math.pi * t)))
-
-    @classmethod
-    def for_preset(cls, name: PresetName) -> BodyTrainingConfig:
-        """paper: GPU, fresh views, batch 32; demo: 2500 steps of 8 on 16 cached views per subject (measured
-        on 39 subjects of a busy 2-core machine, one thread: ~10 min of rendering, 22 min of training,
-        19 cm mean / 16 cm median held-out error); test: a few steps."""
-        if name == "paper":
-            return cls()
-        if name == "demo":
-            return cls(batch_size=8, lr=1e-3, iterations=2500, cache_views=16)
-        if name == "test":
-            return cls(batch_size=2, lr=1e-3, iterations=4, cache_views=2)
-        raise ValueError(f"preset name must be paper, demo or test, got {name!r}")
 
 
 @dataclass(frozen=True)
@@ -158,7 +95,7 @@ class BodyRunConfig:
         """The preset's training numbers with this run's overrides."""
         from dataclasses import replace
 
-        base = BodyTrainingConfig.for_preset(self.preset)
+        base = body_stage(self.preset).training
         overrides = {k: v for k, v in (("iterations", self.steps), ("lr", self.lr), ("batch_size", self.batch),
                                        ("cache_views", self.cache_views)) if v is not None}
         return replace(base, **overrides)
@@ -349,7 +286,7 @@ class BodyTrainer:
         self.device = torch.device(run.device)
         self.total_steps = int(self.train_config.iterations)
         torch.manual_seed(run.seed)
-        self.model = BodyEstimator(BodyEstimatorConfig.for_preset(run.preset)).to(self.device)
+        self.model = BodyEstimator(body_stage(run.preset).estimator).to(self.device)
         self.body = AnnyBody(verbose=progress)
         self.carried = self._carried_stages()
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.train_config.lr)
@@ -361,6 +298,8 @@ class BodyTrainer:
         self.body.model.to(self.device)  # after the truths: AnnyBody.pose builds its inputs on the CPU
         self.views = cached_views(self.dataset, views, run.out / "cache", progress=progress) if views else None
         self.step_index = 0
+        self.rank = 0  # one process (run_training's logging rank)
+        self.recent: list[dict[str, float]] = []  # the last steps' terms, for checkpoint_metrics
         if resume:
             self._resume()
         self._loader = None
@@ -415,7 +354,18 @@ class BodyTrainer:
         terms["total"].backward()
         self.optimizer.step()
         self.step_index += 1
-        return {"lr": lr, **{k: float(v.detach()) for k, v in terms.items()}}
+        out = {"lr": lr, **{k: float(v.detach()) for k, v in terms.items()}}
+        self.recent = (self.recent + [out])[-50:]
+        return out
+
+    def checkpoint_metrics(self, terms: dict[str, float]) -> dict[str, float]:
+        """What a checkpoint records: the vertex error and the loss averaged over the last (up to) 50
+        steps of this process (``terms``, the last step's, are among them)."""
+        return {f"{k}_last{len(self.recent)}": round(float(np.mean([r[k] for r in self.recent])), 6)
+                for k in ("vertex_cm", "total")}
+
+    def preview(self, path: Path) -> None:
+        """No previews for the body stage (``run_training`` never asks: its preview interval is 0)."""
 
     # -------------------------------------------------------------------------- save/load
     @property
@@ -425,10 +375,7 @@ class BodyTrainer:
     def _carried_stages(self) -> dict[str, StageState]:
         if self.run.init_from is None:
             return {}
-        ckpt = load_checkpoint(self.run.init_from)
-        if ckpt.meta.get("preset") != self.run.preset:
-            raise CheckpointError(f"--from {self.run.init_from} is a {ckpt.meta.get('preset')!r} checkpoint, this "
-                                  f"run trains the {self.run.preset!r} preset; pass a checkpoint of the same preset")
+        ckpt = load_init_from(self.run.init_from, self.run.preset)
         if STAGE_NAME in ckpt.stages:
             load_into(self.model, ckpt.stages[STAGE_NAME], name=f"{self.run.init_from} stage '{STAGE_NAME}'")
         return {name: st for name, st in ckpt.stages.items() if name != STAGE_NAME}
@@ -439,23 +386,17 @@ class BodyTrainer:
         require_finite_weights({STAGE_NAME: self.model}, self.step_index)
         info = {"steps": self.step_index, "metrics": metrics, "training": asdict(self.train_config),
                 "init_from": None if self.run.init_from is None else str(self.run.init_from)}
-        meta = {"preset": self.run.preset, "preset_config": asdict(self.preset),
-                "provenance": provenance(data=str(self.run.data), metrics=metrics, steps=self.step_index,
-                                         seed=self.run.seed)}
-        save_checkpoint(self.checkpoint_path, stages={**self.carried, STAGE_NAME: StageState.from_module(
-            self.model, config=self.model.config, info=info)}, meta=meta)
-        save_training_state(training_state_path(self.checkpoint_path), step=self.step_index,
-                            optimizers={STAGE_NAME: self.optimizer}, models={STAGE_NAME: self.model},
-                            rng=capture_rng(), extra={SETTINGS_KEY: self.settings()})
+        meta = run_meta(self.preset, data=self.run.data, metrics=metrics, steps=self.step_index, seed=self.run.seed)
+        save_run(self.checkpoint_path, stages={**self.carried, STAGE_NAME: StageState.from_module(
+                     self.model, config=self.model.config, info=info)}, meta=meta, step=self.step_index,
+                 parts=self._parts(), settings=self.settings())
+
+    def _parts(self) -> RunParts:
+        return RunParts(models={STAGE_NAME: self.model}, optimizers={STAGE_NAME: self.optimizer})
 
     def _resume(self) -> None:
-        path = training_state_path(self.checkpoint_path)
-        if not path.is_file():
-            raise FileNotFoundError(f"--resume: no training state at {path}; start without --resume")
-        state = load_training_state(path)
-        check_settings(state, self.settings(), force=self.run.force_resume)
-        restore_state(state, models={STAGE_NAME: self.model}, optimizers={STAGE_NAME: self.optimizer})
-        self.step_index = state.step
+        self.step_index = resume_run(self.checkpoint_path, parts=self._parts(), settings=self.settings(),
+                                     force=self.run.force_resume).step
 
     def settings(self) -> dict:
         """What decides this run's results beyond its step count (compared on resume)."""
@@ -475,31 +416,11 @@ def train_body(run: BodyRunConfig, *, resume: bool = False, progress: bool = Tru
 
 
 def _train(run: BodyRunConfig, *, resume: bool, progress: bool) -> Path:
-    from tqdm import tqdm
-
     run.out.mkdir(parents=True, exist_ok=True)
     trainer = BodyTrainer(run, resume=resume, progress=progress)
-    log_path = run.out / "log.csv"
-    remove_orphan_temporaries(run.out, run.out / "cache")
-    start_log(log_path, LOG_FIELDS, resume=resume, step=trainer.step_index)
-    bar = tqdm(total=trainer.total_steps, initial=trainer.step_index, desc="body", unit="step", disable=not progress)
-    start = time.perf_counter()
-    recent: list[dict[str, float]] = []
-    while trainer.step_index < trainer.total_steps:
-        terms = trainer.step()
-        s = trainer.step_index
-        require_finite_terms(terms, s)
-        recent = (recent + [terms])[-50:]
-        bar.update(1)
-        bar.set_postfix(cm=f"{terms['vertex_cm']:.2f}", total=f"{terms['total']:.4f}")
-        if s % run.log_every == 0 or s == trainer.total_steps:
-            with open(log_path, "a", newline="") as f:
-                csv.writer(f).writerow([s, f"{time.perf_counter() - start:.2f}"]
-                                       + [f"{terms.get(k, float('nan')):.6f}" for k in LOG_FIELDS[2:]])
-        if s % run.checkpoint_every == 0 or s == trainer.total_steps:
-            trainer.save({f"{k}_last{len(recent)}": round(float(np.mean([r[k] for r in recent])), 6)
-                          for k in ("vertex_cm", "total")})
-    bar.close()
-    if not trainer.checkpoint_path.is_file():
+    path = run_training(trainer, out=run.out, resume=resume, progress=progress, desc="body", log_fields=LOG_FIELDS,
+                        postfix=("vertex_cm", "total"), every=Intervals(run.log_every, run.checkpoint_every),
+                        metrics=trainer.checkpoint_metrics)
+    if not path.is_file():
         trainer.save()
-    return trainer.checkpoint_path
+    return path

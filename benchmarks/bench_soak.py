@@ -17,7 +17,9 @@ The verdict compares RSS after ``--warmup`` cycles with the last cycle: within +
 ``--no-trim`` turns off the viewer's ``malloc_trim`` after a browser leaves (to see glibc's retention).
 Defaults (5 cycles of 2 browsers at grid 64) take a few minutes on 2 cores.
 
-Measured (2 shared cores, bundled demo checkpoint, grid 64, 4 browsers a cycle): 25 cycles at rest
+Measured (2 shared cores, bundled demo checkpoint, grid 64, 4 browsers a cycle): 50 cycles at rest
+890-1098 MB, cycle 2 -> 50: 897 -> 1061 MB (+164 MB, PASS), a slow drift of ~2-3 MB a cycle with the
+Python objects flat (cycles 2-10 average 926 MB, 41-50 1036 MB). An earlier 25-cycle run: at rest
 883-970 MB, cycle 2 -> 25: 962 -> 931 MB (PASS); with ``--no-trim`` 8 cycles 1217 -> 1528 MB, rising then
 levelling as the issue saw. 8 browsers a cycle: 8 cycles 1044-1168 MB (cycle 2 -> 8: +48 MB); without
 the trim (measured before it waited for rest) 1859 -> 2421 -> 2294 MB in 3 cycles. Live Python objects (~390.6 k, +1 a cycle), threads (9), the broadcast buffer

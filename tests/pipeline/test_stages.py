@@ -43,7 +43,14 @@ def run():
 
     body_model = CountingBody(AnnyBody(verbose=False))
     rec = Reconstructor.from_checkpoint(ROOT / "assets" / "demo.safetensors", body_model=body_model)
-    out = rec.reconstruct(SAMPLE / "image.png", SAMPLE / "mask.png", SAMPLE / "body.json", options=OPTIONS)
+    # One thread here too: this module-scoped fixture runs before the tests' one_torch_thread, and the tests
+    # compare bit for bit with what they recompute (float sums differ with the thread count).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        out = rec.reconstruct(SAMPLE / "image.png", SAMPLE / "mask.png", SAMPLE / "body.json", options=OPTIONS)
+    finally:
+        torch.set_num_threads(threads)
     return rec, out, body_model
 
 

@@ -170,10 +170,9 @@ class ViewerApp:
     def submit(self, sample: Sample) -> Job:
         """Reconstruct ``sample`` in the background (cancelling the running reconstruction)."""
         tau = float(self.panels.threshold.value)
-        lo, hi = ReconstructOptions().band
-        # The kept grids cover the slider's whole range around tau, so scrubbing needs no new query.
+        # The Reconstructor widens the kept grids' band to hold tau, so scrubbing around it needs no new query.
         options = ReconstructOptions(resolution=int(self.panels.resolution.value), threshold=tau,
-                                     band=(min(lo, tau), max(hi, tau)), smpl_dir=self.config.smpl_dir)
+                                     smpl_dir=self.config.smpl_dir)
         job = self.jobs.submit(sample, options)
         self.panels.status.content = f"Queued **{sample.name}** (job {job.number})."
         for client in self.server.get_clients().values():

@@ -47,7 +47,7 @@ class ReconstructOptions:
     threshold: float = 0.5
     """Occupancy threshold of the meshes (paper 4.2)."""
     band: tuple[float, float] = DEFAULT_BAND
-    """Thresholds the kept grids re-extract without new queries."""
+    """Thresholds the kept grids re-extract without new queries (widened to hold ``threshold``)."""
     body_fit_steps: int = 50
     """Steps of body reference optimisation after the estimator (0 = none)."""
     remove_floaters: bool = False
@@ -200,8 +200,10 @@ class Reconstructor:
         elif refined is None:
             notes.append("fusion used the coarse back view (no refine stage in the checkpoint)")
         clock.start("meshes")
+        # The exact band always holds the threshold, so any tau in (0, 1) is extracted from one grid pass.
+        band = (min(options.band[0], options.threshold), max(options.band[1], options.threshold))
         surfaces = build_surfaces(initial, fusion, inputs, back, refined, resolution=options.resolution,
-                                  band=options.band, remove_floaters=options.remove_floaters, progress=clock.fraction)
+                                  band=band, remove_floaters=options.remove_floaters, progress=clock.fraction)
         meshes = reconstruction_meshes(surfaces, options.threshold)
         notes += [f"the {name} mesh is empty at threshold {options.threshold}: the field never reaches it"
                   for name, mesh in meshes.items() if mesh.is_empty]

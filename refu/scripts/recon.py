@@ -134,13 +134,6 @@ def _settings(args: argparse.Namespace, ckpt: Path) -> dict:
             "smpl_dir": None if args.smpl_dir is None else str(args.smpl_dir), "smpl_gender": args.smpl_gender}
 
 
-def exact_band(threshold: float) -> tuple[float, float]:
-    """The grids' exact band: the default one, widened to hold ``threshold`` (as the viewer does)."""
-    from refu.extraction.grid import DEFAULT_BAND
-
-    return (min(DEFAULT_BAND[0], threshold), max(DEFAULT_BAND[1], threshold))
-
-
 def _reconstruct(args: argparse.Namespace, ckpt: Path):
     """The :class:`~refu.pipeline.Reconstruction`, or the one-line message of why there is none."""
     from tqdm import tqdm
@@ -161,7 +154,7 @@ def _reconstruct(args: argparse.Namespace, ckpt: Path):
     try:
         reconstructor = Reconstructor.from_checkpoint(ckpt, device=args.device)
         options = ReconstructOptions(resolution=args.resolution, threshold=args.threshold,
-                                     band=exact_band(args.threshold), segmentation=args.segmentation,
+                                     segmentation=args.segmentation,
                                      keypoints="off" if args.no_keypoints else "auto",
                                      smpl_dir=args.smpl_dir, smpl_gender=args.smpl_gender)
         return reconstructor.reconstruct(args.image, args.mask, args.body, options=options, progress=progress)

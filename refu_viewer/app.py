@@ -2,10 +2,11 @@
 current reconstruction, and one render worker per connected browser.
 
 Threads: Viser runs plain-``def`` callbacks on its thread pool; none of them renders or reconstructs.
-Reconstructions run on :class:`refu_viewer.jobs.ReconstructionJobs` (newest wins, cancels the running one),
-threshold changes on a :class:`refu_viewer.render_loop.Coalescer` (only the last value dragged to is
-extracted, from the kept grids), and each browser's live background on its own
-:class:`refu_viewer.render_loop.RenderWorker` (a low-resolution preview while the camera moves, the exact
+Each kind of background work runs on one :class:`refu_viewer.worker.LatestWorker` (the newest request
+wins, requests put while one runs coalesce): reconstructions (:class:`refu_viewer.jobs.ReconstructionJobs`,
+a new one cancels the running one), threshold changes (``thresholds``: only the last value dragged to is
+extracted, from the kept grids), and each browser's live background (its
+:class:`refu_viewer.render_loop.RenderWorker`: a low-resolution preview while the camera moves, the exact
 full-resolution frame once it is still; a disconnected browser's worker is closed). The current
 reconstruction is one immutable :class:`Current` record swapped under a lock, so a worker always renders
 a consistent reconstruction even while a new one lands. Every request passes the Host / Origin / token
@@ -33,10 +34,11 @@ from refu_viewer.memory import release_memory
 from refu_viewer.jobs import Job, ReconstructionJobs, describe_error
 from refu_viewer.panels import (Panels, build_panels, checkpoint_markdown, histogram_counts, occupancy_histogram,
                                 show_reconstruction)
-from refu_viewer.render_loop import Coalescer, Quality, RenderWorker
+from refu_viewer.render_loop import Quality, RenderWorker
 from refu_viewer.samples import Sample, uploaded_sample
 from refu_viewer.viser_patches import route_upload_acks
 from refu_viewer.scene import SceneView, Visibility, export_meshes, export_view
+from refu_viewer.worker import LatestWorker
 
 
 @dataclass(frozen=True)
@@ -134,8 +136,9 @@ class ViewerApp:
         self.jobs = ReconstructionJobs(reconstructor.reconstruct, on_progress=self._on_progress,
                                        on_done=self._on_done, on_error=self._on_error,
                                        on_cancelled=self._on_cancelled)
-        self.thresholds = Coalescer(self._apply_threshold,
-                                    on_error=lambda e: self.notify_error("Threshold failed", describe_error(e)))
+        self.thresholds: LatestWorker[float] = LatestWorker(
+            lambda tau, _stop: self._apply_threshold(tau), name="threshold",
+            on_error=lambda _tau, e: self.notify_error("Threshold failed", describe_error(e)))
         self._wire()
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
@@ -231,7 +234,7 @@ class ViewerApp:
                     p.show_source_camera, p.show_warp_lines]:
             box.on_update(lambda _: self._visibility_changed())
         p.colour_mode.on_update(lambda _: self._recolour())
-        p.threshold.on_update(lambda _: self.thresholds.put(float(p.threshold.value)))
+        p.threshold.on_update(lambda _: self.thresholds.submit(float(p.threshold.value)))
         p.camera_buttons.on_click(lambda event: self._camera_button(event.client, p.camera_buttons.value))
         for control in (p.live, p.live_field, p.live_mode):
             control.on_update(lambda _: self.refresh_views())
@@ -313,7 +316,7 @@ class ViewerApp:
         self.scene.show_reconstruction(rec, body_estimated=body_estimated, mode=self.panels.colour_mode.value,
                                        visibility=self._visibility(), warp_count=int(self.panels.warp_density.value))
         if abs(float(self.panels.threshold.value) - rec.threshold) > 1e-6:
-            self.thresholds.put(float(self.panels.threshold.value))
+            self.thresholds.submit(float(self.panels.threshold.value))
         self._clear_loading()
         total = sum(rec.timings.values())
         self.panels.progress.value = 100.0
@@ -347,7 +350,7 @@ class ViewerApp:
         self.scene.set_visibility(self._visibility())
         cur = self.current
         if cur is not None and any(m.threshold != float(self.panels.threshold.value) for m in cur.meshes.values()):
-            self.thresholds.put(float(self.panels.threshold.value))
+            self.thresholds.submit(float(self.panels.threshold.value))
 
     def _recolour(self) -> None:
         cur = self.current

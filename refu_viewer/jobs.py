@@ -1,5 +1,6 @@
-"""Reconstructions off the GUI thread: one worker, the newest request wins, a new request cancels the
-running one at its next stage boundary (``Reconstructor.reconstruct``'s ``cancel`` hook).
+"""Reconstructions off the GUI thread: one :class:`refu_viewer.worker.LatestWorker`, the newest request wins, a
+new request cancels the running one at its next stage boundary (``Reconstructor.reconstruct``'s ``cancel``
+hook is the worker's ``should_stop``).
 
 Callbacks report to the app: ``on_progress(job, stage, fraction)`` with the pipeline's stage names and an
 overall fraction across :data:`refu.pipeline.STAGES`, ``on_done(job, reconstruction)``,
@@ -11,14 +12,13 @@ from __future__ import annotations
 
 import sys
 import threading
-import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 
 from refu.pipeline import STAGES, Cancelled, Reconstruction, ReconstructOptions
-from refu_viewer.render_loop import LatestSlot
 from refu_viewer.samples import Sample
+from refu_viewer.worker import LatestWorker, StopSignal
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,7 +41,8 @@ def overall_fraction(stage: str, fraction: float) -> float:
 
 
 class ReconstructionJobs:
-    """One background thread running ``reconstruct`` for the newest :class:`Job`."""
+    """One background thread (a :class:`refu_viewer.worker.LatestWorker`) running ``reconstruct`` for the
+    newest :class:`Job`."""
 
     def __init__(self, reconstruct: Callable[..., Reconstruction], *,
                  on_progress: Callable[[Job, str, float], None] | None = None,
@@ -51,68 +52,33 @@ class ReconstructionJobs:
         """``reconstruct(image, mask, body, *, options, progress, cancel)``: ``Reconstructor.reconstruct``."""
         self._reconstruct = reconstruct
         self._on_progress, self._on_done = on_progress, on_done
-        self._on_error, self._on_cancelled = on_error, on_cancelled
-        self._slot: LatestSlot[Job] = LatestSlot()
-        self._lock = threading.Lock()
-        self._count = 0
-        self._running: Job | None = None
-        self._finished = threading.Condition(self._lock)
-        self._last_finished = 0
-        self._thread = threading.Thread(target=self._run, name="reconstruct", daemon=True)
-        self._thread.start()
+        self._on_cancelled = on_cancelled
+        self._submitting = threading.Lock()  # numbers jobs in the worker's order (a job's number is its generation)
+        self._worker: LatestWorker[Job] = LatestWorker(self._one, on_error=on_error, name="reconstruct")
 
     def submit(self, sample: Sample, options: ReconstructOptions) -> Job:
         """Queue ``sample`` (replacing a queued one, cancelling the running one)."""
-        with self._lock:
-            self._count += 1
-            job = Job(number=self._count, sample=sample, options=options)
-        self._slot.put(job)
+        with self._submitting:
+            job = Job(number=self._worker.generation + 1, sample=sample, options=options)
+            generation = self._worker.submit(job)
+        assert generation == job.number, "jobs are submitted only here"
         return job
 
     @property
     def running(self) -> Job | None:
         """The job in progress, if any."""
-        with self._lock:
-            return self._running
+        return self._worker.running
 
     def wait(self, job: Job, timeout: float) -> bool:
         """Block until ``job`` (or a later one) has finished, failed or been cancelled."""
-        deadline = time.monotonic() + timeout
-        with self._finished:
-            while self._last_finished < job.number:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return False
-                self._finished.wait(remaining)
-            return True
+        return self._worker.wait(job.number, timeout)
 
     def close(self, timeout: float = 5.0) -> None:
         """Cancel the running job and stop the thread."""
-        self._slot.close()
-        self._thread.join(timeout)
+        self._worker.close(timeout)
 
-    def _run(self) -> None:
-        while True:
-            taken = self._slot.take(timeout=None)
-            if taken is None:
-                return
-            _, job = taken
-            with self._lock:
-                self._running = job
-            try:
-                self._one(job)
-            finally:
-                with self._finished:
-                    self._running = None
-                    self._last_finished = max(self._last_finished, job.number)
-                    self._finished.notify_all()
-
-    def _one(self, job: Job) -> None:
-        def cancel() -> bool:
-            with self._lock:
-                newer = self._count > job.number
-            return newer or self._slot.closed
-
+    def _one(self, job: Job, cancel: StopSignal) -> None:
+        """The worker's job: reconstruct, then report done or cancelled (failures reach ``on_error``)."""
         def progress(stage: str, fraction: float) -> None:
             if self._on_progress is not None:
                 self._on_progress(job, stage, overall_fraction(stage, fraction))
@@ -121,24 +87,19 @@ class ReconstructionJobs:
         try:
             rec = self._reconstruct(s.image, s.mask, s.body, options=job.options, progress=progress, cancel=cancel)
         except Cancelled:
-            if self._on_cancelled is not None:
-                self._on_cancelled(job)
-            return
-        except Exception as err:  # noqa: BLE001 - every failure becomes a notification; the viewer keeps working
-            if self._on_error is not None:
-                self._on_error(job, err)
-            return
-        if cancel():
+            cancelled = True
+        else:
+            cancelled = cancel()  # finished, but a newer request came meanwhile: it replaces this one
+        if cancelled:
             if self._on_cancelled is not None:
                 self._on_cancelled(job)
             return
         if self._on_done is not None:
             try:
                 self._on_done(job, rec)
-            except Exception as err:  # noqa: BLE001 - showing a result failed: say so, keep the worker alive
+            except Exception:  # showing a result failed: the traceback helps, on_error tells the user
                 traceback.print_exc(file=sys.stderr)
-                if self._on_error is not None:
-                    self._on_error(job, err)
+                raise
 
 
 def describe_error(err: BaseException, aliases: tuple[tuple[str, str], ...] = ()) -> str:

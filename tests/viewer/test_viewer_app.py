@@ -70,13 +70,13 @@ def test_the_threshold_slider_re_extracts_the_shown_meshes(landed):
     cur = app.current
     old_node = app.scene.handles["/meshes/fused"]
     p.threshold.value = 0.45
-    assert app.thresholds.wait(app.thresholds.put(0.45), 60)
+    assert app.thresholds.wait(app.thresholds.submit(0.45), 60)
     assert cur.meshes["fused"].threshold == pytest.approx(0.45)
     assert cur.meshes["initial"].threshold == pytest.approx(0.5)  # hidden: not re-extracted
     assert app.scene.handles["/meshes/fused"] is not old_node
     assert "tau = 0.45" in p.threshold_status.content
     p.show_mesh["initial"].value = True  # shown later: extracted then
-    assert app.thresholds.wait(app.thresholds.put(0.45), 60)
+    assert app.thresholds.wait(app.thresholds.submit(0.45), 60)
     assert cur.meshes["initial"].threshold == pytest.approx(0.45)
     p.show_mesh["initial"].value = False
 

@@ -1,26 +1,13 @@
 """Latest-wins rendering without a browser: a busy worker skips the cameras that arrived while it rendered,
-a newer camera interrupts a frame in flight, the full frame waits for the camera to stay still, errors do
-not kill the worker, and the threshold coalescer extracts only the last value dragged to."""
+a newer camera interrupts a frame in flight, the full frame waits for the camera to stay still, errors (in
+rendering or in delivering) do not kill the worker. The loop itself is tested in ``test_worker.py``."""
 
 from __future__ import annotations
 
 import threading
 import time
 
-from refu_viewer.render_loop import Coalescer, Interrupted, LatestSlot, RenderWorker
-
-
-def test_latest_slot_keeps_only_the_newest_item():
-    slot = LatestSlot()
-    for i in range(5):
-        slot.put(i)
-    assert slot.take(timeout=0.1) == (5, 4)
-    assert slot.take(timeout=0.05) is None
-    assert slot.wait_newer(5, 0.05) is False
-    slot.put("x")
-    assert slot.wait_newer(5, 0.05) is True
-    slot.close()
-    assert slot.take(timeout=0.05) is None and slot.closed
+from refu_viewer.render_loop import Interrupted, RenderWorker
 
 
 class Recorder:
@@ -129,23 +116,21 @@ def test_render_errors_are_reported_and_the_worker_keeps_serving():
         worker.close()
 
 
-def test_coalescer_runs_the_first_and_the_last_value_only():
-    hold = threading.Event()
-    done = []
+def test_a_failed_delivery_is_reported_and_the_worker_keeps_serving():
+    errors, delivered = [], []
 
-    def job(value):
-        hold.wait(5.0)
-        done.append(value)
+    def deliver(frame, request, quality):
+        if request == "closed browser":
+            raise ConnectionError("socket closed")
+        delivered.append((request, quality))
 
-    c = Coalescer(job)
+    worker = RenderWorker(lambda r, q, stop: r, deliver, still_after=0.02, on_error=errors.append)
     try:
-        c.put(0.5)
-        time.sleep(0.05)
-        last = None
-        for v in (0.4, 0.3, 0.2, 0.1):
-            last = c.put(v)
-        hold.set()
-        assert c.wait(last, 5.0)
-        assert done == [0.5, 0.1]
+        worker.submit("closed browser")
+        assert worker.wait_idle(2.0)
+        worker.submit("open browser")
+        assert worker.wait_idle(2.0)
+        assert [str(e) for e in errors] == ["socket closed"] and worker.alive
+        assert delivered == [("open browser", "preview"), ("open browser", "full")]
     finally:
-        c.close()
+        worker.close()

@@ -7,10 +7,18 @@ wins, requests put while one runs coalesce): reconstructions (:class:`refu_viewe
 a new one cancels the running one), threshold changes (``thresholds``: only the last value dragged to is
 extracted, from the kept grids), and each browser's live background (its
 :class:`refu_viewer.render_loop.RenderWorker`: a low-resolution preview while the camera moves, the exact
-full-resolution frame once it is still; a disconnected browser's worker is closed). The current
-reconstruction is one immutable :class:`Current` record swapped under a lock, so a worker always renders
-a consistent reconstruction even while a new one lands. Every request passes the Host / Origin / token
-checks of :mod:`refu_viewer.access` first.
+full-resolution frame once it is still; a disconnected browser's worker is closed). A cache thread builds
+the cached volumes once per reconstruction.
+
+The threading rule: the reconstruction on screen is one frozen :class:`refu_viewer.state.Current` record
+owned by ``state`` (:class:`refu_viewer.state.ViewerState`). No thread changes a record; a change makes a
+new one and swaps it in under the state's lock: the reconstruction thread publishes a new reconstruction,
+the threshold thread swaps in the record with the re-extracted meshes (dropped when a newer reconstruction
+landed meanwhile). So a worker always renders, and an export always writes, one consistent reconstruction.
+Whoever swaps a record in and then sends it to the scene holds ``_showing`` for both, so the scene never
+shows an older record over a newer one. The one mutable object a record holds is ``rec.surfaces``, which
+memoises grids and cached volumes itself (the threshold and cache threads; each entry is replaced whole).
+Every request passes the Host / Origin / token checks of :mod:`refu_viewer.access` first.
 """
 
 from __future__ import annotations
@@ -23,21 +31,21 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import viser
 
 from refu.pipeline import MESH_NAMES, Reconstruction, Reconstructor, ReconstructOptions
 from refu_viewer import access
 from refu_viewer.camera import ViewCamera, named_view, view_rays
-from refu_viewer.frames import ExactRenderer, Frame, RayRenderer, render_cached_frame, render_frame
+from refu_viewer.frames import ExactRenderer, Frame, render_cached_frame, render_frame
 from refu_viewer.memory import release_memory
 from refu_viewer.jobs import Job, ReconstructionJobs, describe_error
 from refu_viewer.panels import (Panels, build_panels, checkpoint_markdown, histogram_counts, occupancy_histogram,
                                 show_reconstruction)
 from refu_viewer.render_loop import Quality, RenderWorker
 from refu_viewer.samples import Sample, uploaded_sample
-from refu_viewer.viser_patches import route_upload_acks
 from refu_viewer.scene import SceneView, Visibility, export_meshes, export_view
+from refu_viewer.state import Current, ViewerState
+from refu_viewer.viser_patches import route_upload_acks
 from refu_viewer.worker import LatestWorker
 
 
@@ -80,21 +88,6 @@ class RenderRequest:
     reconstruction: int
 
 
-@dataclass(frozen=True, eq=False)
-class Current:
-    """The reconstruction on screen and what was derived from it."""
-
-    number: int
-    rec: Reconstruction
-    name: str
-    meshes: dict[str, Any]
-    """Mesh name -> ExtractedMesh at the threshold last applied (starts as ``rec.meshes``)."""
-    exact: dict[str, RayRenderer]
-    """Field name ("initial", "fusion") -> exact renderer."""
-    histogram: np.ndarray | None = None
-    body_estimated: Any = None
-
-
 class ViewerApp:
     """``refu-view``: serve the viewer for ``reconstructor`` on ``host:port`` (the next free port if taken)."""
 
@@ -123,8 +116,10 @@ class ViewerApp:
                                            checkpoint_text=checkpoint_markdown(ckpt.describe(),
                                                                                reconstructor.missing_stages),
                                            resolutions=config.grid_resolutions, resolution=config.grid_resolution)
-        self._lock = threading.RLock()
-        self._current: Current | None = None
+        self._lock = threading.RLock()  # the per-browser tables below
+        self.state = ViewerState()
+        self._showing = threading.RLock()  # a record swapped in and sent to the scene as one step (re-entrant:
+        # setting a panel value from here runs its callbacks on this thread)
         self._workers: dict[int, RenderWorker] = {}
         self._loading: dict[int, Any] = {}
         self._errors: dict[int, Any] = {}  # client id -> its error notification on screen
@@ -166,9 +161,8 @@ class ViewerApp:
 
     @property
     def current(self) -> Current | None:
-        """The reconstruction on screen, if any."""
-        with self._lock:
-            return self._current
+        """The reconstruction on screen, if any (a frozen record: read it again to see later changes)."""
+        return self.state.get()
 
     def submit(self, sample: Sample) -> Job:
         """Reconstruct ``sample`` in the background (cancelling the running reconstruction)."""
@@ -306,15 +300,17 @@ class ViewerApp:
             exact["fusion"] = ExactRenderer(rec.fusion_field, renderer)
         grid = rec.grids.get("fusion", rec.grids.get("initial"))
         counts = None if grid is None else histogram_counts(grid.alpha[grid.exact].cpu().numpy())
-        current = Current(number=job.number, rec=rec, name=job.sample.name, meshes=dict(rec.meshes), exact=exact,
+        current = Current(number=job.number, rec=rec, name=job.sample.name, meshes=rec.meshes, exact=exact,
                           histogram=counts, body_estimated=body_estimated)
-        with self._lock:
-            self._current = current
-        with self.server.atomic():
-            show_reconstruction(self.panels, rec, histogram=counts, has_estimated_body=body_estimated is not None,
-                                has_fusion="fusion" in exact)
-        self.scene.show_reconstruction(rec, body_estimated=body_estimated, mode=self.panels.colour_mode.value,
-                                       visibility=self._visibility(), warp_count=int(self.panels.warp_density.value))
+        with self._showing:
+            if not self.state.publish(current):
+                return  # a newer reconstruction is on screen already
+            with self.server.atomic():
+                show_reconstruction(self.panels, rec, histogram=counts, has_estimated_body=body_estimated is not None,
+                                    has_fusion="fusion" in exact)
+            self.scene.show_reconstruction(rec, body_estimated=body_estimated, mode=self.panels.colour_mode.value,
+                                           visibility=self._visibility(),
+                                           warp_count=int(self.panels.warp_density.value))
         if abs(float(self.panels.threshold.value) - rec.threshold) > 1e-6:
             self.thresholds.submit(float(self.panels.threshold.value))
         self._clear_loading()
@@ -332,7 +328,8 @@ class ViewerApp:
         grids' alpha is reused: only occupied vertices are queried)."""
         order = sorted(current.exact, key=lambda n: n != self.panels.live_field.value)
         for name in order:
-            if self.current is not current:
+            shown = self.current
+            if shown is None or shown.number != current.number:
                 return  # a newer reconstruction replaced this one
             current.rec.surfaces.build_cache(name, resolution=self.config.cache_resolution)
         release_memory()  # the build's temporaries (a full grid of queries)
@@ -353,9 +350,10 @@ class ViewerApp:
             self.thresholds.submit(float(self.panels.threshold.value))
 
     def _recolour(self) -> None:
-        cur = self.current
-        if cur is not None:
-            self.scene.show_meshes(cur.meshes, self.panels.colour_mode.value, self._visibility())
+        with self._showing:  # the meshes of the record on screen, not of one the threshold thread replaces
+            cur = self.current
+            if cur is not None:
+                self.scene.show_meshes(cur.meshes, self.panels.colour_mode.value, self._visibility())
 
     def _apply_threshold(self, threshold: float) -> None:
         """Re-extract the shown meshes at ``threshold`` from the kept grids (hidden ones when shown later)."""
@@ -372,14 +370,13 @@ class ViewerApp:
             if abs(cur.meshes[name].threshold - threshold) > 1e-9:
                 changed[name], kind = self._extract(cur, name, threshold)
                 how.add(kind)
-        with self._lock:
-            if self._current is not cur:
-                return
-            cur.meshes.update(changed)
         if changed:
-            self.scene.show_meshes(changed, self.panels.colour_mode.value, vis)
-            if "initial" in changed and vis.warp_lines:
-                self._redraw_warp_lines()
+            with self._showing:
+                if not self.state.swap(cur, cur.with_meshes(changed)):
+                    return  # a newer reconstruction landed meanwhile: these meshes are of the old one
+                self.scene.show_meshes(changed, self.panels.colour_mode.value, vis)
+                if "initial" in changed and vis.warp_lines:
+                    self._redraw_warp_lines()
         seconds = time.perf_counter() - t0
         self.panels.histogram.image = occupancy_histogram(cur.histogram, threshold)
         sizes = ", ".join(f"{n} {len(m.vertices):,} v" for n, m in changed.items())
@@ -394,12 +391,12 @@ class ViewerApp:
         return cur.rec.surfaces.mesh(name, threshold), route
 
     def _redraw_warp_lines(self) -> None:
-        cur = self.current
-        if cur is None:
-            return
-        rec = dataclasses.replace(cur.rec, meshes=dict(cur.meshes))
-        self.scene.show_warp_lines(rec, count=int(self.panels.warp_density.value),
-                                   visible=bool(self.panels.show_warp_lines.value))
+        with self._showing:
+            cur = self.current
+            if cur is None:
+                return
+            self.scene.show_warp_lines(cur.shown_reconstruction(), count=int(self.panels.warp_density.value),
+                                       visible=bool(self.panels.show_warp_lines.value))
 
     # ------------------------------------------------------------------------------ live view
     def _connect(self, client: Any) -> None:
@@ -440,9 +437,10 @@ class ViewerApp:
             self._request(client)
 
     def _request(self, client: Any) -> None:
+        cur = self.current
+        number = -1 if cur is None else cur.number
         with self._lock:
             worker = self._workers.get(client.client_id)
-            number = -1 if self._current is None else self._current.number
         if worker is None:
             return
         try:

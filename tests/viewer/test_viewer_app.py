@@ -67,18 +67,44 @@ def test_toggles_flip_visibility_without_resending(landed):
 
 def test_the_threshold_slider_re_extracts_the_shown_meshes(landed):
     app, p = landed, landed.panels
-    cur = app.current
+    before = app.current
     old_node = app.scene.handles["/meshes/fused"]
     p.threshold.value = 0.45
     assert app.thresholds.wait(app.thresholds.submit(0.45), 60)
+    cur = app.current  # a new record of the same reconstruction; the one read before is untouched
+    assert cur is not before and cur.number == before.number and cur.rec is before.rec
+    assert before.meshes["fused"].threshold == pytest.approx(0.5)
     assert cur.meshes["fused"].threshold == pytest.approx(0.45)
     assert cur.meshes["initial"].threshold == pytest.approx(0.5)  # hidden: not re-extracted
     assert app.scene.handles["/meshes/fused"] is not old_node
     assert "tau = 0.45" in p.threshold_status.content
     p.show_mesh["initial"].value = True  # shown later: extracted then
     assert app.thresholds.wait(app.thresholds.submit(0.45), 60)
-    assert cur.meshes["initial"].threshold == pytest.approx(0.45)
+    assert cur.meshes["initial"].threshold == pytest.approx(0.5)
+    assert app.current.meshes["initial"].threshold == pytest.approx(0.45)
     p.show_mesh["initial"].value = False
+
+
+def test_the_record_on_screen_is_read_only_and_stale_updates_are_dropped(landed):
+    import dataclasses
+
+    cur = landed.current
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cur.meshes = {}
+    with pytest.raises(TypeError):
+        cur.meshes["fused"] = None
+    with pytest.raises(TypeError):
+        cur.exact["initial"] = None
+    assert cur.histogram is None or not cur.histogram.flags.writeable
+    # A change made from a record that is no longer on screen is not swapped in.
+    newer = cur.with_meshes({})
+    assert landed.state.swap(cur, newer) and landed.current is newer
+    assert not landed.state.swap(cur, cur.with_meshes({"fused": cur.meshes["fused"]}))
+    assert landed.current is newer
+    with pytest.raises(ValueError, match="one reconstruction"):
+        landed.state.swap(newer, dataclasses.replace(newer, number=newer.number + 1))
+    assert not landed.state.publish(dataclasses.replace(newer, number=newer.number - 1))  # older: not shown
+    assert landed.current is newer
 
 
 def test_colour_modes_resend_the_meshes(landed):

@@ -155,17 +155,17 @@ def main(argv: list[str] | None = None) -> int:
                     pass
             image = np.round(composite * 255).astype(np.uint8)
             rec = rec_model.reconstruct(image, None, None, options=options)
-            s, t = framed_similarity(rec.framing, rec.source_camera)
+            s, t = framed_similarity(rec.inputs.framing, rec.inputs.camera)
             back = lambda v: (np.asarray(v) - t) / s  # noqa: E731  framed world -> render's world
 
             def err(params) -> float:
                 return float(np.linalg.norm(back(body.pose(params).vertices) - true_mesh.vertices, axis=1).mean()) * cm
-            est_cm, fit_cm = err(rec.body_estimated), err(rec.body)
+            est_cm, fit_cm = err(rec.posed.estimated), err(rec.posed.params)
             nokp_cm = float("nan")
             if args.keypoint_ablation and have_mp:
                 without = replace(options, resolution=32, keypoints="off")
                 plain = rec_model.reconstruct(image, None, None, options=without)
-                nokp_cm = err(plain.body)
+                nokp_cm = err(plain.posed.params)
 
             def chamfer(r) -> float:
                 mesh = r.meshes.get(final)
@@ -177,11 +177,12 @@ def main(argv: list[str] | None = None) -> int:
             framed_body = replace(true_mesh, vertices=true_mesh.vertices * s + t, joints=true_mesh.joints * s + t,
                                   keypoints=true_mesh.keypoints * s + t)
             cd_gt = chamfer(rec_model.reconstruct(image, None, framed_body, options=options))
-            used = rec.mask_source.replace("segmentation:", "")
-            row = (iou_mp, iou_colour, est_cm, fit_cm, nokp_cm, cd_est, cd_gt, float(rec.keypoints_used))
+            used = rec.inputs.mask_source.replace("segmentation:", "")
+            keypoints_used = rec.posed.keypoints is not None
+            row = (iou_mp, iou_colour, est_cm, fit_cm, nokp_cm, cd_est, cd_gt, float(keypoints_used))
             rows.append(row)
             print(f"{info.id:>14} {yaw:4.0f} {name[:10]:>10} {('miss' if have_mp else '-') if np.isnan(iou_mp) else f'{iou_mp:.3f}':>7} "
-                  f"{iou_colour:7.3f} {used:>9} {'yes' if rec.keypoints_used else 'no':>3} {est_cm:7.2f} {fit_cm:7.2f}"
+                  f"{iou_colour:7.3f} {used:>9} {'yes' if keypoints_used else 'no':>3} {est_cm:7.2f} {fit_cm:7.2f}"
                   + (f" {nokp_cm:7.2f}" if args.keypoint_ablation and have_mp else "")
                   + f" {cd_est:7.2f} {cd_gt:7.2f} {time.perf_counter() - t0:5.0f}", flush=True)
     table = np.array(rows, dtype=np.float64)

@@ -40,7 +40,7 @@ def bench_checkpoint(ckpt: Path, data: Path, split: str, resolution: int) -> Non
     print(f"checkpoint {ckpt} ({rec.preset.name} preset), subject {s.subject_id}, {resolution}^3 grids:")
     for stage, seconds in out.timings.items():
         print(f"  {stage:10s} {seconds:6.2f} s")
-    grid = {k: v.num_queries for k, v in out.grids.items()}
+    grid = {k: v.num_queries for k, v in out.surfaces.grids.items()}
     meshes = {k: f"{len(m.vertices)} vertices" for k, m in out.meshes.items()}
     print(f"  total      {total:6.2f} s (target for the demo preset: <= 20 s) | grid queries {grid} | meshes {meshes}")
     if out.missing:

@@ -292,13 +292,14 @@ class ViewerApp:
 
     def _on_done(self, job: Job, rec: Reconstruction) -> None:
         body_estimated = None
-        if rec.body_estimated is not None:
-            body_estimated = self.reconstructor.body_model().pose(rec.body_estimated)
+        if rec.posed.estimated is not None:
+            body_estimated = self.reconstructor.body_model().pose(rec.posed.estimated)
         renderer = dataclasses.replace(self.reconstructor.preset.renderer, background=(1.0, 1.0, 1.0))
         exact = {"initial": ExactRenderer(rec.initial_field, renderer)}
         if rec.fusion_field is not None:
             exact["fusion"] = ExactRenderer(rec.fusion_field, renderer)
-        grid = rec.grids.get("fusion", rec.grids.get("initial"))
+        grids = rec.surfaces.grids
+        grid = grids.get("fusion", grids.get("initial"))
         counts = None if grid is None else histogram_counts(grid.alpha[grid.exact].cpu().numpy())
         current = Current(number=job.number, rec=rec, name=job.sample.name, meshes=rec.meshes, exact=exact,
                           histogram=counts, body_estimated=body_estimated)
@@ -388,7 +389,7 @@ class ViewerApp:
         """The mesh at ``threshold`` and how it was made: ``rec.surfaces`` decides (its cached route when the
         field's cache is built and the grid covers ``threshold``, else a field query, widening the band)."""
         route = cur.rec.surfaces.route(name, threshold)  # before mesh(): a field query may widen the grid
-        return cur.rec.surfaces.mesh(name, threshold), route
+        return cur.rec.mesh(name, threshold), route
 
     def _redraw_warp_lines(self) -> None:
         with self._showing:
@@ -421,7 +422,7 @@ class ViewerApp:
 
     def _camera_button(self, client: Any, name: str) -> None:
         cur = self.current
-        source = cur.rec.source_camera if cur is not None else self.reconstructor.camera
+        source = cur.rec.inputs.camera if cur is not None else self.reconstructor.camera
         view = named_view(source, name)
         targets = [client] if client is not None else list(self.server.get_clients().values())
         for c in targets:

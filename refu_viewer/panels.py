@@ -193,8 +193,8 @@ def show_reconstruction(p: Panels, rec: Any, *, histogram: np.ndarray | None, ha
     from refu.refine.warp import warp, warp_to_image
     from refu_viewer.scene import image_hwc
 
-    p.input_image.image = image_hwc(rec.image)
-    p.input_mask.image = image_hwc(rec.mask)
+    p.input_image.image = image_hwc(rec.inputs.image)
+    p.input_mask.image = image_hwc(rec.inputs.mask)
     p.notes.content = "\n".join(f"- {n}" for n in (*rec.notes, *(f"missing: {m}" for m in rec.missing)))
     for name in MESH_NAMES:
         present = name in rec.meshes and not rec.meshes[name].is_empty
@@ -212,10 +212,10 @@ def show_reconstruction(p: Panels, rec: Any, *, histogram: np.ndarray | None, ha
     strip: list[np.ndarray | None] = [None, None, None]
     if back is not None:
         p.warp_image.image = image_hwc(warp_to_image(back.warp, mask=back.mask)[0])
-        warped = warp(rec.image[None].to(back.warp.dtype), back.warp, mask=back.mask)[0]
+        warped = warp(rec.inputs.image[None].to(back.warp.dtype), back.warp, mask=back.mask)[0]
         strip[0] = image_hwc(warped + (1.0 - back.mask[0]))
         strip[1] = image_hwc(back.coarse_back[0])
-    if rec.refined_back is not None:
-        strip[2] = image_hwc(rec.refined_back)
+    if rec.refined is not None:
+        strip[2] = image_hwc(rec.refined.image)
     p.back_views.image = back_view_strip(strip)
     p.histogram.image = occupancy_histogram(histogram, float(p.threshold.value))

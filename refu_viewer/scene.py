@@ -119,7 +119,7 @@ def warp_segments(rec: Reconstruction, mesh: ExtractedMesh, *, count: int, seed:
     depth = back.depth[0, 0].cpu().numpy()[rows, cols]
     back_points = cam.unproject(uv, depth)
     flow = back.warp[0].cpu().numpy()[:, rows, cols].T  # (N, 2) source coordinates
-    origins, directions = rec.source_camera.rays(flow)
+    origins, directions = rec.inputs.camera.rays(flow)
     hits, index_ray, _ = mesh_ray_hits(mesh, origins, directions)
     if len(index_ray) == 0:
         return np.zeros((0, 2, 3), np.float32), np.zeros((0, 2, 3), np.uint8)
@@ -209,7 +209,7 @@ class SceneView:
                 handle.remove()
             self.handles.clear()
             self.show_meshes(rec.meshes, mode, visibility)
-            bodies = {"optimised": rec.body_mesh, "estimated": body_estimated}
+            bodies = {"optimised": rec.posed.mesh, "estimated": body_estimated}
             for which, body in bodies.items():
                 if body is None:
                     continue
@@ -217,10 +217,10 @@ class SceneView:
                 self._replace(f"/body/{which}", lambda: scene.add_mesh_simple(
                     f"/body/{which}", np.asarray(body.vertices, np.float32), np.asarray(body.faces, np.int64),
                     color=BODY_COLOURS[which], opacity=0.45, visible=bool(shown)))
-            cam = rec.source_camera
+            cam = rec.inputs.camera
             fov = 2.0 * np.arctan(cam.half_extent / cam.distance)
             self._replace("/source_camera", lambda: scene.add_camera_frustum(
-                "/source_camera", fov=float(fov), aspect=1.0, scale=0.6, image=image_hwc(rec.image),
+                "/source_camera", fov=float(fov), aspect=1.0, scale=0.6, image=image_hwc(rec.inputs.image),
                 wxyz=vtf.SO3.from_matrix(cam.R_world_cam).wxyz, position=cam.centre,
                 visible=visibility.source_camera))
             self.show_warp_lines(rec, count=warp_count, visible=visibility.warp_lines)

@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
             p.colour_mode.value = args.colour
             client = next(iter(app.server.get_clients().values()))
             if args.yaw is not None:
-                cam = Camera(yaw=args.yaw, pitch=10.0, distance=app.current.rec.source_camera.distance,
+                cam = Camera(yaw=args.yaw, pitch=10.0, distance=app.current.rec.inputs.camera.distance,
                              half_extent=1.15)
                 view = view_of_camera(cam)
                 client.camera.fov = view.fov

@@ -50,4 +50,4 @@ def test_the_first_bundled_sample_reconstructs_with_the_bundled_checkpoint():
         mesh = out.meshes[stage]
         assert not mesh.is_empty and len(mesh.faces) > 500, stage
         assert np.isfinite(mesh.vertices).all()
-    assert out.refined_back is not None and out.refined_back.shape[-2:] == (256, 256)
+    assert out.refined is not None and out.refined.image.shape[-2:] == (256, 256)

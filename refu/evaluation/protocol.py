@@ -106,9 +106,9 @@ def evaluate_view(rec, sample, gt_vertices: np.ndarray, gt_faces: np.ndarray, co
     gt_back, gt_mask = sample.back_image, sample.back_mask
     initial_c = field_colours(rec.initial_field, gt_vertices)
     colours = {"initial": initial_c}
-    if rec.refined_back is not None:
-        colours["refined"] = colours_from_views(gt_vertices, gt_faces, [(rec.image, rec.source_camera),
-                                                                        (rec.refined_back, back_cam)], initial_c).colors
+    if rec.refined is not None:
+        views = [(rec.inputs.image, rec.inputs.camera), (rec.refined.image, back_cam)]
+        colours["refined"] = colours_from_views(gt_vertices, gt_faces, views, initial_c).colors
     if rec.fusion_field is not None:
         colours["fused"] = field_colours(rec.fusion_field, gt_vertices)
     rows, renders = [], []
@@ -132,7 +132,7 @@ def evaluate_view(rec, sample, gt_vertices: np.ndarray, gt_faces: np.ndarray, co
         if not mesh.is_empty:
             cols = mesh.vertex_colors if mesh.vertex_colors is not None else np.full((len(mesh.vertices), 3), 0.7)
             renders.append(np.concatenate([render_vertex_colours(mesh.vertices, mesh.faces, cols,
-                                                                 rec.source_camera.with_yaw(y)) for y in (0, 90, 180)],
+                                                                 rec.inputs.camera.with_yaw(y)) for y in (0, 90, 180)],
                                           axis=1))
     return rows, renders
 

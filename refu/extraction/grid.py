@@ -57,7 +57,7 @@ Storage = Literal["float16", "float32", "float64"]
 
 DEFAULT_BAND = (0.25, 0.75)
 """Thresholds a default grid re-extracts without any query: the range a threshold slider scrubs at once.
-Leaving it costs one :meth:`OccupancyGrid.refine` to the union band (``Reconstruction.extract`` does it),
+Leaving it costs one :meth:`OccupancyGrid.refine` to the union band (``Surfaces.mesh`` does it),
 which queries only the new shell: 0.4% of the dense queries at 256^3 out to (0.1, 0.9) on a
 person-shaped field with a one-voxel profile, where this band costs 1.5% and (0.1, 0.9) 2.0%."""
 

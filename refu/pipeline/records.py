@@ -21,9 +21,8 @@ import torch
 
 from refu.body.model import BodyMesh, BodyParams
 from refu.cameras import Camera
-from refu.extraction.grid import OccupancyGrid
 from refu.extraction.mesh import ExtractedMesh
-from refu.extraction.surfaces import MESH_FIELDS, Surfaces
+from refu.extraction.surfaces import Surfaces
 from refu.fields import FieldQuery
 from refu.refine.warp import BackView
 
@@ -95,8 +94,8 @@ class RefinedBack:
 class Reconstruction:
     """Every stage's record of one reconstruction (absent stages are None and named in ``missing``).
 
-    The flat names the viewer and ``refu-recon`` read (``image``, ``body``, ``grids``, ``extract`` ...) are
-    properties over the records, kept for compatibility; new code reads the records."""
+    Read the records: the framed image is ``inputs.image``, the body ``posed.params``, the refined back view
+    ``refined.image``, the grids ``surfaces.grids``; a mesh at another threshold is :meth:`mesh`."""
 
     inputs: FramedInputs
     """Stage 1: framed image, mask, source camera."""
@@ -128,81 +127,11 @@ class Reconstruction:
         object.__setattr__(self, "meshes", MappingProxyType(dict(self.meshes)))
         object.__setattr__(self, "timings", MappingProxyType(dict(self.timings)))
 
-    # Compatibility: the flat names of the record this one replaced (refu_viewer, refu-recon, evaluation).
-    @property
-    def image(self) -> torch.Tensor:
-        """(3, S, S) the framed source image (``inputs.image``)."""
-        return self.inputs.image
-
-    @property
-    def mask(self) -> torch.Tensor:
-        """(1, S, S) its mask (``inputs.mask``)."""
-        return self.inputs.mask
-
-    @property
-    def source_camera(self) -> Camera:
-        """The source camera at resolution S (``inputs.camera``)."""
-        return self.inputs.camera
-
-    @property
-    def framing(self) -> FramedInput | None:
-        """``inputs.framing``."""
-        return self.inputs.framing
-
-    @property
-    def mask_source(self) -> str:
-        """``inputs.mask_source``."""
-        return self.inputs.mask_source
-
-    @property
-    def body(self) -> BodyParams | None:
-        """``posed.params``."""
-        return self.posed.params
-
-    @property
-    def body_estimated(self) -> BodyParams | None:
-        """``posed.estimated``."""
-        return self.posed.estimated
-
-    @property
-    def body_mesh(self) -> BodyMesh:
-        """``posed.mesh``."""
-        return self.posed.mesh
-
-    @property
-    def body_volume(self) -> torch.Tensor:
-        """``posed.volume``."""
-        return self.posed.volume
-
-    @property
-    def keypoints(self) -> KeypointTargets | None:
-        """``posed.keypoints``."""
-        return self.posed.keypoints
-
-    @property
-    def keypoints_used(self) -> bool:
-        """Whether detected keypoints entered body reference optimisation."""
-        return self.posed.keypoints is not None
-
-    @property
-    def refined_back(self) -> torch.Tensor | None:
-        """(3, S, S) ``refined.image``, or None."""
-        return None if self.refined is None else self.refined.image
-
-    @property
-    def grids(self) -> Mapping[str, OccupancyGrid]:
-        """Occupancy grids by field name ("initial", "fusion"): ``surfaces.grids``."""
-        return self.surfaces.grids
-
-    def field_for(self, mesh_name: str) -> FieldQuery | None:
-        """The field whose geometry the mesh ``mesh_name`` has (None: the fused mesh without a fusion stage)."""
-        return self.fusion_field if MESH_FIELDS.get(mesh_name) == "fusion" else self.initial_field
-
-    def extract(self, mesh_name: str, threshold: float) -> ExtractedMesh:
-        """The mesh ``mesh_name`` at another threshold: ``surfaces.mesh`` (by the field-query route unless a
-        cached volume was attached there)."""
+    def mesh(self, name: str, threshold: float) -> ExtractedMesh:
+        """The mesh ``name`` at ``threshold``: ``surfaces.mesh`` (by the field-query route unless a cached volume
+        was attached there), whose error for a mesh this reconstruction lacks also says why it is missing."""
         try:
-            return self.surfaces.mesh(mesh_name, threshold)
+            return self.surfaces.mesh(name, threshold)
         except KeyError as err:
             raise ReconstructionError(f"{err.args[0]} ({'; '.join(self.missing) or 'nothing missing'})") from err
 

@@ -171,15 +171,15 @@ def write_outputs(rec, out: Path, *, obj: bool, settings: dict) -> None:
     from refu.refine.warp import warp_to_image
 
     out.mkdir(parents=True, exist_ok=True)  # a fresh staging folder in refu-recon
-    _write_png(out / "input.png", rec.image.numpy())
-    _write_png(out / "mask.png", rec.mask.numpy())
+    _write_png(out / "input.png", rec.inputs.image.numpy())
+    _write_png(out / "mask.png", rec.inputs.mask.numpy())
     if rec.back_view is not None:
         _write_png(out / "coarse_back.png", rec.back_view.coarse_back[0].cpu().numpy())
         _write_png(out / "back_mask.png", rec.back_view.mask[0].cpu().numpy())
         _write_png(out / "warp.png", warp_to_image(rec.back_view.warp)[0].cpu().numpy())
         checked_save_npy(out / "warp.npy", rec.back_view.warp[0].cpu().numpy().astype(np.float32))
-    if rec.refined_back is not None:
-        _write_png(out / "refined_back.png", rec.refined_back.cpu().numpy())
+    if rec.refined is not None:
+        _write_png(out / "refined_back.png", rec.refined.image.cpu().numpy())
     meshes = {}
     for name, mesh in rec.meshes.items():
         if mesh.is_empty:
@@ -189,15 +189,16 @@ def write_outputs(rec, out: Path, *, obj: bool, settings: dict) -> None:
         gamma = mesh.attributes.get("gamma")
         if gamma is not None:
             colours = gamma_rgb(name, gamma)
-            for view, cam in (("front", rec.source_camera), ("back", rec.source_camera.with_yaw(180.0))):
+            for view, cam in (("front", rec.inputs.camera), ("back", rec.inputs.camera.with_yaw(180.0))):
                 _write_png(out / f"gamma_{name}_{view}.png",
                            render_vertex_colours(mesh.vertices, mesh.faces, colours, cam))
         meshes[name] = {"vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces))}
+    body, estimated = rec.posed.params, rec.posed.estimated
     doc = {"format": "refu.recon/1", "settings": settings, "timings_s": {k: round(v, 3) for k, v in rec.timings.items()},
            "meshes": meshes, "notes": list(rec.notes), "missing": list(rec.missing),
-           "mask_source": rec.mask_source, "keypoints_used": rec.keypoints_used,
-           "body": None if rec.body is None else rec.body.to_dict(), "body_estimated": None if rec.body_estimated is None else
-           rec.body_estimated.to_dict()}
+           "mask_source": rec.inputs.mask_source, "keypoints_used": rec.posed.keypoints is not None,
+           "body": None if body is None else body.to_dict(), "body_estimated": None if estimated is None else
+           estimated.to_dict()}
     (out / "recon.json").write_text(json.dumps(doc, indent=1))
 
 

@@ -461,14 +461,16 @@ def test_reconstructor_poses_smplx_bodies_and_says_what_is_missing(checkpoint, m
     image, mask = _framed_person()
     options = ReconstructOptions(resolution=32, smpl_dir=model_dir)
     out = rec.reconstruct(image, mask, tmp_path / "fit.npz", options=options)
-    assert out.body.backend == "smplx" and out.body.normalisation is not None and "initial" in out.meshes
+    body = out.posed.params
+    assert body.backend == "smplx" and body.normalisation is not None and "initial" in out.meshes
     model = SMPLBody("smplx", model_dir=model_dir)
-    expected = model.pose(out.body)
-    assert np.allclose(out.body_mesh.vertices, expected.vertices)
-    assert torch.equal(out.body_volume[0], torch.from_numpy(voxelize(expected.vertices, expected.faces, resolution=32)))
-    assert out.body_volume.sum() > 50 and any("SMPL-X, neutral model" in n for n in out.notes)
-    again = rec.reconstruct(image, mask, out.body, options=options)  # BodyParams, cached model
-    assert np.array_equal(again.body_mesh.vertices, out.body_mesh.vertices)
+    expected = model.pose(out.posed.params)
+    assert np.allclose(out.posed.mesh.vertices, expected.vertices)
+    voxels = voxelize(expected.vertices, expected.faces, resolution=32)
+    assert torch.equal(out.posed.volume[0], torch.from_numpy(voxels))
+    assert out.posed.volume.sum() > 50 and any("SMPL-X, neutral model" in n for n in out.notes)
+    again = rec.reconstruct(image, mask, out.posed.params, options=options)  # BodyParams, cached model
+    assert np.array_equal(again.posed.mesh.vertices, out.posed.mesh.vertices)
     with pytest.raises(ReconstructionError, match="SMPLX_NEUTRAL.npz"):
         rec.reconstruct(image, mask, tmp_path / "fit.npz", options=ReconstructOptions(resolution=32, smpl_dir=tmp_path))
     monkeypatch.setitem(sys.modules, "smplx", None)

@@ -33,9 +33,9 @@ def test_full_checkpoint_gives_every_intermediate_deterministically(checkpoints)
     out = rec.reconstruct(s.image, s.mask, checkpoints["body"], options=OPTIONS,
                           progress=lambda name, f: stages.append((name, f)))
     assert out.missing == () and set(out.meshes) <= {"initial", "refined", "fused"} and "initial" in out.meshes
-    assert out.back_view.warp.shape == (1, 2, 64, 64) and out.refined_back.shape == (3, 64, 64)
-    assert out.fusion_field is not None and set(out.grids) == {"initial", "fusion"}
-    assert out.body_volume.shape == (1, 32, 32, 32) and out.body_estimated is None
+    assert out.back_view.warp.shape == (1, 2, 64, 64) and out.refined.image.shape == (3, 64, 64)
+    assert out.fusion_field is not None and set(out.surfaces.grids) == {"initial", "fusion"}
+    assert out.posed.volume.shape == (1, 32, 32, 32) and out.posed.estimated is None
     assert [n for n, f in stages if f == 0.0] == ["inputs", "body", "initial", "back view", "refine", "fusion",
                                                   "meshes"]
     assert set(out.timings) == {n for n, _ in stages}
@@ -44,9 +44,9 @@ def test_full_checkpoint_gives_every_intermediate_deterministically(checkpoints)
         assert np.array_equal(mesh.vertices, again.meshes[name].vertices)
         if mesh.vertex_colors is not None:
             assert np.array_equal(mesh.vertex_colors, again.meshes[name].vertex_colors)
-    assert torch.equal(out.refined_back, again.refined_back)
+    assert torch.equal(out.refined.image, again.refined.image)
     # Another threshold inside the band re-extracts from the kept grid.
-    other = out.extract("initial", 0.4)
+    other = out.mesh("initial", 0.4)
     assert other.threshold == 0.4
     if "fused" in out.meshes and not out.meshes["fused"].is_empty:
         g = out.meshes["fused"].attributes["gamma"]
@@ -59,8 +59,14 @@ def test_partial_checkpoint_says_what_is_missing(checkpoints):
     assert rec.missing_stages == ["refine", "fusion"]
     s = checkpoints["sample"]
     out = rec.reconstruct(s.image, s.mask, checkpoints["body"], options=OPTIONS)
-    assert out.refined_back is None and out.fusion_field is None and "fused" not in out.meshes
+    assert out.refined is None and out.fusion_field is None and "fused" not in out.meshes
     assert any("refine" in m for m in out.missing) and any("fusion" in m for m in out.missing)
+    # A mesh the reconstruction lacks: the error says why it is missing.
+    fusion_reason = next(m for m in out.missing if "fusion" in m)
+    with pytest.raises(ReconstructionError, match="fused") as err:
+        out.mesh("fused", 0.4)
+    assert fusion_reason in str(err.value)
+    assert out.mesh("initial", 0.4).threshold == 0.4
 
 
 def test_bad_inputs_are_clear_errors_and_cancel_stops(checkpoints):
@@ -102,7 +108,7 @@ def test_without_a_body_the_estimator_and_body_reference_optimisation_provide_on
     assert rec.estimator is not None and rec.missing_stages == []
     s = checkpoints["sample"]
     out = rec.reconstruct(s.image, s.mask, None, options=ReconstructOptions(resolution=32, body_fit_steps=3))
-    assert out.body_estimated is not None and out.body is not None and out.body != out.body_estimated
+    assert out.posed.estimated is not None and out.posed.params is not None and out.posed.params != out.posed.estimated
     assert any(n.startswith("body: estimated") for n in out.notes)
     quick = rec.reconstruct(s.image, s.mask, None, options=ReconstructOptions(resolution=32, body_fit_steps=0))
-    assert quick.body == quick.body_estimated
+    assert quick.posed.params == quick.posed.estimated

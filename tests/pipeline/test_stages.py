@@ -64,21 +64,21 @@ def same_meshes(a, b):
 
 def test_the_stages_by_hand_give_what_reconstruct_gives(run):
     rec, out, _ = run
-    inputs = frame_inputs(SAMPLE / "image.png", SAMPLE / "mask.png", camera=out.source_camera,
+    inputs = frame_inputs(SAMPLE / "image.png", SAMPLE / "mask.png", camera=out.inputs.camera,
                           background=tuple(rec.preset.renderer.background or (1.0, 1.0, 1.0)))
-    assert torch.equal(inputs.image, out.image) and torch.equal(inputs.mask, out.mask)
+    assert torch.equal(inputs.image, out.inputs.image) and torch.equal(inputs.mask, out.inputs.mask)
     body = rec.pose(str(SAMPLE / "body.json"), inputs, OPTIONS)
-    assert torch.equal(body.volume, out.body_volume)
+    assert torch.equal(body.volume, out.posed.volume)
     initial = encode_initial(rec.initial, inputs, body)
     back = render_back(initial, inputs.camera, rec.preset.renderer)
     assert torch.equal(back.warp, out.back_view.warp)
     refined = refine_back(rec.generator, inputs, back)
-    assert torch.equal(refined.image, out.refined_back)
+    assert torch.equal(refined.image, out.refined.image)
     fusion = encode_fusion(rec.fusion, inputs, body, back, refined)
     surfaces = build_surfaces(initial, fusion, inputs, back, refined, resolution=OPTIONS.resolution)
     same_meshes(reconstruction_meshes(surfaces, OPTIONS.threshold), out.meshes)
     # A later stage re-runs from the kept records of the earlier ones.
-    assert torch.equal(refine_back(rec.generator, out.inputs, out.back_view).image, out.refined_back)
+    assert torch.equal(refine_back(rec.generator, out.inputs, out.back_view).image, out.refined.image)
 
 
 def test_rerun_from_the_kept_inputs_skips_them_and_follows_a_new_body(run):
@@ -90,12 +90,12 @@ def test_rerun_from_the_kept_inputs_skips_them_and_follows_a_new_body(run):
     params = BodyParams.load(SAMPLE / "body.json")
     heavier = dataclasses.replace(params, shape={**params.shape, "weight": min(1.0, params.shape["weight"] + 0.4)})
     edited = rec.rerun(out.inputs, heavier, options=OPTIONS)
-    assert edited.body is heavier and not torch.equal(edited.body_volume, out.body_volume)
-    assert edited.body_volume.sum() > out.body_volume.sum()
+    assert edited.posed.params is heavier and not torch.equal(edited.posed.volume, out.posed.volume)
+    assert edited.posed.volume.sum() > out.posed.volume.sum()
     assert body_model.poses >= 3  # the model passed in posed every body
 
 
-def test_records_are_immutable_and_the_compat_names_read_them(run):
+def test_records_are_immutable_and_hold_no_flat_names(run):
     _, out, _ = run
     assert isinstance(out.inputs, FramedInputs) and isinstance(out.posed, PosedBody)
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -104,12 +104,16 @@ def test_records_are_immutable_and_the_compat_names_read_them(run):
         out.meshes = {}
     with pytest.raises(TypeError):
         out.meshes["initial"] = None  # read-only: other thresholds come from out.surfaces
-    assert out.image is out.inputs.image and out.body_mesh is out.posed.mesh and out.body is out.posed.params
-    assert out.refined_back is out.refined.image and out.mask_source == "file"
-    assert set(out.grids) == {"initial", "fusion"} and out.field_for("fused") is out.fusion_field
+    # The record's old flat names are gone: each is read from its stage's record.
+    for name in ("image", "mask", "source_camera", "framing", "mask_source", "body", "body_estimated", "body_mesh",
+                 "body_volume", "keypoints", "keypoints_used", "refined_back", "grids", "extract", "field_for"):
+        assert not hasattr(out, name), name
+    assert out.inputs.mask_source == "file" and out.posed.params is not None
+    assert set(out.surfaces.grids) == {"initial", "fusion"}
+    assert out.surfaces.field_for("fused") is out.fusion_field
     assert out.surfaces.field_for("refined") is out.initial_field
-    other = out.extract("refined", 0.4)
-    assert other.threshold == 0.4 and np.array_equal(other.vertices, out.extract("initial", 0.4).vertices)
+    other = out.mesh("refined", 0.4)
+    assert other.threshold == 0.4 and np.array_equal(other.vertices, out.mesh("initial", 0.4).vertices)
 
 
 def test_the_cached_route_gives_the_field_query_routes_geometry_for_every_mesh(run):
@@ -120,8 +124,9 @@ def test_the_cached_route_gives_the_field_query_routes_geometry_for_every_mesh(r
 
     _, out, _ = run
     for field_name, query in (("initial", out.initial_field), ("fusion", out.fusion_field)):
-        out.surfaces.attach_cache(field_name, cache_field(query, resolution=16, occupancy_grid=out.grids[field_name]))
-    exact = Surfaces(fields={"initial": out.initial_field, "fusion": out.fusion_field}, grids=out.grids,
+        out.surfaces.attach_cache(field_name,
+                                  cache_field(query, resolution=16, occupancy_grid=out.surfaces.grids[field_name]))
+    exact = Surfaces(fields={"initial": out.initial_field, "fusion": out.fusion_field}, grids=out.surfaces.grids,
                      rules={n: out.surfaces.rule(n) for n in out.surfaces.names})
     for name in ("initial", "refined", "fused"):
         for tau in (0.35, 0.5, 0.7):

@@ -246,3 +246,43 @@ def test_uploading_the_same_file_again_starts_again(landed):
     assert first is not None and second is not None and second.number > first.number
     assert before != first_state != landed.panels.upload_state.content  # the panel shows a new upload
     assert landed.jobs.wait(second, 120)
+
+
+def test_new_reconstructions_land_cleanly_while_the_slider_is_dragged(landed, sample_factory, monkeypatch):
+    """Threshold swaps race with reconstructions landing: the record on screen ends as the last
+    reconstruction with its shown meshes at the last threshold, and nothing failed on the way."""
+    import threading
+    import time
+
+    app = landed
+    errors = []
+    monkeypatch.setattr(app, "notify_error", lambda title, body: errors.append((title, body)))
+    stop = threading.Event()
+
+    def drag():
+        taus = (0.3, 0.35, 0.4, 0.45, 0.55, 0.6, 0.65, 0.7)
+        for i in range(100_000):
+            if stop.is_set():
+                return
+            app.panels.threshold.value = taus[i % len(taus)]
+            time.sleep(0.01)
+
+    dragging = threading.Thread(target=drag)
+    dragging.start()
+    try:
+        jobs = []
+        for k in range(3):
+            jobs.append(app.submit(sample_factory(name=f"dragged {k}")))
+            time.sleep(0.4 * k)
+        assert app.jobs.wait(jobs[-1], 120)
+        time.sleep(0.5)  # more threshold swaps onto the last reconstruction
+    finally:
+        stop.set()
+        dragging.join()
+    app.panels.threshold.value = 0.42
+    assert app.thresholds.wait(app.thresholds.submit(0.42), 60)
+    cur = app.current
+    assert cur.number == jobs[-1].number and cur.name == "dragged 2"
+    shown = [n for n in cur.meshes if app.panels.show_mesh[n].value]
+    assert shown and all(cur.meshes[n].threshold == pytest.approx(0.42) for n in shown)
+    assert not errors, errors

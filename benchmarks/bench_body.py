@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     from refu.body.anny_backend import AnnyBody
     from refu.body.voxelize import voxelize
     from refu.configs import preset as get_preset
-    from refu.data.dataset import RefuDataset, source_canonical_rotation
+    from refu.data.dataset import RefuDataset, sample_config, source_canonical_rotation
     from refu.data.scans import load_scan
     from refu.inputs.body_estimator import BodyEstimator, canonical_params
     from refu.inputs.body_fit import VolumeOccupancy, optimise_body
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         field = ImplicitField(preset.field_config("initial"))
         load_into(field, ckpt.stages["initial"], name=f"{args.ckpt} initial stage")
         field.eval().requires_grad_(False)
-    dataset = RefuDataset(args.data, split=args.split, config=preset.sample_config("refine"), seed=args.seed,
+    dataset = RefuDataset(args.data, split=args.split, config=sample_config(preset), seed=args.seed,
                           views_per_subject=args.views)
     rng = np.random.default_rng(args.seed)
     rows = []

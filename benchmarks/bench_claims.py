@@ -71,11 +71,13 @@ def train_ablation(run: Path, data: Path, *, modulation: str, steps: int) -> Pat
 
 
 def _test_samples(data: Path, preset, views: int, stage: str):
-    from refu.data.dataset import RefuDataset
+    from refu.data.dataset import RefuDataset, sample_config
+    from refu.training.recipes import recipe
 
     for k in range(views):
         yaw = 360.0 * k / views
-        cfg = dataclasses.replace(preset.sample_config(stage), source_yaws=(yaw,))
+        counts = None if stage == "refine" else recipe(preset.name).field(stage)
+        cfg = dataclasses.replace(sample_config(preset, stage, counts), source_yaws=(yaw,))
         ds = RefuDataset(data / "test", split="test", config=cfg, seed=0)
         for i in range(len(ds)):
             yield ds.subjects[i], yaw, ds.assemble(i)

@@ -51,11 +51,12 @@ def train_for(data: Path, out: Path, *, minutes: float, lr: float, volume_loss: 
     """
     from refu.configs import demo
     from refu.training.field import FieldRunConfig, FieldTrainer
+    from refu.training.recipes import recipe
 
     p = demo()
-    p = dataclasses.replace(p, initial=dataclasses.replace(p.initial, lr=lr, weight_occupancy=occupancy_weight))
-    trainer = FieldTrainer(FieldRunConfig(data=data, out=out, preset=p, steps=10**9, volume_loss=volume_loss,
-                                              source_yaws=(0,), seed=0, workers=workers))
+    training = dataclasses.replace(recipe("demo").initial, lr=lr, weight_occupancy=occupancy_weight)
+    trainer = FieldTrainer(FieldRunConfig(data=data, out=out, preset=p, training=training, steps=10**9,
+                                          volume_loss=volume_loss, source_yaws=(0,), seed=0, workers=workers))
     start = time.perf_counter()
 
     def progress() -> float:

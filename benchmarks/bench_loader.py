@@ -29,9 +29,10 @@ import numpy as np
 import torch
 
 from refu.configs import preset
-from refu.data.dataset import RefuDataset
+from refu.data.dataset import RefuDataset, sample_config
 from refu.data.thuman import ScanOptions
 from refu.training.loader import available_cores, default_workers, make_loader
+from refu.training.recipes import recipe
 
 VIEWS = 360
 STEP_SECONDS = (0.2, 0.3, 0.5)
@@ -39,7 +40,7 @@ STEP_SECONDS = (0.2, 0.3, 0.5)
 
 def dataset_for(args) -> RefuDataset:
     scans = ScanOptions(split_file=args.splits, smpl_dir=args.smpl_dir, view_cache=args.view_cache)
-    config = preset("paper").sample_config(args.stage)
+    config = sample_config(preset("paper"), args.stage, recipe("paper").field(args.stage))
     probe = RefuDataset(args.data, split=args.split, config=config, scans=scans)
     return RefuDataset(args.data, split=args.split, config=config, seed=0, views_per_subject=VIEWS,
                        cache_size=len(probe.subjects), scans=scans)

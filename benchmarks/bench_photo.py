@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     if not backgrounds or any(b not in BACKGROUNDS + REFERENCE_BACKGROUNDS for b in backgrounds):
         p.error(f"--backgrounds must name some of {BACKGROUNDS + REFERENCE_BACKGROUNDS}")
 
-    from refu.data.dataset import RefuDataset, source_canonical_rotation
+    from refu.data.dataset import RefuDataset, sample_config, source_canonical_rotation
     from refu.data.scans import load_scan
     from refu.evaluation.geometry import geometry_metrics
     from refu.inputs.body_estimator import canonical_params
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     body = rec_model.body_model()
     preset = rec_model.preset
     S = preset.image_size
-    dataset = RefuDataset(args.data, split=args.split, config=preset.sample_config("refine"), seed=args.seed,
+    dataset = RefuDataset(args.data, split=args.split, config=sample_config(preset), seed=args.seed,
                           views_per_subject=args.views)
     photos = {name: background_photo(name, S) for name in backgrounds}
     have_mp = mediapipe_available()

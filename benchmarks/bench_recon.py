@@ -24,11 +24,11 @@ import torch
 
 def bench_checkpoint(ckpt: Path, data: Path, split: str, resolution: int) -> None:
     from refu.body.model import BodyParams
-    from refu.data.dataset import RefuDataset
+    from refu.data.dataset import RefuDataset, sample_config
     from refu.pipeline import Reconstructor, ReconstructOptions
 
     rec = Reconstructor.from_checkpoint(ckpt)
-    cfg = dataclasses.replace(rec.preset.sample_config("refine"), source_yaws=(0.0,))
+    cfg = dataclasses.replace(sample_config(rec.preset), source_yaws=(0.0,))
     ds = RefuDataset(data, split=split, config=cfg, seed=0)
     s = ds.assemble(0)
     body = BodyParams.load(ds.subjects[0].body_path)

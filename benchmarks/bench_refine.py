@@ -36,7 +36,7 @@ def score_refiner(ckpt: Path, data: Path, *, split: str = "test", views: int = 4
     The initial field and the generator (with the architecture its stage recorded) come from ``ckpt``."""
     from refu.checkpoint import config_from_dict, load_checkpoint, load_into
     from refu.configs import Preset
-    from refu.data.dataset import RefuDataset
+    from refu.data.dataset import RefuDataset, sample_config
     from refu.refine.generator import RefineConfig, RefineGenerator, composite_refined
     from refu.refine.warp import estimate_footprint, render_back_view
     from refu.training.refine import load_initial_field
@@ -50,7 +50,7 @@ def score_refiner(ckpt: Path, data: Path, *, split: str = "test", views: int = 4
     gen.eval()
     renderer = preset.renderer.deterministic()
     for yaw in (float(360 * k / views) for k in range(views)):
-        cfg = dataclasses.replace(preset.sample_config("refine"), source_yaws=(yaw,))
+        cfg = dataclasses.replace(sample_config(preset), source_yaws=(yaw,))
         ds = RefuDataset(data, split=split, config=cfg, seed=0)
         for i in range(len(ds)):
             s = ds.assemble(i)

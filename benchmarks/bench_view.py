@@ -100,7 +100,7 @@ def checkpoint_field(path: Path, data: Path):
     """A checkpoint's initial field conditioned on the first training subject of ``data`` (source yaw 0)."""
     from refu.checkpoint import load_checkpoint, load_into
     from refu.configs import Preset
-    from refu.data.dataset import RefuDataset
+    from refu.data.dataset import RefuDataset, sample_config
     from refu.fields import ImplicitField
 
     ckpt = load_checkpoint(path, stages=("initial",))
@@ -109,7 +109,9 @@ def checkpoint_field(path: Path, data: Path):
     preset = Preset.from_dict(ckpt.meta["preset_config"])
     field = ImplicitField(preset.field_config("initial")).eval()
     load_into(field, ckpt.stages["initial"], name="initial")
-    config = dataclasses.replace(preset.sample_config("initial"), source_yaws=(0,))
+    from refu.training.recipes import recipe
+
+    config = dataclasses.replace(sample_config(preset, "initial", recipe(preset.name).initial), source_yaws=(0,))
     sample = RefuDataset(data, split="train", config=config, seed=123).assemble(0)
     with torch.no_grad():
         condition = field.encode(sample.image[None], sample.body_volume[None], [sample.source_camera])

@@ -68,9 +68,9 @@ def file_sample(image: str | Path, *, mask: str | Path | None = None, body: str 
 def dataset_samples(root: str | Path, preset: Any, *, count: int = 4) -> list[Sample]:
     """The first ``count`` training subjects of a ``refu-synth`` (or scan) folder rendered from yaw 0 at the
     checkpoint's size, with their ground-truth masks and body parameters (framed tensors)."""
-    from refu.data.dataset import RefuDataset
+    from refu.data.dataset import RefuDataset, sample_config
 
-    config = dataclasses.replace(preset.sample_config("refine"), source_yaws=(0.0,), pitch_range=(0.0, 0.0))
+    config = dataclasses.replace(sample_config(preset), source_yaws=(0.0,), pitch_range=(0.0, 0.0))
     dataset = RefuDataset(root, split="train", config=config, seed=0, views_per_subject=1)
     out = []
     for i, subject in enumerate(dataset.subjects[:count]):

@@ -1,5 +1,6 @@
-"""Presets: the paper preset's tensor shapes (on the meta device: a real 512^2 hourglass forward takes
-~17 s here), consistency between the components of every preset, and the asdict/JSON round trip."""
+"""Presets and recipes: the paper preset's tensor shapes (on the meta device: a real 512^2 hourglass forward
+takes ~17 s here), consistency between the components of every preset, the asdict/JSON round trip, the
+training numbers of each recipe, and the older flat presets that checkpoints (the bundled one) still hold."""
 
 from __future__ import annotations
 
@@ -10,9 +11,11 @@ import pytest
 import torch
 
 from refu import configs
-from refu.configs import PRESET_NAMES, Preset, preset
+from refu.configs import LEGACY_TRAINING_KEYS, PRESET_NAMES, Preset, preset
+from refu.data.dataset import sample_config
 from refu.fields import ImplicitField
 from refu.training.field_config import FieldTrainingConfig
+from refu.training.recipes import Recipe, recipe
 
 
 @pytest.mark.parametrize("stage", ["initial", "fusion"])
@@ -35,15 +38,49 @@ def test_paper_preset_shapes_on_the_meta_device(stage):
     assert field.mlp.hidden[0].in_features == width
     assert tuple(out.alpha.shape) == (3, 1000) and tuple(out.rgb_composited.shape) == (3, 1000, 3)
     assert tuple(out.gamma.shape) == (3, 1000, 1 if stage == "initial" else 3)
-    assert p.renderer.n_samples == 48 and p.initial.batch_size == 3
+    assert p.renderer.n_samples == 48 and recipe("paper").initial.batch_size == 3
     print(f"paper {stage} field parameters: {sum(t.numel() for t in field.parameters()):,}")
 
 
 def test_paper_training_numbers():
-    t = configs.paper().initial
+    t = recipe("paper").initial
     assert (t.n_occupancy, t.n_color, t.n_rays, t.iterations) == (5000, 5000, 1000, 200_000)
     assert t.lr == 2e-4 and t.betas == (0.9, 0.999)
     assert all(getattr(t, f.name) == 1.0 for f in dataclasses.fields(t) if f.name.startswith("weight_"))
+    assert recipe("paper").fusion == dataclasses.replace(t, batch_size=2)
+
+
+def test_every_recipes_numbers():
+    """The numbers of each preset, as they stood when they moved out of the presets (issue 18)."""
+    demo, test = recipe("demo"), recipe("test")
+    assert demo.initial == FieldTrainingConfig(batch_size=1, iterations=3000, lr=2e-3, lr_schedule="cosine",
+                                               lr_final=0.05)
+    assert demo.fusion == dataclasses.replace(demo.initial, iterations=800)
+    assert test.initial == test.fusion == FieldTrainingConfig(batch_size=2, n_occupancy=512, n_color=256, n_rays=128,
+                                                              iterations=4)
+    r = recipe("paper").refine
+    assert (r.batch_size, r.lr, r.iterations, r.views_per_subject, r.mirror) == (1, 2e-3, 100_000, 8, False)
+    assert (r.losses.l1, r.losses.adv, r.losses.adv_warmup) == (1.0, 1.0, 0)
+    r = demo.refine
+    assert (r.iterations, r.views_per_subject, r.mirror, r.losses.l1, r.losses.adv, r.losses.adv_warmup) == (
+        1500, 4, True, 10.0, 0.1, 500)
+    assert (test.refine.iterations, test.refine.views_per_subject) == (4, 2)
+    b = recipe("paper").body
+    assert (b.batch_size, b.lr, b.iterations, b.cache_views) == (32, 5e-4, 100_000, 0)
+    assert [(x.batch_size, x.lr, x.iterations, x.cache_views) for x in (demo.body, test.body)] == [
+        (8, 1e-3, 2500, 16), (2, 1e-3, 4, 2)]
+    assert demo.field("fusion") is demo.fusion
+    with pytest.raises(ValueError, match="stage"):
+        demo.field("refine")
+    with pytest.raises(ValueError, match="preset name"):
+        recipe("large")
+
+
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_recipes_round_trip_through_asdict_and_json(name):
+    r = recipe(name)
+    assert r.name == name
+    assert Recipe.from_dict(json.loads(json.dumps(dataclasses.asdict(r)))) == r
 
 
 @pytest.mark.parametrize("name", PRESET_NAMES)
@@ -64,9 +101,41 @@ def test_from_dict_rejects_unknown_keys_and_bad_values():
     with pytest.raises(ValueError, match="Preset.field.stage"):
         Preset.from_dict(bad)
     bad = json.loads(json.dumps(data))
-    bad["initial"]["betas"] = [0.9]
-    with pytest.raises(ValueError, match="Preset.initial.betas"):
+    bad["body"]["image_size"] = 128
+    with pytest.raises(ValueError, match="body.image_size 128 must equal image_size 64"):
         Preset.from_dict(bad)
+    bad = json.loads(json.dumps(dataclasses.asdict(recipe("test"))))
+    bad["initial"]["betas"] = [0.9]
+    with pytest.raises(ValueError, match="Recipe.initial.betas"):
+        Recipe.from_dict(bad)
+
+
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_an_older_flat_preset_loads_without_its_training_numbers(name):
+    """Checkpoints written before the split store the preset with every stage's training numbers and no
+    body estimator: those keys are dropped, ``body`` is None (the body stage records its own)."""
+    r = recipe(name)
+    flat = {k: v for k, v in dataclasses.asdict(preset(name)).items() if k != "body"}
+    flat.update(initial=dataclasses.asdict(r.initial), fusion=dataclasses.asdict(r.fusion),
+                refine_training=dataclasses.asdict(r.refine))
+    assert set(LEGACY_TRAINING_KEYS) <= set(flat)
+    assert Preset.from_dict(json.loads(json.dumps(flat))) == dataclasses.replace(preset(name), body=None)
+
+
+def test_the_bundled_checkpoint_meta_loads_as_a_preset():
+    """``assets/demo.safetensors`` holds the older flat preset (with training numbers, without a body
+    estimator); it reads as the demo architecture, and its body stage records the estimator."""
+    from pathlib import Path
+
+    from refu.checkpoint import config_from_dict, load_checkpoint
+    from refu.inputs.body_estimator import BodyEstimatorConfig
+
+    ckpt = load_checkpoint(Path(__file__).resolve().parents[1] / "assets" / "demo.safetensors")
+    stored = ckpt.meta["preset_config"]
+    assert {"initial", "fusion", "refine_training"} <= set(stored) and "body" not in stored
+    loaded = Preset.from_dict(stored)
+    assert loaded == dataclasses.replace(preset("demo"), body=None)
+    assert config_from_dict(BodyEstimatorConfig, ckpt.stages["body"].config) == preset("demo").body
 
 
 @pytest.mark.parametrize("name", PRESET_NAMES)
@@ -74,9 +143,15 @@ def test_components_agree_with_each_other(name):
     p = preset(name)
     assert p.field.hourglass.input_size == p.image_size == p.camera.resolution
     assert p.field.volume.input_size == p.body_resolution
-    s = p.sample_config("fusion")
+    r = recipe(name)
+    s = sample_config(p, "fusion", r.fusion)
+    assert s.stage == "fusion"
     assert (s.image_size, s.body_resolution, s.camera) == (p.image_size, p.body_resolution, p.camera)
-    assert (s.n_occupancy, s.n_color, s.n_rays) == (p.initial.n_occupancy, p.initial.n_color, p.initial.n_rays)
+    assert (s.n_occupancy, s.n_color, s.n_rays) == (r.fusion.n_occupancy, r.fusion.n_color, r.fusion.n_rays)
+    assert sample_config(p).stage == "refine" and sample_config(p).image_size == p.image_size
+    with pytest.raises(ValueError, match="training recipe"):
+        sample_config(p, "initial")
+    assert p.body.image_size == p.image_size
     assert p.field_config("fusion").stage == "fusion" and p.field_config("fusion").hourglass == p.field.hourglass
 
 

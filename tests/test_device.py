@@ -126,9 +126,9 @@ def _framed_sample(data, tmp_path):
 
     import cv2
 
-    from refu.data.dataset import RefuDataset
+    from refu.data.dataset import RefuDataset, sample_config
 
-    config = dataclasses.replace(preset("test").sample_config("refine"), source_yaws=(0.0,))
+    config = dataclasses.replace(sample_config(preset("test")), source_yaws=(0.0,))
     dataset = RefuDataset(data, split="test", config=config)
     sample = dataset.assemble(0)
     rgb = (sample.image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)

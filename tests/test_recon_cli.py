@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from refu.configs import preset
-from refu.data.dataset import RefuDataset
+from refu.data.dataset import RefuDataset, sample_config
 from refu.scripts.recon import main
 
 
@@ -17,7 +17,7 @@ def inputs(trained_test_checkpoints, tmp_path_factory):
     import dataclasses
 
     data = trained_test_checkpoints["data"]
-    config = dataclasses.replace(preset("test").sample_config("refine"), source_yaws=(0.0,))
+    config = dataclasses.replace(sample_config(preset("test")), source_yaws=(0.0,))
     ds = RefuDataset(data, split="train", config=config, seed=0)
     s = ds.assemble(0)
     folder = tmp_path_factory.mktemp("recon_inputs")

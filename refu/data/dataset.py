@@ -38,7 +38,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal, Protocol
 
 import numpy as np
 import torch
@@ -54,6 +54,9 @@ from refu.data.scans import ScanInfo, ScanSubject, list_scan_folder, load_scan
 from refu.data.thuman import ScanOptions, body_params, conditioning
 from refu.data.thuman import body_model_factory as factory_for_subjects
 from refu.data.views import ViewCache
+
+if TYPE_CHECKING:
+    from refu.configs import Preset
 
 Stage = Literal["initial", "refine", "fusion"]
 _STAGES = ("initial", "refine", "fusion")
@@ -169,6 +172,26 @@ class SampleConfig:
     def test(cls, *, stage: Stage = "initial") -> SampleConfig:
         """Tests: 64^2 views, 512 + 256 points, 128 rays, 32^3 body volume."""
         return cls(stage=stage, image_size=64, n_occupancy=512, n_color=256, n_rays=128, body_resolution=32)
+
+
+class PointCounts(Protocol):
+    """Per-sample point and ray counts of a training recipe (``refu.training.field_config.FieldTrainingConfig``)."""
+
+    n_occupancy: int
+    n_color: int
+    n_rays: int
+
+
+def sample_config(preset: Preset, stage: Stage = "refine", counts: PointCounts | None = None) -> SampleConfig:
+    """The per-sample configuration matching ``preset``'s architecture (image size, camera, body volume) for
+    ``stage``, with the point and ray counts of the stage's training recipe ``counts``; the ``refine`` stage
+    draws no points or rays and takes ``counts`` when given (else the defaults, unused)."""
+    if counts is None and stage != "refine":
+        raise ValueError(f"the {stage} stage draws points and rays: pass the stage's training recipe as counts")
+    points = {} if counts is None else dict(n_occupancy=counts.n_occupancy, n_color=counts.n_color,
+                                            n_rays=counts.n_rays)
+    return SampleConfig(stage=stage, image_size=preset.image_size, camera=preset.camera,
+                        body_resolution=preset.body_resolution, **points)
 
 
 @dataclass(frozen=True, eq=False)

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from refu.body.model import BodyMesh, BodyParams
-from refu.data.dataset import RefuDataset, source_canonical_rotation
+from refu.data.dataset import RefuDataset, sample_config, source_canonical_rotation
 from refu.data.thuman import ScanOptions, body_params
 from refu.evaluation.geometry import geometry_metrics
 from refu.evaluation.texture import psnr, ssim
@@ -150,7 +150,7 @@ def run_protocol(ckpt: Path, data: Path, out: Path, config: EvalConfig = EvalCon
     rec_model = Reconstructor.from_checkpoint(ckpt, device=device)
     preset = rec_model.preset
     yaws = [360.0 * k / config.views for k in range(config.views)]
-    base = RefuDataset(data, split=config.split, config=preset.sample_config("refine"), seed=config.seed,
+    base = RefuDataset(data, split=config.split, config=sample_config(preset), seed=config.seed,
                        scans=scans)
     _check_conditioning(rec_model.checkpoint, base.conditioning, config.body)
     items = [(s, y) for s in range(len(base.subjects)) for y in yaws][shard[0]::shard[1]]
@@ -160,7 +160,7 @@ def run_protocol(ckpt: Path, data: Path, out: Path, config: EvalConfig = EvalCon
     rows: list[dict] = []
     sheet: list[np.ndarray] = []
     datasets = {y: RefuDataset(data, split=config.split, seed=config.seed, scans=scans,
-                               config=dataclasses.replace(preset.sample_config("refine"), source_yaws=(y,)))
+                               config=dataclasses.replace(sample_config(preset), source_yaws=(y,)))
                 for y in yaws}
     for subject, yaw in tqdm(items, desc=f"evaluate shard {shard[0]}/{shard[1]}", disable=not progress):
         t0 = time.perf_counter()

@@ -108,7 +108,7 @@ class Reconstructor:
         if checkpoint.has("body"):
             from refu.inputs.body_estimator import BodyEstimator, BodyEstimatorConfig
 
-            body_config = _stage_config(BodyEstimatorConfig, checkpoint, "body", None)
+            body_config = _stage_config(BodyEstimatorConfig, checkpoint, "body", self.preset.body)
             self.estimator = build_checked(lambda: BodyEstimator(body_config), checkpoint.stages["body"],
                                            name=f"{checkpoint.path} body stage")
             self.estimator.to(self.device).eval()

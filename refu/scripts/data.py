@@ -48,11 +48,12 @@ def _fail(message: str) -> int:
 
 def _prerender(args, listing) -> int:
     from refu.configs import preset
+    from refu.data.dataset import sample_config
     from refu.data.views import ViewCache, prerender
 
     if args.view_cache is None:
         return _fail("prerender needs --view-cache DIR (where the views go)")
-    config = preset(args.preset).sample_config("fusion")
+    config = sample_config(preset(args.preset))  # the views' camera and background
     cache = ViewCache.for_folder(args.view_cache, args.data, config.camera, config.background)
     rendered = prerender(listing.subjects, cache, workers=args.workers)
     print(f"{cache.folder}: {rendered} views rendered, {360 * len(listing.subjects) - rendered} were there; pass "

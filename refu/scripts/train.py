@@ -1,8 +1,11 @@
 """``refu-train``: train ReFu's stages. ``initial`` trains the initial field (paper 3.2), ``refine`` the
 refinement generator on the initial field's coarse back views (3.3.1), ``fusion`` the fusion field on
 ground-truth back views (3.3.2); each writes a checkpoint that also carries the stages of
-the checkpoint given with ``--from``, so the last stage's file holds the whole model. ``all`` runs the
-demo recipe (``refu.training.recipe``): data, every stage, merge, evaluation and the bundled assets."""
+the checkpoint given with ``--from``, so the last stage's file holds the whole model. ``--preset`` names the
+architecture (``refu.configs``) and the training recipe (``refu.training.recipes``); a few of the recipe's
+numbers may be overridden per run (the *training numbers* options, generated from the recipe dataclasses).
+``all`` runs the demo pipeline (``refu.training.recipe``): data, every stage, merge, evaluation and the
+bundled assets."""
 
 from __future__ import annotations
 
@@ -35,6 +38,10 @@ BODY_OPTIONS = ("data", "out", "preset", "steps", "lr", "batch", "init_from", "f
 RECIPE_OPTIONS = ("out", "data", "preset", "seed", "train_subjects", "test_subjects", "refine_subjects",
                   "synth_workers", "voxel_size", "eval_views", "eval_resolution", "eval_estimated", "assets", "samples",
                   "device", "workers", "force_resume")
+# Training numbers a field or refine run may override (fields of FieldTrainingConfig / RefineTrainingConfig;
+# the step count is --steps).
+FIELD_RECIPE_OPTIONS = ("batch_size", "lr", "lr_schedule", "lr_final", "n_occupancy", "n_color", "n_rays")
+REFINE_RECIPE_OPTIONS = ("batch_size", "lr", "ema_half_life")
 _FLAGS = {"init_from": "--from"}
 _METAVARS = {"init_from": "CKPT", "vgg_weights": "FILE", "extra_data": "DIR", "cache_subjects": "N"}
 
@@ -43,9 +50,33 @@ def _add_resume(q: argparse.ArgumentParser) -> None:
     q.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
 
 
+def _recipe_options(stage: str) -> tuple[type, tuple[str, ...]]:
+    """The recipe dataclass of ``stage`` (a field stage or refine) and the fields the command line overrides."""
+    from refu.training.field_config import FieldTrainingConfig
+    from refu.training.refine_config import RefineTrainingConfig
+
+    if stage == "refine":
+        return RefineTrainingConfig, REFINE_RECIPE_OPTIONS
+    return FieldTrainingConfig, FIELD_RECIPE_OPTIONS
+
+
+def recipe_overrides(args: argparse.Namespace, stage: str):
+    """The stage's training numbers: the preset's recipe with the options given (None when none is)."""
+    import dataclasses
+
+    from refu.training.recipes import recipe
+
+    cls, names = _recipe_options(stage)
+    given = {k: v for k, v in options_from(args, cls, names).items() if v is not None}
+    if not given:
+        return None
+    base = recipe(args.preset)
+    return dataclasses.replace(base.refine if stage == "refine" else base.field(stage), **given)
+
+
 def _add_stage(q: argparse.ArgumentParser, stage: str) -> None:
-    """The options of a field or refine stage: its run config's, the preset name, the scan reading and the
-    precision."""
+    """The options of a field or refine stage: its run config's, the preset name, the recipe overrides, the
+    scan reading and the precision."""
     from refu.data.thuman import add_scan_arguments
     from refu.training.field import FieldRunConfig
     from refu.training.precision import PrecisionConfig
@@ -59,9 +90,13 @@ def _add_stage(q: argparse.ArgumentParser, stage: str) -> None:
         # None: sized to the machine (see the fields' docstrings), the command line's defaults.
         add_options(q, FieldRunConfig, FIELD_OPTIONS, flags=_FLAGS, metavars=_METAVARS,
                     defaults={"workers": None, "cache_subjects": None})
-    q.add_argument("--preset", choices=PRESET_NAMES, default="demo", help="sizes, architecture and training "
-                   "numbers (default: demo)")
+    q.add_argument("--preset", choices=PRESET_NAMES, default="demo", help="architecture (refu.configs) and "
+                   "training recipe (refu.training.recipes) (default: demo)")
     _add_resume(q)
+    cls, names = _recipe_options(stage)
+    group = q.add_argument_group("training numbers", "override the preset's recipe (default: the preset's values, "
+                                 "saved with the run and compared on --resume)")
+    add_options(group, cls, names, defaults=dict.fromkeys(names))
     add_scan_arguments(q)
     add_options(q, PrecisionConfig, ("amp", "tf32"))
 
@@ -146,7 +181,11 @@ def main(argv: list[str] | None = None) -> int:
         return _train_refine(args)
     if args.stage == "body":
         return _train_body(args)
-    run = FieldRunConfig(preset=preset(args.preset), stage=args.stage, scans=scan_options_from(args),
+    try:
+        training = recipe_overrides(args, args.stage)
+    except ValueError as err:
+        return _fail(str(err))
+    run = FieldRunConfig(preset=preset(args.preset), stage=args.stage, scans=scan_options_from(args), training=training,
                          precision=PrecisionConfig(**options_from(args, PrecisionConfig, ("amp", "tf32"))),
                          **options_from(args, FieldRunConfig, FIELD_OPTIONS))
     try:
@@ -188,7 +227,11 @@ def _train_refine(args: argparse.Namespace) -> int:
 
     chosen = preset(args.preset)
     chosen = dataclasses.replace(chosen, refine=dataclasses.replace(chosen.refine, modulation=args.modulation))
-    run = RefineRunConfig(preset=chosen, scans=scan_options_from(args),
+    try:
+        training = recipe_overrides(args, "refine")
+    except ValueError as err:
+        return _fail(str(err))
+    run = RefineRunConfig(preset=chosen, scans=scan_options_from(args), training=training,
                           precision=PrecisionConfig(**options_from(args, PrecisionConfig, ("amp", "tf32"))),
                           **options_from(args, RefineRunConfig, REFINE_OPTIONS))
     try:

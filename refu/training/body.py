@@ -25,7 +25,7 @@ A run folder holds ``body.safetensors`` (stage ``body`` with the stages carried 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -36,15 +36,16 @@ from safetensors.torch import save as safetensors_bytes
 from refu.body.anny_backend import PHENOTYPES, AnnyBody
 from refu.body.model import BodyParams
 from refu.checkpoint import StageState, load_into
-from refu.configs import PresetName, preset
-from refu.data.dataset import RefuDataset
+from refu.configs import Preset, PresetName, preset
+from refu.data.dataset import RefuDataset, sample_config
 from refu.data.scans import load_scan, read_body_params
 from refu.inputs.body_estimator import STAGE_NAME, BodyEstimator, BodyPrediction, rotation_y, yaw_bin
 from refu.serialization import atomic_write
-from refu.training.body_config import BodyTrainingConfig, body_stage
+from refu.training.body_config import BodyTrainingConfig
 from refu.training.loop import Intervals, run_training
 from refu.training.scaffold import RunParts, load_init_from, resume_run, run_meta, save_run
-from refu.training.state import plain_settings, require_finite_weights
+from refu.training.recipes import recipe
+from refu.training.state import require_finite_weights
 
 CHECKPOINT_NAME = "body.safetensors"
 LOG_FIELDS = ("step", "seconds", "lr", "total", "vertex", "vertex_cm", "yaw", "yaw_accuracy", "rotation", "joints",
@@ -61,7 +62,8 @@ class BodyRunConfig:
     out: Path
     """Run folder."""
     preset: PresetName = "demo"
-    """Sizes (image size, camera) and the estimator's architecture and training numbers."""
+    """Sizes (image size, camera) and the estimator's architecture (``Preset.body``), and the training
+    numbers (``refu.training.recipes.recipe(preset).body``)."""
     steps: int | None = None
     """Optimiser steps in all (None: the preset's)."""
     lr: float | None = None
@@ -93,9 +95,7 @@ class BodyRunConfig:
 
     def training(self) -> BodyTrainingConfig:
         """The preset's training numbers with this run's overrides."""
-        from dataclasses import replace
-
-        base = body_stage(self.preset).training
+        base = recipe(self.preset).body
         overrides = {k: v for k, v in (("iterations", self.steps), ("lr", self.lr), ("batch_size", self.batch),
                                        ("cache_views", self.cache_views)) if v is not None}
         return replace(base, **overrides)
@@ -276,6 +276,21 @@ def jitter_colours(images: torch.Tensor, masks: torch.Tensor, rng: np.random.Gen
 
 
 # ------------------------------------------------------------------------------------ trainer
+@dataclass(frozen=True)
+class BodySettings:
+    """What decides a body-estimator run's results beyond its step count: saved with its training state,
+    compared field by field on resume (``refu.training.state.check_settings``)."""
+
+    preset: PresetName
+    """The preset's name (a differing name hides the differences of ``preset_config`` and ``recipe``)."""
+    seed: int
+    """The run's seed."""
+    preset_config: Preset
+    """The architecture (the estimator is ``preset_config.body``; sizes and camera of the views)."""
+    recipe: BodyTrainingConfig
+    """The training numbers, with the recipe's ``iterations`` (``--steps`` extends a run)."""
+
+
 class BodyTrainer:
     """Holds the estimator, the body model, the optimiser and the data; ``step()`` runs one step."""
 
@@ -286,13 +301,12 @@ class BodyTrainer:
         self.device = torch.device(run.device)
         self.total_steps = int(self.train_config.iterations)
         torch.manual_seed(run.seed)
-        self.model = BodyEstimator(body_stage(run.preset).estimator).to(self.device)
+        self.model = BodyEstimator(self.preset.body).to(self.device)
         self.body = AnnyBody(verbose=progress)
         self.carried = self._carried_stages()
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.train_config.lr)
         views = self.train_config.cache_views
-        sample_config = self.preset.sample_config("refine")
-        self.dataset = RefuDataset(run.data, split="train", config=sample_config, seed=run.seed,
+        self.dataset = RefuDataset(run.data, split="train", config=sample_config(self.preset, "refine"), seed=run.seed,
                                    views_per_subject=views or 360, cache_size=run.cache_subjects)
         self.truths = body_truths(self.dataset, self.body, self.model.config.joints).to(self.device)
         self.body.model.to(self.device)  # after the truths: AnnyBody.pose builds its inputs on the CPU
@@ -384,7 +398,7 @@ class BodyTrainer:
         """Write the checkpoint and the training state (both atomic)."""
         metrics = metrics or {}
         require_finite_weights({STAGE_NAME: self.model}, self.step_index)
-        info = {"steps": self.step_index, "metrics": metrics, "training": asdict(self.train_config),
+        info = {"steps": self.step_index, "metrics": metrics, "recipe": self.train_config,
                 "init_from": None if self.run.init_from is None else str(self.run.init_from)}
         meta = run_meta(self.preset, data=self.run.data, metrics=metrics, steps=self.step_index, seed=self.run.seed)
         save_run(self.checkpoint_path, stages={**self.carried, STAGE_NAME: StageState.from_module(
@@ -396,12 +410,13 @@ class BodyTrainer:
 
     def _resume(self) -> None:
         self.step_index = resume_run(self.checkpoint_path, parts=self._parts(), settings=self.settings(),
-                                     force=self.run.force_resume).step
+                                     force=self.run.force_resume, legacy_recipe="training").step
 
-    def settings(self) -> dict:
+    def settings(self) -> BodySettings:
         """What decides this run's results beyond its step count (compared on resume)."""
-        config = {k: v for k, v in asdict(self.train_config).items() if k != "iterations"}
-        return plain_settings({"preset": self.run.preset, "seed": self.run.seed, "training": config})
+        # The recipe's own step count, not this run's: a longer --steps extends a run, it does not change it.
+        numbers = replace(self.train_config, iterations=recipe(self.run.preset).body.iterations)
+        return BodySettings(preset=self.run.preset, seed=self.run.seed, preset_config=self.preset, recipe=numbers)
 
 
 def train_body(run: BodyRunConfig, *, resume: bool = False, progress: bool = True) -> Path:

@@ -1,12 +1,12 @@
-"""The body estimator's stage presets (``refu.training.body``): for each preset name the estimator's
-architecture and its training numbers, picked in one place (:func:`body_stage`)."""
+"""Training numbers of the body estimator, beside its trainer (``refu.training.body``), with their values per
+preset name (:func:`body_training`; ``refu.training.recipes`` gathers every stage's). The estimator's
+architecture is the preset's (``refu.configs.Preset.body``)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 from refu.configs import PRESET_NAMES, PresetName
-from refu.inputs.body_estimator import BodyEstimatorConfig
 from refu.training.schedule import cosine_lr
 
 
@@ -55,26 +55,15 @@ class BodyTrainingConfig:
         return cosine_lr(self.lr, self.lr_final, step, total)
 
 
-@dataclass(frozen=True)
-class BodyStage:
-    """The body stage of one preset."""
-
-    estimator: BodyEstimatorConfig
-    """The estimator's architecture (stored with the checkpoint's ``body`` stage)."""
-    training: BodyTrainingConfig
-    """Its training numbers."""
-
-
-def body_stage(name: PresetName) -> BodyStage:
-    """The body stage of preset ``name``. paper: GPU, fresh views, batch 32; demo: 2500 steps of 8 on 16
-    cached views per subject (measured on 39 subjects of a busy 2-core machine, one thread: ~10 min of
-    rendering, 22 min of training, 19 cm mean / 16 cm median held-out error); test: a few steps."""
+def body_training(name: PresetName) -> BodyTrainingConfig:
+    """The body estimator's training numbers in preset ``name`` (its architecture is the preset's ``body``,
+    ``refu.configs``). paper: GPU, fresh views, batch 32; demo: 2500 steps of 8 on 16 cached views per
+    subject (measured on 39 subjects of a busy 2-core machine, one thread: ~10 min of rendering, 22 min of
+    training, 19 cm mean / 16 cm median held-out error); test: a few steps."""
     if name == "paper":
-        return BodyStage(BodyEstimatorConfig.paper(), BodyTrainingConfig())
+        return BodyTrainingConfig()
     if name == "demo":
-        return BodyStage(BodyEstimatorConfig.demo(),
-                         BodyTrainingConfig(batch_size=8, lr=1e-3, iterations=2500, cache_views=16))
+        return BodyTrainingConfig(batch_size=8, lr=1e-3, iterations=2500, cache_views=16)
     if name == "test":
-        return BodyStage(BodyEstimatorConfig.test(),
-                         BodyTrainingConfig(batch_size=2, lr=1e-3, iterations=4, cache_views=2))
+        return BodyTrainingConfig(batch_size=2, lr=1e-3, iterations=4, cache_views=2)
     raise ValueError(f"preset name must be one of {PRESET_NAMES}, got {name!r}")

@@ -10,8 +10,12 @@ stage may start from a checkpoint holding the initial stage (``init_from``): eve
 shape agree is copied (the image and volume encoders), the back-view encoder starts as a copy of the
 image encoder, and the MLP, whose input and output widths differ, starts fresh.
 
-A run folder holds ``<stage>.safetensors`` (the checkpoint: weights, preset, provenance, and the stages
-carried over from ``init_from``, so the last stage's file holds the whole model),
+The training numbers are the stage's recipe (``refu.training.recipes``: the preset's, or the run's own
+``training``); the checkpoint's entry records them (``info["recipe"]``) and the settings compared on resume
+(:class:`FieldSettings`) hold them.
+
+A run folder holds ``<stage>.safetensors`` (the checkpoint: weights, preset architecture, provenance, and the
+stages carried over from ``init_from``, so the last stage's file holds the whole model),
 ``<stage>.training.safetensors`` (weights, optimiser, RNG and data position: what ``--resume`` reads),
 ``log.csv`` (one row of losses per logged step) and ``previews/`` (source | volume-rendered back view
 c' | ground-truth back view). Both safetensors files are written atomically and together, so a
@@ -30,8 +34,8 @@ import numpy as np
 import torch
 
 from refu.checkpoint import StageState
-from refu.configs import Preset
-from refu.data.dataset import RefuDataset, TrainingBatch, collate
+from refu.configs import Preset, PresetName
+from refu.data.dataset import RefuDataset, TrainingBatch, collate, sample_config
 from refu.data.thuman import ScanOptions
 from refu.fields import ImplicitField, Stage
 from refu.rendering.volume import render_image, render_rays
@@ -40,7 +44,9 @@ from refu.training import loader
 from refu.training.precision import MixedPrecision, PrecisionConfig
 from refu.training.loop import Intervals, run_training
 from refu.training.scaffold import DataPosition, RunParts, epoch_order, load_init_from, resume_run, run_meta, save_run
-from refu.training.state import plain_settings, require_finite_weights
+from refu.training.field_config import FieldTrainingConfig
+from refu.training.recipes import recipe
+from refu.training.state import require_finite_weights
 from refu.training.losses import TERMS, initial_losses
 
 VIEWS_PER_SUBJECT = 360
@@ -54,17 +60,19 @@ def checkpoint_name(stage: str) -> str:
 
 @dataclass(frozen=True)
 class FieldRunConfig:
-    """What one ``refu-train initial`` or ``refu-train fusion`` run does (the preset holds the model and
-    the paper's numbers)."""
+    """What one ``refu-train initial`` or ``refu-train fusion`` run does (the preset holds the model, the
+    recipe the training numbers)."""
 
     data: Path
     """refu-layout data folder (``refu-synth`` output) or scan folder."""
     out: Path
     """Run folder."""
     preset: Preset
-    """Architecture, sizes and training numbers."""
+    """Architecture and sizes."""
+    training: FieldTrainingConfig | None = None
+    """Training numbers (None: the stage's in the preset's recipe, ``refu.training.recipes.recipe``)."""
     steps: int | None = None
-    """Optimiser steps in all (None: the preset's iterations)."""
+    """Optimiser steps in all (None: the training numbers' iterations)."""
     volume_loss: bool = True
     """False trains with 3D supervision only (the paper's PaMIR-like baseline)."""
     seed: int = 0
@@ -100,6 +108,27 @@ class FieldRunConfig:
     """Mixed precision / TF32 on CUDA (``refu.training.precision``; ignored with a note on the CPU)."""
 
 
+@dataclass(frozen=True)
+class FieldSettings:
+    """What decides a field run's results beyond its step count: saved with its training state, compared
+    field by field on resume (``refu.training.state.check_settings``)."""
+
+    stage: Stage
+    """Which field."""
+    preset: PresetName
+    """The preset's name (a differing name hides the differences of ``preset_config`` and ``recipe``)."""
+    seed: int
+    """The run's seed."""
+    volume_loss: bool
+    """Whether L_vol is on."""
+    source_yaws: tuple[int, ...] | None
+    """The restricted source yaws, if any."""
+    preset_config: Preset
+    """The architecture."""
+    recipe: FieldTrainingConfig
+    """The training numbers."""
+
+
 class FieldTrainer:
     """Holds the field, the optimiser and the data position; ``step()`` runs one optimiser step."""
 
@@ -109,8 +138,8 @@ class FieldTrainer:
         self.rank, self.world = dist_utils.rank_and_world()
         self.device = dist_utils.device_for_rank(run.device)
         preset = run.preset
-        self.train = preset.training(run.stage)
-        # Loss weights from the preset (FieldTrainingConfig.weight_<term>); L_vol off for the 3D-only baseline.
+        self.train = run.training if run.training is not None else recipe(preset.name).field(run.stage)
+        # Loss weights from the recipe (FieldTrainingConfig.weight_<term>); L_vol off for the 3D-only baseline.
         self.weights = {name: 0.0 if name.startswith("volume") and not run.volume_loss
                         else float(getattr(self.train, f"weight_{name}")) for name in TERMS}
         self.total_steps = int(run.steps or self.train.iterations)
@@ -122,14 +151,12 @@ class FieldTrainer:
         if run.stage == "fusion" and "initial" in self.carried and not resume:
             self._init_from_initial(self.carried["initial"])
         self.optimizer = torch.optim.Adam(self.field.parameters(), lr=self.train.lr, betas=self.train.betas)
-        sample_config = preset.sample_config(run.stage)
-
-
+        samples = sample_config(preset, run.stage, self.train)
         if run.source_yaws is not None:
-            sample_config = dataclasses.replace(sample_config, source_yaws=tuple(run.source_yaws))
+            samples = dataclasses.replace(samples, source_yaws=tuple(run.source_yaws))
         # Many views per subject make an epoch long, so a DataLoader (and its workers) lives for many steps
         # even on a handful of subjects; every index still draws its own source yaw and samples.
-        self.dataset = RefuDataset(run.data, split="train", config=sample_config, seed=run.seed,
+        self.dataset = RefuDataset(run.data, split="train", config=samples, seed=run.seed,
                                    views_per_subject=VIEWS_PER_SUBJECT, cache_size=run.cache_subjects or 1,
                                    scans=run.scans)
         self.workers = loader.default_workers(self.device, world=self.world) if run.workers is None else run.workers
@@ -226,7 +253,7 @@ class FieldTrainer:
             return
         info = {"steps": self.step_index, "volume_loss": self.run.volume_loss, "metrics": metrics or {},
                 "body_model": self.dataset.conditioning, "precision": self.precision.describe(),
-                "init_from": None if self.run.init_from is None else str(self.run.init_from)}
+                "init_from": None if self.run.init_from is None else str(self.run.init_from), "recipe": self.train}
         meta = run_meta(self.run.preset, data=self.run.data, metrics=metrics, steps=self.step_index,
                         seed=self.run.seed)
         save_run(self.checkpoint_path, stages={**self.carried, self.stage: StageState.from_module(
@@ -238,16 +265,15 @@ class FieldTrainer:
                         generators={"render_generator": self.render_generator})
 
     def _resume(self) -> None:
-        state = resume_run(self.checkpoint_path, parts=self._parts(), settings=self.settings(),
-                           force=self.run.force_resume, map_location=self.device)
-        self.step_index = state.step
-        self.position.restore(state)
+        self.step_index = resume_run(self.checkpoint_path, parts=self._parts(), settings=self.settings(),
+                                     force=self.run.force_resume, legacy_recipe=self.stage, position=self.position,
+                                     map_location=self.device).step
 
-    def settings(self) -> dict:
+    def settings(self) -> FieldSettings:
         """What decides this run's results beyond its step count (compared on resume)."""
-        return plain_settings({"stage": self.stage, "preset": self.run.preset.name, "seed": self.run.seed,
-                               "volume_loss": self.run.volume_loss, "source_yaws": self.run.source_yaws,
-                               "preset_config": dataclasses.asdict(self.run.preset)})
+        return FieldSettings(stage=self.stage, preset=self.run.preset.name, seed=self.run.seed,
+                             volume_loss=self.run.volume_loss, source_yaws=self.run.source_yaws,
+                             preset_config=self.run.preset, recipe=self.train)
 
     # ------------------------------------------------------------------------------- previews
     @torch.no_grad()
@@ -255,7 +281,7 @@ class FieldTrainer:
         """Save source | volume-rendered back view (c') | ground-truth back view of the first subject."""
         import cv2
 
-        cfg = dataclasses.replace(self.run.preset.sample_config("initial"), stage="fusion", source_yaws=(0,))
+        cfg = dataclasses.replace(sample_config(self.run.preset, "fusion", self.train), source_yaws=(0,))
         sample = RefuDataset(self.run.data, split="train", config=cfg, seed=self.run.seed,
                              scans=self.run.scans).assemble(0)
         self.field.train(False)

@@ -1,5 +1,15 @@
-"""Training numbers of the implicit-field stages (paper 4.1), beside their trainer (``refu.training.field``);
-the presets that use them are in ``refu.configs``."""
+"""Training numbers of the implicit-field stages (paper 4.1), beside their trainer (``refu.training.field``),
+with their values per preset name (:func:`field_training`; ``refu.training.recipes`` gathers every stage's).
+
+``paper``: batch 3 (initial) and 2 (fusion), 5000 + 5000 points, 1000 rays, Adam 2e-4 (0.9, 0.999), 200k
+iterations. The paper gives no loss weights; every term of L_R and L_vol is weighted 1.0 here. ``demo``
+trains the initial stage on a 2-core CPU in about an hour: batch 1 and the paper's point and ray counts,
+3000 initial and 800 fusion iterations (the fusion encoders start from the initial stage's; the whole demo
+recipe, ``refu-train all``, then fits in about two hours here); with 60x fewer steps than the paper it takes
+a 10x higher learning rate (2e-3) annealed along a cosine to 1e-4 (the paper keeps 2e-4 constant): in
+5-minute overfit trials a constant 2e-4 to 1e-3 left the occupancy clearly short of a cosine-annealed 5e-3.
+``test``: batch 2, 512 + 256 points, 128 rays, 4 iterations, for the test suite.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +18,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 from refu.training.schedule import cosine_lr
+
+FieldStage = Literal["initial", "fusion"]
 
 
 @dataclass(frozen=True)
@@ -68,3 +80,17 @@ class FieldTrainingConfig:
         weights = [f.name for f in dataclasses.fields(self) if f.name.startswith("weight_")]
         if any(getattr(self, w) < 0 for w in weights):
             raise ValueError(f"loss weights must be non-negative, got {[getattr(self, w) for w in weights]}")
+
+
+def field_training(name: str, stage: FieldStage) -> FieldTrainingConfig:
+    """The training numbers of field stage ``stage`` in preset ``name`` (module docstring)."""
+    if stage not in ("initial", "fusion"):
+        raise ValueError(f"stage must be 'initial' or 'fusion', got {stage!r}")
+    if name == "paper":
+        return FieldTrainingConfig(batch_size=3 if stage == "initial" else 2)
+    if name == "demo":
+        return FieldTrainingConfig(batch_size=1, iterations=3000 if stage == "initial" else 800, lr=2e-3,
+                                   lr_schedule="cosine", lr_final=0.05)
+    if name == "test":
+        return FieldTrainingConfig(batch_size=2, n_occupancy=512, n_color=256, n_rays=128, iterations=4)
+    raise ValueError(f"preset name must be one of ('paper', 'demo', 'test'), got {name!r}")

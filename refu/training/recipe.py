@@ -52,7 +52,7 @@ class RecipeConfig:
     data: Path = Path("data/demo")
     """Holds the ``train`` and ``test`` refu-synth folders (made or completed here)."""
     preset: PresetName = "demo"
-    """Sizes and training numbers of every stage."""
+    """Architecture of every stage (``refu.configs``) and their training numbers (``refu.training.recipes``)."""
     seed: int = 0
     """Seeds the training subjects (the test subjects use seed + 1) and every stage."""
     train_subjects: int = 40
@@ -161,11 +161,11 @@ def write_samples(config: RecipeConfig, folder: Path) -> list[Path]:
     from PIL import Image
 
     from refu.configs import preset as preset_named
-    from refu.data.dataset import RefuDataset
+    from refu.data.dataset import RefuDataset, sample_config
 
-    preset = preset_named(config.preset)
-    sample_config = dataclasses.replace(preset.sample_config("refine"), source_yaws=(0.0,), pitch_range=(0.0, 0.0))
-    dataset = RefuDataset(config.test_data, split="test", config=sample_config, seed=0, views_per_subject=1)
+    samples = dataclasses.replace(sample_config(preset_named(config.preset), "refine"), source_yaws=(0.0,),
+                                  pitch_range=(0.0, 0.0))
+    dataset = RefuDataset(config.test_data, split="test", config=samples, seed=0, views_per_subject=1)
     written = []
     for i, subject in enumerate(dataset.subjects[:config.samples]):
         sample = dataset.assemble(i)
@@ -190,15 +190,15 @@ def run_recipe(config: RecipeConfig, *, only: Sequence[str] | None = None, progr
     from refu.checkpoint import merge_checkpoints
     from refu.configs import preset as preset_named
     from refu.training.body import BodyRunConfig, train_body
-    from refu.training.body_config import body_stage
     from refu.training.field import FieldRunConfig, train_field
+    from refu.training.recipes import recipe
     from refu.training.refine import RefineRunConfig, train_refine
 
     unknown = sorted(set(only or ()) - set(STEPS))
     if unknown:
         raise ValueError(f"unknown recipe steps {unknown}; choose from {', '.join(STEPS)}")
     wanted = [s for s in STEPS if only is None or s in only]
-    preset = preset_named(config.preset)
+    preset, numbers = preset_named(config.preset), recipe(config.preset)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "recipe.json").write_text(json.dumps({k: str(v) if isinstance(v, Path) else v
@@ -208,13 +208,13 @@ def run_recipe(config: RecipeConfig, *, only: Sequence[str] | None = None, progr
         if step == "data":
             make_data(config)
         elif step == "initial":
-            train_or_resume("initial", out / "initial", "initial", preset.initial.iterations,
+            train_or_resume("initial", out / "initial", "initial", numbers.initial.iterations,
                         lambda resume: train_field(FieldRunConfig(
                             data=config.train_data, out=out / "initial", preset=preset, seed=config.seed,
                             workers=config.workers, device=config.device, stage="initial", checkpoint_every=100,
                             preview_every=500, force_resume=config.force_resume), resume=resume, progress=progress))
         elif step == "refine":
-            train_or_resume("refine", out / "refine", "refine", preset.refine_training.iterations,
+            train_or_resume("refine", out / "refine", "refine", numbers.refine.iterations,
                         lambda resume: train_refine(RefineRunConfig(
                             data=config.train_data, out=out / "refine", preset=preset,
                             extra_data=(config.refine_data,) if config.refine_subjects else (),
@@ -223,7 +223,7 @@ def run_recipe(config: RecipeConfig, *, only: Sequence[str] | None = None, progr
                             force_resume=config.force_resume),
                             resume=resume, progress=progress))
         elif step == "fusion":
-            train_or_resume("fusion", out / "fusion", "fusion", preset.fusion.iterations,
+            train_or_resume("fusion", out / "fusion", "fusion", numbers.fusion.iterations,
                         lambda resume: train_field(FieldRunConfig(
                             data=config.train_data, out=out / "fusion", preset=preset, seed=config.seed,
                             workers=config.workers, device=config.device, stage="fusion", checkpoint_every=100,
@@ -231,7 +231,7 @@ def run_recipe(config: RecipeConfig, *, only: Sequence[str] | None = None, progr
                             force_resume=config.force_resume),
                             resume=resume, progress=progress))
         elif step == "body":
-            train_or_resume("body", out / "body", "body", body_stage(config.preset).training.iterations,
+            train_or_resume("body", out / "body", "body", numbers.body.iterations,
                         lambda resume: train_body(BodyRunConfig(
                             data=config.train_data, out=out / "body", preset=config.preset, seed=config.seed,
                             device=config.device, force_resume=config.force_resume), resume=resume, progress=progress))

@@ -48,8 +48,8 @@ import numpy as np
 import torch
 
 from refu.checkpoint import CheckpointError, StageState, load_into
-from refu.configs import Preset
-from refu.data.dataset import RefuDataset
+from refu.configs import Preset, PresetName
+from refu.data.dataset import RefuDataset, sample_config
 from refu.data.thuman import ScanOptions
 from refu.fields import ImplicitField
 from refu.nets.discriminator import Discriminator
@@ -59,7 +59,9 @@ from refu.training.loop import Intervals, run_training
 from refu.training.precision import MixedPrecision, PrecisionConfig
 from refu.training.refine_data import BackViewCache, ConcatViews, RefineInputs, mirror_views, render_inputs
 from refu.training.scaffold import DataPosition, RunParts, epoch_order, load_init_from, resume_run, run_meta, save_run
-from refu.training.state import plain_settings, require_finite_weights
+from refu.training.recipes import recipe
+from refu.training.refine_config import RefineTrainingConfig
+from refu.training.state import require_finite_weights
 from refu.training.refine_losses import (discriminator_adv_loss, generator_adv_loss, generator_total, masked_l1,
                                          perceptual_loss_from, r1_penalty)
 
@@ -76,20 +78,22 @@ class RefineRunConfig:
     out: Path
     """Run folder."""
     preset: Preset
-    """Architecture and training numbers (``preset.refine``, ``preset.refine_training``)."""
+    """Architecture (``preset.refine``; the initial field of ``init_from`` is ``preset.field``)."""
     init_from: Path
     """Checkpoint holding the trained initial stage (same preset); its stages are carried into ours."""
     extra_data: tuple[Path, ...] = ()
     """More refu-layout folders whose training split joins ``data``'s (module docstring: subjects the initial
     stage never saw give coarse views with its test-time errors)."""
+    training: RefineTrainingConfig | None = None
+    """Training numbers (None: the preset's recipe's, ``refu.training.recipes.recipe(name).refine``)."""
     steps: int | None = None
-    """Steps in all (None: the preset's ``refine_training.iterations``)."""
+    """Steps in all (None: the training numbers' ``iterations``)."""
     vgg_weights: Path | None = None
     """torchvision VGG19 state dict for the perceptual loss (None: the term is off)."""
     seed: int = 0
     """Seeds the weights, the data order, the cached views and the noise."""
     views_per_subject: int | None = None
-    """Cached source views per subject (None: the preset's ``refine_training.views_per_subject``)."""
+    """Cached source views per subject (None: the training numbers' ``views_per_subject``)."""
     footprint_dilation: int = 6
     """Pixels the ground-truth back mask is dilated by to choose the rays rendered into the cache."""
     checkpoint_every: int = 200
@@ -122,6 +126,27 @@ def load_initial_field(path: Path, preset: Preset, device: torch.device) -> tupl
     return field, ckpt.stages
 
 
+@dataclass(frozen=True)
+class RefineSettings:
+    """What decides a refinement run's results beyond its step count: saved with its training state,
+    compared field by field on resume (``refu.training.state.check_settings``)."""
+
+    preset: PresetName
+    """The preset's name (a differing name hides the differences of ``preset_config`` and ``recipe``)."""
+    seed: int
+    """The run's seed."""
+    views_per_subject: int
+    """Cached source views per subject."""
+    perceptual: bool
+    """Whether the VGG perceptual loss is on."""
+    extra_data: int
+    """How many extra data folders join the training split."""
+    preset_config: Preset
+    """The architecture (the generator's modulation among it)."""
+    recipe: RefineTrainingConfig
+    """The training numbers."""
+
+
 class RefineTrainer:
     """Generator, discriminator, their optimisers, the cache and the data position; ``step()`` trains both."""
 
@@ -130,7 +155,7 @@ class RefineTrainer:
         self.rank, self.world = dist_utils.rank_and_world()
         self.device = dist_utils.device_for_rank(run.device)
         preset = run.preset
-        self.train = preset.refine_training
+        self.train = run.training if run.training is not None else recipe(preset.name).refine
         self.total_steps = int(run.steps or self.train.iterations)
         self.initial, stages = load_initial_field(run.init_from, preset, self.device)
         self.carried = {name: st for name, st in stages.items() if name != "refine"}
@@ -147,7 +172,7 @@ class RefineTrainer:
         if self.perceptual is not None:
             self.perceptual.to(self.device)
         self.weights = self.train.losses if self.perceptual is not None else self.train.losses.without_perceptual()
-        config = dataclasses.replace(preset.sample_config("refine"), source_yaws=None)
+        config = dataclasses.replace(sample_config(preset, "refine"), source_yaws=None)
         self.views_per_subject = int(run.views_per_subject or self.train.views_per_subject)
         extra = ScanOptions(smpl_dir=run.scans.smpl_dir, smpl_gender=run.scans.smpl_gender)
         sources = [(run.data, run.scans)] + [(folder, extra) for folder in run.extra_data]
@@ -300,7 +325,8 @@ class RefineTrainer:
                 "weights": f"running average (ema_half_life {self.train.ema_half_life:g} images, "
                            f"ramp-up {self.train.ema_rampup})",
                 "perceptual_message": self.perceptual_message, "metrics": metrics or {},
-                "views_per_subject": self.views_per_subject, "init_from": str(self.run.init_from)}
+                "views_per_subject": self.views_per_subject, "init_from": str(self.run.init_from),
+                "recipe": self.train}
         meta = run_meta(self.run.preset, data=self.run.data, metrics=metrics, steps=self.step_index,
                         seed=self.run.seed)
         stages = {**self.carried, "refine": StageState.from_module(self.generator_ema, config=self.run.preset.refine,
@@ -316,17 +342,15 @@ class RefineTrainer:
                         generators={"noise": self.noise}, fallbacks={"generator_ema": "generator"})
 
     def _resume(self) -> None:
-        state = resume_run(self.checkpoint_path, parts=self._parts(), settings=self.settings(),
-                           force=self.run.force_resume, map_location=self.device)
-        self.step_index = state.step
-        self.position.restore(state)
+        self.step_index = resume_run(self.checkpoint_path, parts=self._parts(), settings=self.settings(),
+                                     force=self.run.force_resume, legacy_recipe="refine_training",
+                                     position=self.position, map_location=self.device).step
 
-    def settings(self) -> dict:
+    def settings(self) -> RefineSettings:
         """What decides this run's results beyond its step count (compared on resume)."""
-        return plain_settings({"preset": self.run.preset.name, "seed": self.run.seed,
-                               "views_per_subject": self.views_per_subject, "perceptual": self.perceptual is not None,
-                               "extra_data": len(self.run.extra_data),
-                               "preset_config": dataclasses.asdict(self.run.preset)})
+        return RefineSettings(preset=self.run.preset.name, seed=self.run.seed, views_per_subject=self.views_per_subject,
+                              perceptual=self.perceptual is not None, extra_data=len(self.run.extra_data),
+                              preset_config=self.run.preset, recipe=self.train)
 
     # -------------------------------------------------------------------------------- previews
     @torch.no_grad()

@@ -1,5 +1,6 @@
 """Training numbers of the refinement stage (paper 4.1, last paragraph; eq. 11's weights and the R1 schedule),
-beside its trainer (``refu.training.refine``); the presets that use them are in ``refu.configs``."""
+beside its trainer (``refu.training.refine``), with their values per preset name (:func:`refine_training`;
+``refu.training.recipes`` gathers every stage's)."""
 
 from __future__ import annotations
 
@@ -110,3 +111,28 @@ class RefineTrainingConfig:
         if self.ema_rampup is not None:
             half_life = min(half_life, images_seen * self.ema_rampup)
         return 0.5 ** (batch_images / half_life) if half_life > 0 else 0.0
+
+
+def refine_training(name: str) -> RefineTrainingConfig:
+    """The refinement numbers of preset ``name``: the paper's recipe (``paper``), :func:`demo_refine_training`,
+    or 4 steps on 2 views per subject (``test``)."""
+    if name == "paper":
+        return RefineTrainingConfig()
+    if name == "demo":
+        return demo_refine_training()
+    if name == "test":
+        return RefineTrainingConfig(iterations=4, views_per_subject=2)
+    raise ValueError(f"preset name must be one of ('paper', 'demo', 'test'), got {name!r}")
+
+
+def demo_refine_training() -> RefineTrainingConfig:
+    """The demo's refinement numbers. Deviations from the paper's recipe, for 1500 steps on ~120 subjects
+    without VGG weights: the masked L1 weighs 10 (not 1) and the adversarial term 0.1 (not 1), ramped in
+    over the first 500 generator steps, and half the views are mirrored. With the paper's weights the
+    adversarial term (~0.7 with the discriminator at chance) outweighed L1 (~0.05) and the refined back
+    view came out worse than the coarse one (issue 4); at weight 1 after the L1 change, sharp texture that
+    did not line up with the ground truth still cost more L1 than it saved (24 held-out views: L1 0.0924
+    against the coarse 0.0875); at 0.1 the refined view is better on both L1 and PSNR (0.0867 / 16.63 dB
+    against 0.0875 / 16.41; README, *Measured*)."""
+    return RefineTrainingConfig(iterations=1500, views_per_subject=4, mirror=True,
+                                losses=RefineLossWeights(l1=10.0, adv=0.1, adv_warmup=500))

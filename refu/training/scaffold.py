@@ -5,9 +5,11 @@
   takes its share of every batch), and :class:`DataPosition`, where a run is in that order (epoch, batches
   of it consumed), which a training state saves so a resumed run continues with the next batch.
 - **Save/resume.** :class:`RunParts` names what a trainer saves and restores (models, optimisers, torch
-  generators); :func:`run_meta` is the checkpoint's metadata, :func:`save_run` writes the checkpoint and the
-  training state, :func:`resume_run` reads the state back through :mod:`refu.training.state`'s checks, and
-  :func:`load_init_from` reads an ``--from`` checkpoint, refusing one of another preset.
+  generators); :func:`run_meta` is the checkpoint's metadata (the preset's architecture and the provenance;
+  each stage's entry records its training recipe as ``info["recipe"]``), :func:`save_run` writes the
+  checkpoint and the training state with the run's settings record, :func:`resume_run` reads the state back
+  through :mod:`refu.training.state`'s checks and puts the data position back, and :func:`load_init_from`
+  reads an ``--from`` checkpoint, refusing one of another preset.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from torch import nn
 from refu.checkpoint import (Checkpoint, CheckpointError, StageState, TrainingState, capture_rng, load_checkpoint,
                              load_training_state, provenance, save_checkpoint, save_training_state,
                              training_state_path)
-from refu.training.state import SETTINGS_KEY, check_settings, extra_int, restore_state
+from refu.training.state import SETTINGS_KEY, check_settings, extra_int, plain_settings, restore_state
 
 T = TypeVar("T")
 
@@ -103,31 +105,38 @@ def load_init_from(path: Path, preset_name: str) -> Checkpoint:
 
 
 def run_meta(preset: Any, *, data: Path, metrics: Mapping[str, float] | None, steps: int, seed: int) -> dict:
-    """A trainer's checkpoint metadata: the preset (name and configuration) and the provenance."""
+    """A trainer's checkpoint metadata: the preset (name and architecture, ``refu.configs.Preset``) and the
+    provenance."""
     return {"preset": preset.name, "preset_config": dataclasses.asdict(preset),
             "provenance": provenance(data=str(data), metrics=metrics or {}, steps=steps, seed=seed)}
 
 
 def save_run(path: Path, *, stages: Mapping[str, StageState], meta: Mapping[str, Any], step: int,
-             parts: RunParts, settings: Mapping[str, Any], extra: Mapping[str, Any] | None = None) -> None:
+             parts: RunParts, settings: Any, extra: Mapping[str, Any] | None = None) -> None:
     """Write the checkpoint ``path`` (``stages``, ``meta``) and its training state: ``parts``, the RNG
-    states, ``extra`` (e.g. the data position), the generators' states and the run's ``settings``."""
+    states, ``extra`` (e.g. the data position), the generators' states and the run's ``settings`` (its
+    settings record, saved as a plain dict)."""
     save_checkpoint(path, stages=stages, meta=meta)
     extra = {**(extra or {}), **{name: g.get_state() for name, g in parts.generators.items()},
-             SETTINGS_KEY: settings}
+             SETTINGS_KEY: plain_settings(settings)}
     save_training_state(training_state_path(path), step=step, optimizers=parts.optimizers, models=parts.models,
                         rng=capture_rng(), extra=extra)
 
 
-def resume_run(path: Path, *, parts: RunParts, settings: Mapping[str, Any], force: bool,
-               map_location: str | torch.device = "cpu") -> TrainingState:
+def resume_run(path: Path, *, parts: RunParts, settings: Any, force: bool, legacy_recipe: str,
+               position: DataPosition | None = None, map_location: str | torch.device = "cpu") -> TrainingState:
     """Restore ``parts`` and the RNG states from checkpoint ``path``'s training state after checking that
-    it was saved with ``settings`` (unless ``force``); returns the state (step, ``extra``)."""
+    it was saved with the settings record ``settings`` (unless ``force``; ``legacy_recipe``: where settings
+    saved before the architecture/recipe split held this stage's numbers, see
+    :func:`~refu.training.state.upgrade_settings`), and continue ``position`` from the saved place; returns
+    the state (``step``, ``extra``)."""
     state_path = training_state_path(path)
     if not state_path.is_file():
         raise FileNotFoundError(f"--resume: no training state at {state_path}; start without --resume")
     state = load_training_state(state_path, map_location=map_location)
-    check_settings(state, settings, force=force)
+    check_settings(state, settings, force=force, legacy_recipe=legacy_recipe)
     restore_state(state, models=parts.models, optimizers=parts.optimizers, generators=parts.generators,
                   fallbacks=parts.fallbacks)
+    if position is not None:
+        position.restore(state)
     return state

@@ -1,9 +1,10 @@
 """Resume bookkeeping every trainer shares: refuse what a resume cannot honour, and say so in one line.
 
-- **Settings.** A run saves the settings that decide its results (preset, seed, loss switches...) in its
-  training state; :func:`check_settings` compares them with the resumed run's and refuses a mismatch,
-  naming each difference (saved vs now) and the way out (the saved flags, ``--force-resume``, or a new
-  ``--out``).
+- **Settings.** A run saves the settings that decide its results (preset, architecture, recipe, seed, loss
+  switches...: a frozen settings record per trainer) in its training state; :func:`check_settings` compares
+  them with the resumed run's field by field and refuses a mismatch, naming each difference (saved vs now)
+  and the way out (the saved flags, ``--force-resume``, or a new ``--out``); settings saved before the
+  architecture/recipe split are brought to today's layout first (:func:`upgrade_settings`).
 - **State.** :func:`restore_state` loads weights, optimisers, RNG states and named generators, turning a
   damaged or mismatched part into a :class:`~refu.checkpoint.CheckpointError` that names the file and the
   part, and refuses non-finite weights.
@@ -19,6 +20,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import math
 import os
@@ -31,6 +33,7 @@ import torch
 from torch import nn
 
 from refu.checkpoint import CheckpointError, TrainingState, atomic_write, load_into, restore_rng
+from refu.configs import LEGACY_TRAINING_KEYS
 
 SETTINGS_KEY = "settings"
 """Key of the run's settings in ``TrainingState.extra``."""
@@ -53,18 +56,24 @@ def _flat(value: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: value}
 
 
-def settings_differences(saved: Mapping[str, Any], now: Mapping[str, Any]) -> list[str]:
-    """``"key: saved X, now Y"`` for every setting that differs (nested keys dotted); a differing
-    ``preset`` name hides the differences of its configuration (``preset_config.*``)."""
+_CONFIG_OF_PRESET = ("preset_config.", "recipe.")  # decided by the preset's name
+
+
+def settings_differences(saved: Any, now: Any) -> list[str]:
+    """``"key: saved X, now Y"`` for every setting that differs, field by field (``saved`` and ``now`` are
+    settings records or their saved dicts; nested keys dotted); a differing ``preset`` name hides the
+    differences of the architecture and the recipe it names (``preset_config.*``, ``recipe.*``)."""
     a, b = _flat(_to_plain(saved)), _flat(_to_plain(now))
     keys = [k for k in dict.fromkeys([*a, *b]) if a.get(k, "<unset>") != b.get(k, "<unset>")]
     if "preset" in keys:
-        keys = [k for k in keys if not k.startswith("preset_config.")]
+        keys = [k for k in keys if not k.startswith(_CONFIG_OF_PRESET)]
     return [f"{k}: saved {a.get(k, '<unset>')!r}, now {b.get(k, '<unset>')!r}" for k in keys]
 
 
 def _to_plain(value: Any) -> Any:
-    """Settings as JSON would give them back (tuples as lists, paths as strings)."""
+    """Settings as JSON would give them back (records as dicts, tuples as lists, paths as strings)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, Mapping):
         return {str(k): _to_plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
@@ -74,18 +83,57 @@ def _to_plain(value: Any) -> Any:
     return value
 
 
-def plain_settings(settings: Mapping[str, Any]) -> dict[str, Any]:
-    """``settings`` in the form they are saved in (tuples as lists, paths as strings)."""
+def plain_settings(settings: Any) -> dict[str, Any]:
+    """``settings`` (a settings record or a mapping) in the form they are saved in: records as dicts,
+    tuples as lists, paths as strings."""
     return _to_plain(settings)
 
 
-def check_settings(state: TrainingState, now: Mapping[str, Any], *, force: bool) -> list[str]:
-    """Compare the saved run's settings with ``now``. A mismatch raises :class:`CheckpointError` (which
-    settings differ, how to override) unless ``force``; returns the differences (empty when they agree or
-    the state predates saved settings)."""
+def upgrade_settings(saved: Mapping[str, Any], now: Any, *, legacy_recipe: str) -> dict[str, Any]:
+    """Settings saved before the architecture/recipe split (issue 18) in today's layout, so an older run
+    resumes when nothing that decides it changed. Those settings held the whole preset as ``preset_config``,
+    every stage's training numbers included (``initial``, ``fusion``, ``refine_training``), or (the body
+    stage) the numbers alone as ``training``. ``legacy_recipe`` is where this stage's were (``initial``,
+    ``fusion``, ``refine_training`` inside ``preset_config``, or the top-level ``training``): they become
+    ``recipe``; the other stages' are dropped (they never decided this stage's results). What those settings
+    did not record is taken as ``now``'s: the body estimator's architecture (``preset_config.body``, or the
+    whole ``preset_config`` of a body run) and the body recipe's ``iterations`` (left out then, as
+    ``--steps`` extends a run). Settings already in today's layout (with ``recipe``) come back as they are."""
+    saved, now = _to_plain(saved), _to_plain(now)
+    if "recipe" in saved:
+        return saved
+    config = saved.get("preset_config")
+    if legacy_recipe == "training":
+        recipe = saved.pop("training", None)
+        if isinstance(recipe, Mapping) and "iterations" in now.get("recipe", {}):
+            recipe = {**recipe, "iterations": now["recipe"]["iterations"]}
+    elif isinstance(config, Mapping):
+        recipe = config.get(legacy_recipe)
+    else:
+        recipe = None
+    if isinstance(config, Mapping):
+        config = {k: v for k, v in config.items() if k not in LEGACY_TRAINING_KEYS}
+        if "body" in now.get("preset_config", {}):
+            config.setdefault("body", now["preset_config"]["body"])
+    elif "preset_config" in now:
+        config = now["preset_config"]
+    upgraded = {**saved, "preset_config": config}
+    if recipe is not None:
+        upgraded["recipe"] = recipe
+    return upgraded
+
+
+def check_settings(state: TrainingState, now: Any, *, force: bool, legacy_recipe: str | None = None) -> list[str]:
+    """Compare the saved run's settings with ``now`` (a settings record), field by field; settings of an
+    older layout are first brought to today's (:func:`upgrade_settings`, when ``legacy_recipe`` says where
+    their training numbers were). A mismatch raises :class:`CheckpointError` (which settings differ, how to
+    override) unless ``force``; returns the differences (empty when they agree or the state predates saved
+    settings)."""
     saved = state.extra.get(SETTINGS_KEY)
     if not isinstance(saved, Mapping):
         return []
+    if legacy_recipe is not None:
+        saved = upgrade_settings(saved, now, legacy_recipe=legacy_recipe)
     differences = settings_differences(saved, now)
     if differences and not force:
         shown = "; ".join(differences[:_SHOWN]) + (f"; and {len(differences) - _SHOWN} more"

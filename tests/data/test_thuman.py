@@ -160,7 +160,10 @@ def test_prerendered_views_are_the_live_renders(thuman, tmp_path, capsys):
     args = ["prerender", "--data", str(thuman["scans"]), "--view-cache", str(tmp_path / "views"), "--preset", "test"]
     assert main(args) == 0 and "1080 views rendered" in capsys.readouterr().out
     assert main(args) == 0 and "0 views rendered, 1080 were there" in capsys.readouterr().out
-    config = preset("test").sample_config("fusion")
+    from refu.data.dataset import sample_config
+    from refu.training.recipes import recipe
+
+    config = sample_config(preset("test"), "fusion", recipe("test").fusion)
     options = ScanOptions(split_file=thuman["split"], smpl_dir=thuman["models"])
     live = RefuDataset(thuman["scans"], split="train", config=config, scans=options)
     cached = RefuDataset(thuman["scans"], split="train", config=config,

@@ -8,7 +8,7 @@ import torch
 
 from refu.body.model import BodyParams
 from refu.configs import preset
-from refu.data.dataset import RefuDataset
+from refu.data.dataset import RefuDataset, sample_config
 from refu.pipeline import Cancelled, ReconstructionError, Reconstructor, ReconstructOptions, gamma_rgb
 
 OPTIONS = ReconstructOptions(resolution=32)
@@ -19,7 +19,7 @@ def checkpoints(trained_test_checkpoints):
     data = trained_test_checkpoints["data"]
     p = preset("test")
     # The training subject seen from yaw 0, so its body parameters (world frame) apply without a rotation.
-    config = dataclasses.replace(p.sample_config("refine"), source_yaws=(0.0,))
+    config = dataclasses.replace(sample_config(p), source_yaws=(0.0,))
     ds = RefuDataset(data, split="train", config=config, seed=0)
     body = BodyParams.load(ds.subjects[0].body_path)
     return {**trained_test_checkpoints, "sample": ds.assemble(0), "body": body}

@@ -99,7 +99,7 @@ def test_resume_cuts_the_log_back_and_refuses_changed_settings(data, tmp_path):
         f.write("3\n4\n")
     with pytest.raises(CheckpointError, match=r"seed: saved 0, now 1.*--force-resume"):
         BodyTrainer(_run(data, out, steps=4, seed=1), resume=True)
-    with pytest.raises(CheckpointError, match=r"training.lr: saved 0.001, now 0.002"):
+    with pytest.raises(CheckpointError, match=r"recipe.lr: saved 0.001, now 0.002"):
         BodyTrainer(_run(data, out, steps=4, lr=2e-3), resume=True)
     train_body(_run(data, out, steps=4), resume=True, progress=False)
     assert [r["step"] for r in csv.DictReader(open(out / "log.csv"))] == ["1", "2", "3", "4"]

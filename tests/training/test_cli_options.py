@@ -12,10 +12,14 @@ from typing import Literal
 import pytest
 
 from refu.scripts.options import add_options, field_docs, options_from
-from refu.scripts.train import BODY_OPTIONS, FIELD_OPTIONS, RECIPE_OPTIONS, REFINE_OPTIONS, build_parser
+from refu.scripts.train import (BODY_OPTIONS, FIELD_OPTIONS, FIELD_RECIPE_OPTIONS, RECIPE_OPTIONS, REFINE_OPTIONS,
+                                REFINE_RECIPE_OPTIONS, build_parser, recipe_overrides)
 from refu.training.body import BodyRunConfig
 from refu.training.field import FieldRunConfig
+from refu.training.field_config import FieldTrainingConfig
 from refu.training.recipe import RecipeConfig
+from refu.training.recipes import recipe
+from refu.training.refine_config import RefineTrainingConfig
 from refu.training.refine import RefineRunConfig
 
 
@@ -64,3 +68,21 @@ def test_subcommand_defaults_are_the_run_configs(stage, cls, names):
             continue
         want = cli_defaults.get(name, fields[name])
         assert got[name] == (None if fields[name] is dataclasses.MISSING else want), name
+
+
+def test_recipe_options_override_the_presets_numbers_and_default_to_them(capsys):
+    parser = build_parser()
+    args = parser.parse_args(["fusion", "--data", "d", "--out", "o", "--preset", "test"])
+    assert recipe_overrides(args, "fusion") is None  # the run takes the preset's recipe
+    assert options_from(args, FieldTrainingConfig, FIELD_RECIPE_OPTIONS) == dict.fromkeys(FIELD_RECIPE_OPTIONS)
+    args = parser.parse_args(["fusion", "--data", "d", "--out", "o", "--preset", "test", "--lr", "1e-3",
+                              "--lr-schedule", "cosine", "--batch-size", "1", "--n-rays", "64"])
+    assert recipe_overrides(args, "fusion") == dataclasses.replace(recipe("test").fusion, lr=1e-3, batch_size=1,
+                                                                   lr_schedule="cosine", n_rays=64)
+    args = parser.parse_args(["refine", "--data", "d", "--out", "o", "--preset", "demo", "--ema-half-life", "0"])
+    assert recipe_overrides(args, "refine") == dataclasses.replace(recipe("demo").refine, ema_half_life=0.0)
+    assert set(REFINE_RECIPE_OPTIONS) <= {f.name for f in dataclasses.fields(RefineTrainingConfig)}
+    with pytest.raises(SystemExit):
+        parser.parse_args(["initial", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "training numbers: override the preset's recipe" in text and "--lr LR Adam learning rate." in text

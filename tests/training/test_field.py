@@ -10,6 +10,7 @@ from refu.checkpoint import load_checkpoint
 from refu.configs import preset
 from refu.scripts.train import main
 from refu.training.field import FieldRunConfig, FieldTrainer, train_field
+from refu.training.recipes import recipe
 
 
 @pytest.fixture(scope="module")
@@ -62,9 +63,9 @@ def test_no_volume_loss_trains_3d_only(data, tmp_path):
 def test_training_reduces_the_loss_on_one_batch(data, tmp_path):
     import dataclasses
 
-    p = preset("test")
-    p = dataclasses.replace(p, initial=dataclasses.replace(p.initial, lr=1e-3, batch_size=1))
-    trainer = FieldTrainer(FieldRunConfig(data=data, out=tmp_path / "d", preset=p, steps=30))
+    training = dataclasses.replace(recipe("test").initial, lr=1e-3, batch_size=1)
+    trainer = FieldTrainer(FieldRunConfig(data=data, out=tmp_path / "d", preset=preset("test"), training=training,
+                                          steps=30))
     batch = trainer._next_batch()
     trainer._next_batch = lambda: batch  # overfit one sample
     terms = [trainer.step() for _ in range(50)]

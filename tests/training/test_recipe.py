@@ -1,11 +1,13 @@
 """The demo recipe end to end at the test preset: data, four stages, merge, evaluation, assets; resume and skip."""
 
+import dataclasses
 import json
 
 import pytest
 
 from refu.checkpoint import load_checkpoint
 from refu.configs import preset
+from refu.training.recipes import recipe
 from refu.training.field import FieldRunConfig, train_field
 from refu.training.recipe import RecipeConfig, run_recipe
 
@@ -42,12 +44,16 @@ def test_recipe_makes_a_split_by_subject(recipe_run):
 def test_recipe_checkpoint_holds_every_stage_at_the_preset_steps(recipe_run):
     ckpt = load_checkpoint(recipe_run.checkpoint)
     assert set(ckpt.stages) == {"initial", "refine", "fusion", "body"}
-    p = preset("test")
+    p = recipe("test")
     assert ckpt.stages["initial"].info["steps"] == p.initial.iterations  # resumed from step 2 to 4
-    assert ckpt.stages["refine"].info["steps"] == p.refine_training.iterations
+    assert ckpt.stages["refine"].info["steps"] == p.refine.iterations
     assert ckpt.stages["fusion"].info["steps"] == p.fusion.iterations
     log = (recipe_run.out / "initial" / "log.csv").read_text().splitlines()
     assert [int(r.split(",")[0]) for r in log[1:]][-1] == p.initial.iterations
+    # The preset is the architecture alone; each stage's entry records the numbers that trained it.
+    assert ckpt.meta["preset_config"] == json.loads(json.dumps(dataclasses.asdict(preset("test"))))
+    recorded = {name: ckpt.stages[name].info["recipe"] for name in ("initial", "refine", "fusion", "body")}
+    assert recorded == json.loads(json.dumps({name: dataclasses.asdict(getattr(p, name)) for name in recorded}))
 
 
 def test_recipe_evaluates_and_writes_assets(recipe_run):

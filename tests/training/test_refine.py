@@ -6,6 +6,7 @@ import torch
 from refu.checkpoint import CheckpointError, load_checkpoint
 from refu.configs import preset
 from refu.training.field import FieldRunConfig, train_field
+from refu.training.recipes import recipe
 from refu.training.refine import RefineRunConfig, RefineTrainer, train_refine
 from refu.training.refine_data import INPUT_KEYS, RefineInputs, mirror_views
 
@@ -30,7 +31,7 @@ def test_cache_holds_the_inputs_and_training_writes_checkpoint_log_preview(initi
     data, ckpt = initial
     out = tmp_path / "r"
     path = train_refine(_run(data, ckpt, out, steps=2), progress=False)
-    views = preset("test").refine_training.views_per_subject * 2
+    views = recipe("test").refine.views_per_subject * 2
     cached = sorted((out / "cache").glob("*.safetensors"))
     assert len(cached) == views
     trainer = RefineTrainer(_run(data, ckpt, tmp_path / "r2", steps=1))
@@ -61,10 +62,9 @@ def test_generator_learns_one_view(initial, tmp_path):
     import dataclasses
 
     data, ckpt = initial
-    p = preset("test")  # without the adversarial term, so the L1 must fall within a few dozen steps
-    p = dataclasses.replace(p, refine_training=dataclasses.replace(
-        p.refine_training, losses=dataclasses.replace(p.refine_training.losses, adv=0.0)))
-    trainer = RefineTrainer(dataclasses.replace(_run(data, ckpt, tmp_path / "c", steps=40), preset=p))
+    r = recipe("test").refine  # without the adversarial term, so the L1 must fall within a few dozen steps
+    r = dataclasses.replace(r, losses=dataclasses.replace(r.losses, adv=0.0))
+    trainer = RefineTrainer(dataclasses.replace(_run(data, ckpt, tmp_path / "c", steps=40), training=r))
     batch = trainer._next_batch()
     trainer._next_batch = lambda: batch
     l1 = [trainer.step()["l1"] for _ in range(40)]
@@ -172,7 +172,7 @@ def test_extra_data_joins_the_cache_after_the_first_folders_views(initial, tmp_p
     synthesise(extra, subjects=1, seed=4, workers=1, voxel_size=0.012, test_fraction=0.0)
     plain = RefineTrainer(_run(data, ckpt, tmp_path / "p", steps=1))
     both = RefineTrainer(_run(data, ckpt, tmp_path / "b", steps=1, extra_data=(extra,)))
-    per = preset("test").refine_training.views_per_subject
+    per = recipe("test").refine.views_per_subject
     assert len(both.dataset) == len(plain.dataset) + per
     for k in INPUT_KEYS:  # the first folder's views keep their indices
         assert torch.equal(getattr(both.cache.read(0), k), getattr(plain.cache.read(0), k))

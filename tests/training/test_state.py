@@ -11,8 +11,9 @@ import torch
 from refu.checkpoint import CheckpointError, load_checkpoint, load_training_state, save_training_state
 from refu.configs import preset
 from refu.scripts.train import main
-from refu.training.field import FieldRunConfig, FieldTrainer, train_field
-from refu.training.state import NonFiniteError, plain_settings, settings_differences, start_log
+from refu.training.field import FieldRunConfig, FieldSettings, FieldTrainer, train_field
+from refu.training.recipes import recipe
+from refu.training.state import NonFiniteError, plain_settings, settings_differences, start_log, upgrade_settings
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -91,7 +92,8 @@ def test_start_log_keeps_the_header_and_rows_up_to_the_step(tmp_path):
 
 
 @pytest.mark.parametrize("change,expect", [
-    ({"seed": 3}, "seed: saved 0, now 3"), ({"volume_loss": False}, "volume_loss: saved True, now False")])
+    ({"seed": 3}, "seed: saved 0, now 3"), ({"volume_loss": False}, "volume_loss: saved True, now False"),
+    ({"training": dataclasses.replace(recipe("test").initial, lr=1e-3)}, "recipe.lr: saved 0.0002, now 0.001")])
 def test_changed_settings_are_refused_with_what_differs_and_the_override(data, two_steps, tmp_path, change, expect):
     out = _copy(two_steps, tmp_path)
     with pytest.raises(CheckpointError, match="--force-resume") as err:
@@ -107,15 +109,93 @@ def test_cli_refuses_another_preset_in_one_line(data, two_steps, tmp_path, capsy
                  "--resume"]) == 2
     err = capsys.readouterr().err
     assert "preset: saved 'test', now 'demo'" in err and "--force-resume" in err and "Traceback" not in err
-    assert "preset_config" not in err  # the name says it; the config's every difference would drown it
+    assert "preset_config" not in err and "recipe." not in err  # the name says it; every difference would drown it
     assert main(["initial", "--data", str(data), "--out", str(out), "--preset", "test", "--force-resume"]) == 2
     assert "--force-resume goes with --resume" in capsys.readouterr().err
 
 
+def test_cli_recipe_options_reach_the_run_and_a_changed_one_is_refused(data, two_steps, tmp_path, capsys):
+    out = _copy(two_steps, tmp_path)
+    assert main(["initial", "--data", str(data), "--out", str(out), "--preset", "test", "--steps", "4",
+                 "--lr", "1e-3", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "recipe.lr: saved 0.0002, now 0.001" in err and "Traceback" not in err
+
+
 def test_settings_differences_name_nested_keys():
-    saved = {"preset": "test", "preset_config": {"initial": {"lr": 0.001, "betas": [0.9, 0.999]}}}
-    now = {"preset": "test", "preset_config": {"initial": {"lr": 0.002, "betas": (0.9, 0.999)}}}
-    assert settings_differences(saved, now) == ["preset_config.initial.lr: saved 0.001, now 0.002"]
+    saved = {"preset": "test", "recipe": {"initial": {"lr": 0.001, "betas": [0.9, 0.999]}}}
+    now = {"preset": "test", "recipe": {"initial": {"lr": 0.002, "betas": (0.9, 0.999)}}}
+    assert settings_differences(saved, now) == ["recipe.initial.lr: saved 0.001, now 0.002"]
+
+
+def _field_settings(**kw) -> FieldSettings:
+    fields = dict(stage="initial", preset="test", seed=0, volume_loss=True, source_yaws=None,
+                  preset_config=preset("test"), recipe=recipe("test").initial)
+    return FieldSettings(**{**fields, **kw})
+
+
+def test_settings_records_are_compared_field_by_field_against_their_saved_form():
+    saved = plain_settings(_field_settings())  # as the training state holds it (JSON-ready)
+    assert settings_differences(saved, _field_settings()) == []
+    p = preset("test")
+    now = _field_settings(recipe=dataclasses.replace(recipe("test").initial, lr=1e-3, betas=(0.5, 0.999)),
+                          preset_config=dataclasses.replace(p, renderer=dataclasses.replace(p.renderer, n_coarse=9)),
+                          source_yaws=(0, 90))
+    assert settings_differences(saved, now) == [
+        "source_yaws: saved None, now [0, 90]", f"preset_config.renderer.n_coarse: saved {p.renderer.n_coarse}, now 9",
+        "recipe.lr: saved 0.0002, now 0.001", "recipe.betas: saved [0.9, 0.999], now [0.5, 0.999]"]
+    # Another preset: its name says it all.
+    assert settings_differences(saved, dataclasses.replace(now, preset="demo")) == [
+        "preset: saved 'test', now 'demo'", "source_yaws: saved None, now [0, 90]"]
+
+
+def _legacy_field_settings(**initial) -> dict:
+    """A field run's settings as refu saved them before the architecture/recipe split: the flat preset
+    with every stage's training numbers and no body estimator."""
+    r = recipe("test")
+    flat = {k: v for k, v in plain_settings(preset("test")).items() if k != "body"}
+    flat.update(initial={**plain_settings(r.initial), **initial}, fusion=plain_settings(r.fusion),
+                refine_training=plain_settings(r.refine))
+    return {"stage": "initial", "preset": "test", "seed": 0, "volume_loss": True, "source_yaws": None,
+            "preset_config": flat}
+
+
+def test_older_settings_are_brought_to_todays_layout():
+    now = _field_settings()
+    upgraded = upgrade_settings(_legacy_field_settings(), now, legacy_recipe="initial")
+    assert upgraded == plain_settings(now)
+    assert settings_differences(upgrade_settings(_legacy_field_settings(lr=1e-3), now, legacy_recipe="initial"),
+                                now) == ["recipe.lr: saved 0.001, now 0.0002"]
+    # Fusion's numbers are this stage's only in a fusion run.
+    fusion = dataclasses.replace(now, stage="fusion", recipe=recipe("test").fusion)
+    legacy = {**_legacy_field_settings(lr=1e-3), "stage": "fusion"}
+    assert settings_differences(upgrade_settings(legacy, fusion, legacy_recipe="fusion"), fusion) == []
+    # A body run kept its numbers (without the step count) as "training" and no preset configuration.
+    from refu.training.body import BodySettings
+
+    body = BodySettings(preset="test", seed=0, preset_config=preset("test"), recipe=recipe("test").body)
+    old = {"preset": "test", "seed": 0,
+           "training": {k: v for k, v in plain_settings(recipe("test").body).items() if k != "iterations"}}
+    assert upgrade_settings(old, body, legacy_recipe="training") == plain_settings(body)
+    old["training"]["lr"] = 0.5
+    assert settings_differences(upgrade_settings(old, body, legacy_recipe="training"), body) == [
+        f"recipe.lr: saved 0.5, now {recipe('test').body.lr}"]
+    assert upgrade_settings(plain_settings(now), now, legacy_recipe="initial") == plain_settings(now)
+
+
+def test_a_run_saved_with_the_older_settings_resumes_and_a_changed_one_is_refused(data, two_steps, tmp_path):
+    out = _copy(two_steps, tmp_path)
+
+    def legacy(lr):
+        def change(value):
+            value["extra"]["settings"] = _legacy_field_settings(lr=lr)
+        return change
+
+    _rewrite_state(out, legacy(2e-4))
+    assert FieldTrainer(_run(data, out, steps=4), resume=True).step_index == 2
+    _rewrite_state(out, legacy(1e-3))
+    with pytest.raises(CheckpointError, match=r"recipe.lr: saved 0.001, now 0.0002.*--force-resume"):
+        FieldTrainer(_run(data, out, steps=4), resume=True)
 
 
 @pytest.mark.parametrize("damage,expect", [
@@ -192,3 +272,5 @@ def test_a_fresh_run_saves_its_settings(two_steps):
     settings = load_training_state(_state_path(two_steps)).extra["settings"]
     assert settings["seed"] == 0 and settings["volume_loss"] is True and settings["preset"] == "test"
     assert settings["preset_config"] == plain_settings(dataclasses.asdict(preset("test")))
+    assert settings["recipe"] == plain_settings(dataclasses.asdict(recipe("test").initial))
+    assert settings == plain_settings(_field_settings())  # the trainer's settings record, saved as a dict

@@ -198,3 +198,14 @@ def test_a_preset_asking_for_absurd_sizes_is_refused(field, value):
     data[field] = value
     with pytest.raises(ValueError, match=f"{field} must lie in"):
         Preset.from_dict(data)
+
+
+def test_the_presets_stand_apart_from_training_and_data():
+    """``refu.configs`` is what inference reads: it imports neither the trainers nor the data side."""
+    import ast
+    from pathlib import Path
+
+    tree = ast.parse(Path(configs.__file__).read_text())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert not [m for m in imported if m and m.startswith(("refu.training", "refu.data"))]

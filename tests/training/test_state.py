@@ -170,6 +170,14 @@ def test_older_settings_are_brought_to_todays_layout():
     fusion = dataclasses.replace(now, stage="fusion", recipe=recipe("test").fusion)
     legacy = {**_legacy_field_settings(lr=1e-3), "stage": "fusion"}
     assert settings_differences(upgrade_settings(legacy, fusion, legacy_recipe="fusion"), fusion) == []
+    # A refinement run's were refine_training.
+    from refu.training.refine import RefineSettings
+
+    refine = RefineSettings(preset="test", seed=0, views_per_subject=2, perceptual=False, extra_data=0,
+                            preset_config=preset("test"), recipe=recipe("test").refine)
+    old = {"preset": "test", "seed": 0, "views_per_subject": 2, "perceptual": False, "extra_data": 0,
+           "preset_config": _legacy_field_settings()["preset_config"]}
+    assert upgrade_settings(old, refine, legacy_recipe="refine_training") == plain_settings(refine)
     # A body run kept its numbers (without the step count) as "training" and no preset configuration.
     from refu.training.body import BodySettings
 

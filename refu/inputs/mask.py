@@ -8,15 +8,21 @@ not fully opaque, then :func:`~refu.inputs.segmentation.segment_person`, which n
 * the colour models of :mod:`refu.inputs.segmentation`: ``plain`` (a smooth background colour field
   fitted to the border) and ``grabcut`` (see there for the rules and measured IoU).
 
-With the ``photo`` extra installed, ``segmentation`` picks between these colour models and MediaPipe's
-person segmentation (:mod:`refu.inputs.photo`, with its retry crops): ``"colour"`` never uses MediaPipe,
-``"mediapipe"`` always does (an :class:`InputError` when it is not installed or finds nobody), and
-``"auto"`` uses the colour model when the border is a clean backdrop (plain, and at least
-:data:`CLEAN_BORDER_FIT` of it fits the smooth field: the colour model measured 0.98-0.99 IoU there, MediaPipe
-0.5-0.98 on the same renders), MediaPipe otherwise (a real photo's border: the colour model measured 0.0-0.7
-IoU on renders over photos, where MediaPipe, when it finds the person, gives 0.8-0.96), and falls back to the
-colour model, saying so, when MediaPipe is not installed or finds nobody. MediaPipe's soft mask is
-thresholded at 0.5 and its specks (components under 2% of the largest) dropped.
+With the ``photo`` extra installed (the README's set-up command installs it), ``segmentation`` picks between
+these colour models and MediaPipe Pose (:mod:`refu.inputs.photo`, with its retry crops), which also says
+whether there is a person at all: ``"colour"`` never uses MediaPipe; ``"mediapipe"`` makes the mask with it;
+``"auto"`` (the pipeline's default) runs MediaPipe on every image it segments and **refuses** one in which
+MediaPipe finds nobody (a :class:`NoPersonError` that says to give ``--mask``: a photo of a cat used to be
+reconstructed as a person), then keeps the colour model's mask when the border is a clean backdrop (plain, and
+at least :data:`CLEAN_BORDER_FIT` of it fits the smooth field: the colour model measured 0.98-0.99 IoU there,
+MediaPipe 0.5-0.98 on the same renders) and MediaPipe's otherwise (a real photo's border: the colour model
+measured 0.0-0.7 IoU on renders over photos, where MediaPipe, when it finds the person, gives 0.8-0.96).
+MediaPipe found all of 3 synthetic subjects x 4 yaws (0, 90, 180, 270) on white at 256^2 and at 64^2, the
+bundled samples, and no one on scikit-image's cat, coffee and rocket photos. Without the extra, ``"auto"`` falls
+back to the colour model, saying so in the note, with no check that the foreground is a person (the core
+install has no person detector). MediaPipe's soft mask is thresholded at 0.5 and its specks (components under
+2% of the largest) dropped; the :class:`MaskResult` keeps the person MediaPipe found (its landmarks feed the
+body fit and the partial-body check of :func:`~refu.inputs.photo.missing_parts`).
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ import cv2
 import numpy as np
 
 from refu.inputs.image import InputError, LoadedImage, from_array, load_image
-from refu.inputs.photo import INSTALL_HINT, detect_person, mediapipe_available
+from refu.inputs.photo import INSTALL_HINT, detect_person, mediapipe_available, missing_parts, partial_body_note
 from refu.inputs.segmentation import (MIN_FOREGROUND_FRACTION, Segmentation, Segmenter, grabcut_segmentation,
                                       keep_components, mask_iou, plain_background_segmentation, segment_person)
 
@@ -40,6 +46,10 @@ SEGMENTATION_CHOICES: tuple[str, ...] = ("auto", "mediapipe", "colour")
 CLEAN_BORDER_FIT = 0.95
 """``segmentation="auto"`` keeps the colour model when the border is plain and at least this fraction of it
 fits the smooth background field (a backdrop, not a photo); a photo's sky and ground fit ~86%."""
+
+
+class NoPersonError(InputError):
+    """MediaPipe looked at an image that came with no mask and no transparency and found no person in it."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,8 +67,8 @@ class MaskResult:
     background: tuple[float, float, float] | None = None
     """sRGB background colour estimated by the segmentation (median of the border), else None."""
     person: Any = None
-    """The :class:`refu.inputs.photo.PhotoPerson` MediaPipe found when it made the mask (its keypoints feed
-    the body fit), else None."""
+    """The :class:`refu.inputs.photo.PhotoPerson` MediaPipe found when it segmented the image (its keypoints
+    feed the body fit), else None."""
     mediapipe_tried: bool = False
     """Whether MediaPipe was run for this mask (found someone or not)."""
 
@@ -80,7 +90,7 @@ def foreground_mask(image: LoadedImage, *, mask: str | Path | bytes | np.ndarray
     one of ``file`` / ``alpha`` / ``segment``. ``segmenter``: which colour model (see module doc).
     ``segmentation``: ``colour``, ``mediapipe`` or ``auto`` (see module doc; the default keeps MediaPipe out).
     Raises :class:`InputError` for a missing, empty (< ``min_fraction``), fully transparent or
-    mis-shaped mask."""
+    mis-shaped mask, and :class:`NoPersonError` when MediaPipe ran (``auto`` or ``mediapipe``) and found nobody."""
     if not isinstance(image, LoadedImage):
         raise TypeError(f"image must be a LoadedImage (see refu.inputs.load_image), got {type(image).__name__}")
     if method not in ("auto", "file", "alpha", "segment"):
@@ -108,33 +118,56 @@ def _segment(image: LoadedImage, segmenter: Segmenter, segmentation: Segmentatio
              min_fraction: float) -> MaskResult:
     """The automatic branch of :func:`foreground_mask`: MediaPipe and/or a colour model (module doc)."""
     rgb = image.composited()
-    why = ""
+    if segmentation == "colour":
+        seg = segment_person(rgb, segmenter=segmenter)
+        return MaskResult(mask=seg.mask, matte=seg.mask, source=f"segmentation:{seg.method}", note=seg.note,
+                          background=seg.background)
+    if not mediapipe_available():
+        if segmentation == "mediapipe":
+            raise InputError(f"{image.source}: segmentation='mediapipe' needs MediaPipe: {INSTALL_HINT}")
+        seg = segment_person(rgb, segmenter=segmenter)
+        return MaskResult(mask=seg.mask, matte=seg.mask, source=f"segmentation:{seg.method}",
+                          note="MediaPipe not installed (photo extra): colour model, and no check that the "
+                          f"foreground is a person; {seg.note}", background=seg.background)
+    person = detect_person(rgb)
+    if person is None:
+        raise NoPersonError(
+            f"no person found in {image.source}: MediaPipe found nobody in it (full image and retry crops). Give "
+            "the person's mask with --mask (white = person, same aspect as the image) or an RGBA image whose "
+            "background is transparent; --segmentation colour reconstructs the colour model's foreground anyway")
     colour = None
     if segmentation == "auto":
         colour = segment_person(rgb, segmenter=segmenter)
-        clean = colour.plain_border and colour.border_fit >= CLEAN_BORDER_FIT
-        if clean or not mediapipe_available():
-            why = ("clean plain backdrop, colour model kept; " if clean else
-                   "MediaPipe not installed (photo extra), colour model; ")
+        if colour.plain_border and colour.border_fit >= CLEAN_BORDER_FIT:
             return MaskResult(mask=colour.mask, matte=colour.mask, source=f"segmentation:{colour.method}",
-                              note=why + colour.note, background=colour.background)
-    if segmentation in ("auto", "mediapipe"):
-        if not mediapipe_available():
-            raise InputError(f"{image.source}: segmentation='mediapipe' needs MediaPipe: {INSTALL_HINT}")
-        person = detect_person(rgb)
-        if person is not None:
-            fg = keep_components((person.mask > 0.5).astype(np.uint8)).astype(np.float32)
-            if fg.mean() >= min_fraction:
-                return MaskResult(mask=fg, matte=np.clip(person.mask, 0.0, 1.0) * fg, source="segmentation:mediapipe",
-                                  note=f"MediaPipe Pose segmentation (model complexity 1), {person.note}",
-                                  person=person, mediapipe_tried=True)
-        if segmentation == "mediapipe":
-            raise InputError(f"{image.source}: MediaPipe found no person (full image and retry crops); supply a "
-                             "mask with --mask, or let the colour model try (segmentation 'colour')")
-        why = "MediaPipe found no person (full image and retry crops), fell back to the colour model; "
-    seg = colour if colour is not None else segment_person(rgb, segmenter=segmenter)
-    return MaskResult(mask=seg.mask, matte=seg.mask, source=f"segmentation:{seg.method}", note=why + seg.note,
-                      background=seg.background, mediapipe_tried=bool(why))
+                              note=f"clean plain backdrop, colour model kept (MediaPipe found the person, "
+                              f"{person.note}); {colour.note}", background=colour.background, person=person,
+                              mediapipe_tried=True)
+    fg = keep_components((person.mask > 0.5).astype(np.uint8)).astype(np.float32)
+    if fg.mean() >= min_fraction or colour is None:  # "mediapipe": too small a mask is foreground_mask's error
+        return MaskResult(mask=fg, matte=np.clip(person.mask, 0.0, 1.0) * fg, source="segmentation:mediapipe",
+                          note=f"MediaPipe Pose segmentation (model complexity 1), {person.note}", person=person,
+                          mediapipe_tried=True)
+    # MediaPipe placed the landmarks but its mask is (nearly) empty: the person is there, the colour model cuts.
+    return MaskResult(mask=colour.mask, matte=colour.mask, source=f"segmentation:{colour.method}",
+                      note=f"MediaPipe found the person ({person.note}) but its mask covers {fg.mean():.2%} of the "
+                      f"image, colour model; {colour.note}", background=colour.background, person=person,
+                      mediapipe_tried=True)
+
+
+def partial_body(found: MaskResult, *, edge_fraction: float = 0.02) -> str | None:
+    """A note when ``found``'s person looks cut off, else None: from MediaPipe's landmarks when it looked
+    (:func:`~refu.inputs.photo.missing_parts`), otherwise (a mask or alpha given, the colour model, no photo
+    extra) when the mask covers more than ``edge_fraction`` of the image's top or bottom row."""
+    if found.person is not None:
+        missing = missing_parts(found.person)
+        return partial_body_note(missing) if missing else None
+    edges = [name for name, row in (("top", found.mask[0]), ("bottom", found.mask[-1])) if row.mean() > edge_fraction]
+    if not edges:
+        return None
+    return (f"partial body?: the mask runs off the image's {' and '.join(edges)} edge, so the person may be cut off "
+            "there; ReFu is trained on whole bodies: a cut-off one is stretched to a whole body's height and comes "
+            "out distorted")
 
 
 def _alpha_mask(image: LoadedImage) -> MaskResult:
@@ -181,5 +214,5 @@ def _explicit_mask(mask, size: tuple[int, int]) -> MaskResult:
     return MaskResult(mask=(matte > 0.5).astype(np.float32), matte=matte, source=source, note=note)
 
 
-__all__ = ["CLEAN_BORDER_FIT", "MIN_FOREGROUND_FRACTION", "SEGMENTATION_CHOICES", "MaskResult", "Segmentation",
-           "foreground_mask", "grabcut_segmentation", "mask_iou", "plain_background_segmentation", "segment_person"]
+__all__ = ["CLEAN_BORDER_FIT", "MIN_FOREGROUND_FRACTION", "SEGMENTATION_CHOICES", "MaskResult", "NoPersonError",
+           "Segmentation", "foreground_mask", "partial_body", "grabcut_segmentation", "mask_iou", "plain_background_segmentation", "segment_person"]

@@ -21,6 +21,7 @@ a per-landmark weight (face and foot points count half: small, and the foot tip 
 from __future__ import annotations
 
 import importlib.util
+import re
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -55,6 +56,17 @@ CORRESPONDENCES: tuple[tuple[str, str, float], ...] = (
 index, thumb), inner/outer eye corners and mouth corners have no counterpart and are not used."""
 INSTALL_HINT = ("install the photo extra: pip install 'refu[photo]' (mediapipe==0.10.14; it installs "
                 "opencv-contrib-python, which replaces opencv-python-headless's cv2 module)")
+BODY_PARTS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("head", ("nose", "left_eye", "right_eye", "left_ear", "right_ear")),
+    ("shoulders", ("left_shoulder", "right_shoulder")),
+    ("hips", ("left_hip", "right_hip")),
+    ("knees", ("left_knee", "right_knee")),
+    ("feet", ("left_ankle", "right_ankle", "left_heel", "right_heel", "left_foot_index", "right_foot_index")))
+"""The parts a whole body shows, each with the landmarks that show it (:func:`missing_parts`)."""
+PART_VISIBILITY = 0.5
+"""A landmark shows its part when MediaPipe's visibility is at least this and it lies inside the image. On the
+bundled samples (whole bodies on white) every part had a landmark at 0.83 or more; on scikit-image's astronaut
+(a half-body portrait) the hips scored 0.22 and the knees and feet lay below the picture."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -116,6 +128,28 @@ def keypoint_targets(person: PhotoPerson, *, to_uv: Callable[[np.ndarray], np.nd
                            source=f"MediaPipe Pose ({person.note})")
 
 
+def missing_parts(person: PhotoPerson, *, min_visibility: float = PART_VISIBILITY) -> tuple[str, ...]:
+    """The :data:`BODY_PARTS` of which MediaPipe sees no landmark in ``person``'s image (visibility at least
+    ``min_visibility`` and inside the picture; MediaPipe also places landmarks beyond the image's edges, with low
+    visibility): empty for a whole body, e.g. ``("knees", "feet")`` for a half-body portrait."""
+    h, w = person.mask.shape
+    x, y = person.keypoints[:, 0], person.keypoints[:, 1]
+    seen = (person.visibility >= min_visibility) & (x >= -0.5) & (x < w - 0.5) & (y >= -0.5) & (y < h - 0.5)
+    return tuple(part for part, names in BODY_PARTS if not any(seen[LANDMARK_NAMES.index(n)] for n in names))
+
+
+def partial_body_note(missing: tuple[str, ...]) -> str:
+    """The note for a partial body (``missing``: :func:`missing_parts`, not empty): what is missing and what it
+    does to the reconstruction."""
+    return (f"partial body: MediaPipe sees no {_listed(missing)} in the image; ReFu is trained on whole bodies, so "
+            "the framing scales what is visible to a whole body's height and the body prior and the meshes guess "
+            "the rest: expect a distorted reconstruction (a picture of the whole person gives a better one)")
+
+
+def _listed(words: tuple[str, ...]) -> str:
+    return words[0] if len(words) == 1 else f"{', '.join(words[:-1])} or {words[-1]}"
+
+
 def mediapipe_available() -> bool:
     """Whether the ``mediapipe`` package can be imported here (it is not imported to find out)."""
     return importlib.util.find_spec("mediapipe") is not None
@@ -139,32 +173,77 @@ def detect_person(rgb: np.ndarray, *, retry_on_crop: bool = True,
 @contextmanager
 def mediapipe_pose() -> Iterator[Callable[[np.ndarray], PoseResult | None]]:
     """Context manager yielding a MediaPipe Pose runner (static images, model complexity 1, with
-    segmentation), closed on exit; raises ImportError with the install command without mediapipe."""
-    try:
-        import mediapipe as mp
-    except ImportError as e:
-        raise ImportError(f"the real-photo path needs mediapipe: {INSTALL_HINT}") from e
-    solutions = getattr(mp, "solutions", None)
-    if solutions is None or not hasattr(solutions, "pose"):
-        version = getattr(mp, "__version__", "?")
-        raise ImportError(f"mediapipe {version} ships no legacy 'solutions' pose model; {INSTALL_HINT}")
-    pose = solutions.pose.Pose(static_image_mode=True, model_complexity=1, enable_segmentation=True)
+    segmentation), closed on exit; raises ImportError with the install command without mediapipe. While it is
+    open, MediaPipe's own status lines are kept off the terminal (:func:`_mediapipe_chatter_dropped`)."""
+    with _mediapipe_chatter_dropped():
+        try:
+            import mediapipe as mp
+        except ImportError as e:
+            raise ImportError(f"the real-photo path needs mediapipe: {INSTALL_HINT}") from e
+        solutions = getattr(mp, "solutions", None)
+        if solutions is None or not hasattr(solutions, "pose"):
+            version = getattr(mp, "__version__", "?")
+            raise ImportError(f"mediapipe {version} ships no legacy 'solutions' pose model; {INSTALL_HINT}")
+        pose = solutions.pose.Pose(static_image_mode=True, model_complexity=1, enable_segmentation=True)
 
-    def run(image: np.ndarray) -> PoseResult | None:
-        result = pose.process(image)
-        if result.pose_landmarks is None:
-            return None
-        lm = np.array([[p.x, p.y, p.z, p.visibility] for p in result.pose_landmarks.landmark], dtype=np.float64)
-        world = np.array([[p.x, p.y, p.z] for p in result.pose_world_landmarks.landmark], dtype=np.float64)
-        h, w = image.shape[:2]
-        mask = np.zeros((h, w), np.float32) if result.segmentation_mask is None else \
-            np.asarray(result.segmentation_mask, dtype=np.float32)
-        return PoseResult(landmarks=lm, world_landmarks=world, mask=mask)
+        def run(image: np.ndarray) -> PoseResult | None:
+            result = pose.process(image)
+            if result.pose_landmarks is None:
+                return None
+            lm = np.array([[p.x, p.y, p.z, p.visibility] for p in result.pose_landmarks.landmark], dtype=np.float64)
+            world = np.array([[p.x, p.y, p.z] for p in result.pose_world_landmarks.landmark], dtype=np.float64)
+            h, w = image.shape[:2]
+            mask = np.zeros((h, w), np.float32) if result.segmentation_mask is None else \
+                np.asarray(result.segmentation_mask, dtype=np.float32)
+            return PoseResult(landmarks=lm, world_landmarks=world, mask=mask)
 
-    try:
-        yield run
-    finally:
-        pose.close()
+        try:
+            yield run
+        finally:
+            pose.close()
+
+
+_CHATTER = re.compile(r"^(INFO: Created TensorFlow Lite|WARNING: All log messages before absl::InitializeLog|"
+                      r"[IW]\d{4} .*\.cc:\d+\] )")
+"""MediaPipe's native status lines (TFLite's delegate, absl's info and warnings); its errors (E, F) pass."""
+
+
+@contextmanager
+def _mediapipe_chatter_dropped() -> Iterator[None]:
+    """Drop MediaPipe's status lines (:data:`_CHATTER`) and protobuf's deprecation warning, which would surround
+    refu's own messages (a refusal is one line): its C++ side writes them to file descriptor 2 directly, so that
+    descriptor goes to a temporary file while MediaPipe runs and every other line is passed on afterwards (a
+    traceback or another thread's output is delayed, not lost)."""
+    import os
+    import sys
+    import tempfile
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"SymbolDatabase\.GetPrototype\(\) is deprecated")
+        try:
+            fd = sys.stderr.fileno()
+        except (AttributeError, OSError, ValueError):  # no descriptor behind sys.stderr: nothing to redirect
+            fd = None
+        if fd is None:
+            yield
+            return
+        sys.stderr.flush()
+        saved = os.dup(fd)
+        with tempfile.TemporaryFile() as captured:
+            os.dup2(captured.fileno(), fd)
+            try:
+                yield
+            finally:
+                sys.stderr.flush()
+                os.dup2(saved, fd)
+                os.close(saved)
+                captured.seek(0)
+                lines = captured.read().decode(errors="replace").splitlines(keepends=True)
+                kept = "".join(line for line in lines if not _CHATTER.match(line))
+                if kept:
+                    sys.stderr.write(kept)
+                    sys.stderr.flush()
 
 
 # -------------------------------------------------------------------------------------- helpers

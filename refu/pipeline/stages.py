@@ -35,17 +35,21 @@ def frame_inputs(image: Any, mask: Any, *, camera: Camera, background: tuple[flo
                  segmentation: Literal["auto", "mediapipe", "colour"] = "auto") -> FramedInputs:
     """Stage 1: decode and check ``image`` (a file, an array, or an already framed ``(3, S, S)`` tensor with its
     mask), find the mask (``refu.inputs.mask``) and frame the person as the training renders are framed, on
-    ``background``, for ``camera`` (the source camera at resolution S)."""
+    ``background``, for ``camera`` (the source camera at resolution S). A partial body is a note; an image with no
+    mask and no transparency in which MediaPipe finds no one is a :class:`ReconstructionError`."""
     from refu.inputs.framing import frame_person, pixels_to_uv, training_framing
 
     S = camera.resolution
     if isinstance(image, torch.Tensor):
         return _framed_tensor(image, mask, camera)
     from refu.inputs.image import from_array, load_image
-    from refu.inputs.mask import foreground_mask
+    from refu.inputs.mask import NoPersonError, foreground_mask, partial_body
 
     loaded = from_array(image) if isinstance(image, np.ndarray) else load_image(image)
-    found = foreground_mask(loaded, mask=mask, segmentation=segmentation)
+    try:
+        found = foreground_mask(loaded, mask=mask, segmentation=segmentation)
+    except NoPersonError as err:  # the pipeline's own refusal: callers (refu-recon, the viewer) show its message
+        raise ReconstructionError(str(err)) from err
     framed = frame_person(loaded.rgb, found.mask, framing=training_framing(camera), background=background,
                           composite=True)
     img = torch.from_numpy(np.ascontiguousarray(framed.rgb.transpose(2, 0, 1), dtype=np.float32))
@@ -53,6 +57,8 @@ def frame_inputs(image: Any, mask: Any, *, camera: Camera, background: tuple[flo
     notes = [f"mask: {found.source}" + (f" ({found.note})" if found.note else "")]
     if loaded.downscaled_from is not None:
         notes.append(f"image downscaled from {loaded.downscaled_from[1]}x{loaded.downscaled_from[0]} first")
+    if (partial := partial_body(found)) is not None:
+        notes.append(partial)
     return FramedInputs(image=img, mask=msk, camera=camera, mask_source=found.source, notes=tuple(notes),
                         framing=framed, person=found.person, mediapipe_tried=found.mediapipe_tried,
                         detect_rgb=loaded.composited, to_uv=lambda px: pixels_to_uv(framed.to_framed(px), S))

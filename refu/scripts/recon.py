@@ -6,7 +6,12 @@ framed source view and its mask), ``coarse_back.png``, ``refined_back.png``, ``b
 ``warp.png`` (colour-coded: red = source x, green = source y) and ``warp.npy`` (raw (2, H, W) source
 coordinates, -2 off the mask), ``gamma_<mesh>_front.png`` / ``_back.png`` (meshes coloured by their
 gammas: red = predicted colour, green = source image, blue = back view) and ``recon.json`` (settings,
-timings, notes, what is missing). Existing outputs are never overwritten without ``--overwrite``.
+timings, notes, what is missing), and the fitted body: ``body.json`` (``refu.body/1``, the format ``--body``
+reads, so a later run can start from it) and ``body.ply`` (the posed body mesh, in the frame of the other
+meshes; ``.obj`` too with ``--obj``). Existing outputs are never overwritten without ``--overwrite``.
+
+An image with no ``--mask`` and no transparency in which MediaPipe (the ``photo`` extra) finds no person is
+refused in one line that says how to go on; a partial body (a half-body portrait) is reconstructed with a note.
 
 All or nothing: ``--out`` is checked before any work, every file is written (and each write checked) into a
 temporary sibling folder, which is renamed onto ``--out`` at the end (a previous ``--out`` is replaced only
@@ -29,9 +34,18 @@ from refu.outputs import (OutputError, checked_imwrite, checked_save_npy, commit
 DEFAULT_CKPT = Path(__file__).resolve().parents[2] / "assets" / "demo.safetensors"
 
 
+EPILOG = """outputs in --out: initial / refined / fused .glb and .ply meshes (.obj with --obj); input.png and
+mask.png (the framed source view); coarse_back.png, refined_back.png, back_mask.png; warp.png and warp.npy;
+gamma_<mesh>_front.png / _back.png; body.json (the fitted body, refu.body/1: give it back with --body) and
+body.ply (the posed body mesh, same frame as the meshes; .obj with --obj); recon.json (settings, timings,
+notes, what is missing). An image without --mask or transparency in which MediaPipe finds no person is
+refused; a partial body (e.g. a half-body portrait) is reconstructed with a note."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="refu-recon", description="Reconstruct a textured 3D person from one image "
-                                "(initial, refined and fused meshes, back views, warp, gammas).")
+                                "(initial, refined and fused meshes, back views, warp, gammas, fitted body).",
+                                epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("image", type=Path, help="PNG, JPEG or WebP image of one person")
     p.add_argument("--mask", type=Path, default=None, help="foreground mask image (default: the image's alpha "
                    "channel, else automatic segmentation)")
@@ -51,7 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threshold", type=float, default=0.5, help="occupancy threshold of the meshes (default 0.5)")
     p.add_argument("--segmentation", choices=("auto", "mediapipe", "colour"), default="auto",
                    help="mask method when no mask or alpha is given: MediaPipe (the photo extra), the colour model, "
-                   "or auto (MediaPipe unless the background is a clean backdrop or the extra is missing)")
+                   "or auto (MediaPipe checks there is a person, refusing the image otherwise, and makes the mask "
+                   "unless the background is a clean backdrop; the colour model, unchecked, without the extra)")
     p.add_argument("--no-keypoints", action="store_true", help="do not use MediaPipe's keypoints in the body fit")
     p.add_argument("--obj", action="store_true", help="also write OBJ meshes")
     p.add_argument("--device", default="cpu", help="cpu, cuda, ... (default cpu)")
@@ -79,7 +94,7 @@ def _write_png(path: Path, image) -> None:
 def output_names(obj: bool) -> list[str]:
     """Every file ``refu-recon`` may write (to check for overwrites before any work)."""
     names = ["input.png", "mask.png", "coarse_back.png", "refined_back.png", "back_mask.png", "warp.png",
-             "warp.npy", "recon.json"]
+             "warp.npy", "recon.json", "body.json", "body.ply"] + (["body.obj"] if obj else [])
     for mesh in ("initial", "refined", "fused"):
         names += [f"{mesh}.glb", f"{mesh}.ply"] + ([f"{mesh}.obj"] if obj else [])
         names += [f"gamma_{mesh}_front.png", f"gamma_{mesh}_back.png"]
@@ -193,13 +208,35 @@ def write_outputs(rec, out: Path, *, obj: bool, settings: dict) -> None:
                 _write_png(out / f"gamma_{name}_{view}.png",
                            render_vertex_colours(mesh.vertices, mesh.faces, colours, cam))
         meshes[name] = {"vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces))}
+    _write_body(rec, out, obj=obj)
     body, estimated = rec.posed.params, rec.posed.estimated
     doc = {"format": "refu.recon/1", "settings": settings, "timings_s": {k: round(v, 3) for k, v in rec.timings.items()},
            "meshes": meshes, "notes": list(rec.notes), "missing": list(rec.missing),
            "mask_source": rec.inputs.mask_source, "keypoints_used": rec.posed.keypoints is not None,
            "body": None if body is None else body.to_dict(), "body_estimated": None if estimated is None else
-           estimated.to_dict()}
+           estimated.to_dict(), "missing_body_parts": _missing_body_parts(rec)}
     (out / "recon.json").write_text(json.dumps(doc, indent=1))
+
+
+def _write_body(rec, out: Path, *, obj: bool) -> None:
+    """``body.json`` (the body the meshes were conditioned on, ``refu.body/1``; none when a posed mesh was given
+    instead of parameters) and ``body.ply`` (that body posed, world box, like the meshes)."""
+    import trimesh
+
+    if rec.posed.params is not None:
+        rec.posed.params.save(out / "body.json")
+    body = trimesh.Trimesh(rec.posed.mesh.vertices, rec.posed.mesh.faces, process=False)
+    for ext in ("ply",) + (("obj",) if obj else ()):
+        body.export(file_obj=str(out / f"body.{ext}"), file_type=ext)
+
+
+def _missing_body_parts(rec) -> list[str] | None:
+    """The body parts MediaPipe saw none of (``refu.inputs.photo.missing_parts``), None when it did not look."""
+    if rec.inputs.person is None:
+        return None
+    from refu.inputs.photo import missing_parts
+
+    return list(missing_parts(rec.inputs.person))
 
 
 if __name__ == "__main__":

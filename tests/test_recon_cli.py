@@ -1,12 +1,15 @@
 """refu-recon from an image file: every output, no overwrite, and clear messages for bad inputs."""
 
 import contextlib
+import importlib.util
 import json
 
 import cv2
 import numpy as np
 import pytest
+import trimesh
 
+from refu.body.model import BodyParams
 from refu.configs import preset
 from refu.data.dataset import RefuDataset
 from refu.scripts.recon import main
@@ -40,6 +43,12 @@ def test_recon_writes_every_output_and_never_overwrites(inputs, tmp_path, capsys
     for mesh in doc["meshes"]:
         assert (out / f"{mesh}.glb").is_file() and (out / f"{mesh}.ply").is_file()
     assert np.load(out / "warp.npy").shape == (2, 64, 64)
+    # The body the meshes stand on: the given one, as --body reads it, and posed in the meshes' frame.
+    assert BodyParams.load(out / "body.json") == BodyParams.load(inputs["body"])
+    assert doc["body"] == json.loads((out / "body.json").read_text())
+    body, initial = trimesh.load(out / "body.ply", process=False), trimesh.load(out / "initial.ply", process=False)
+    assert np.abs(body.bounds).max() <= 1.0 and len(body.faces) > 1000
+    assert np.abs(body.bounds - initial.bounds).max() < 0.35  # same frame: the surface is a clothed body
     capsys.readouterr()
     assert main(args) == 2 and "--overwrite" in capsys.readouterr().err
     assert main(args + ["--overwrite"]) == 0
@@ -79,8 +88,9 @@ def test_bad_inputs_give_one_clear_line(inputs, tmp_path, capsys, kind, expect):
 def test_a_16_bit_grey_png_is_accepted(inputs, tmp_path):
     grey = cv2.cvtColor(cv2.imread(str(inputs["image"])), cv2.COLOR_BGR2GRAY).astype(np.uint16) * 257
     path = _write(tmp_path / "grey16.png", grey)
+    # The colour model, as before MediaPipe checked every image: at 64^2 in grey MediaPipe misses this person.
     assert main([str(path), "--body", str(inputs["body"]), "--ckpt", str(inputs["ckpt"]), "--out", str(tmp_path / "o"),
-                 "--resolution", "32"]) == 0
+                 "--resolution", "32", "--segmentation", "colour"]) == 0
 
 
 # ------------------------------------------------------------------ all-or-nothing outputs (issue 21)
@@ -258,3 +268,84 @@ def test_an_out_given_as_a_link_keeps_the_link(inputs, tmp_path):
     assert main(_args(inputs, link, "--overwrite", "--threshold", "0.3")) == 0
     assert link.is_symlink() and json.loads((real / "recon.json").read_text())["settings"]["threshold"] == 0.3
     assert _leftovers(tmp_path) == []
+
+
+# ------------------------------------------------------------------ photos by default, the fitted body (issue 15)
+def test_help_lists_every_output_and_the_refusal(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for name in ("body.json", "body.ply", "refu.body/1", "--body", "recon.json", "warp.npy", "no person",
+                 "partial body"):
+        assert name in text, name
+
+
+def test_an_image_with_nobody_is_refused_in_one_line_and_nothing_is_written(inputs, tmp_path, capsys, monkeypatch):
+    import refu.inputs.mask
+
+    monkeypatch.setattr(refu.inputs.mask, "mediapipe_available", lambda: True)
+    monkeypatch.setattr(refu.inputs.mask, "detect_person", lambda rgb: None)  # MediaPipe sees nobody
+    out = tmp_path / "out"
+    assert main(_args(inputs, out)) == 2
+    err = capsys.readouterr().err
+    last = _last_error_line(err)
+    assert last.startswith("refu-recon: no person found in") and "--mask" in last and "Traceback" not in err
+    assert not out.exists() and _leftovers(tmp_path) == []
+    assert main(_args(inputs, out, "--segmentation", "colour")) == 0  # the way on the message offers
+
+
+@pytest.mark.skipif(importlib.util.find_spec("mediapipe") is None, reason="the photo extra (mediapipe 0.10.14) is "
+                    "not installed: pip install -c constraints.txt -e '.[dev,photo]'")
+def test_a_photo_of_a_cat_is_refused(inputs, tmp_path, capsys):
+    import skimage.data
+
+    cat = _write(tmp_path / "cat.png", cv2.cvtColor(skimage.data.chelsea(), cv2.COLOR_RGB2BGR))
+    out = tmp_path / "out"
+    assert main([str(cat), "--body", str(inputs["body"]), "--ckpt", str(inputs["ckpt"]), "--out", str(out),
+                 "--resolution", "32"]) == 2
+    err = capsys.readouterr().err
+    last = _last_error_line(err)
+    assert last == (f"refu-recon: no person found in {cat}: MediaPipe found nobody in it (full image and retry "
+                    "crops). Give the person's mask with --mask (white = person, same aspect as the image) or an "
+                    "RGBA image whose background is transparent; --segmentation colour reconstructs the colour "
+                    "model's foreground anyway"), last
+    assert not out.exists() and _leftovers(tmp_path) == []
+
+
+def test_without_mediapipe_refu_recon_still_reconstructs_and_says_so(inputs, tmp_path, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "mediapipe", None)  # as on an install without the photo extra
+    out = tmp_path / "out"
+    assert main(_args(inputs, out)) == 0
+    doc = json.loads((out / "recon.json").read_text())
+    assert doc["mask_source"].startswith("segmentation:") and doc["missing_body_parts"] is None
+    assert any("MediaPipe not installed" in n for n in doc["notes"])
+    assert "MediaPipe not installed" in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def estimator_ckpt(trained_test_checkpoints, tmp_path_factory):
+    from refu.training.body import BodyRunConfig, train_body
+
+    return train_body(BodyRunConfig(data=trained_test_checkpoints["data"], out=tmp_path_factory.mktemp("body"),
+                                    preset="test", steps=2, cache_views=1, init_from=trained_test_checkpoints["full"],
+                                    threads=1), progress=False)
+
+
+def test_the_fitted_body_round_trips_through_body_json(inputs, estimator_ckpt, tmp_path, anny_body):
+    first, second = tmp_path / "first", tmp_path / "second"
+    common = ["--ckpt", str(estimator_ckpt), "--resolution", "32", "--segmentation", "colour"]
+    assert main([str(inputs["image"]), "--out", str(first), *common]) == 0  # body estimated and fitted
+    doc = json.loads((first / "recon.json").read_text())
+    fitted = BodyParams.load(first / "body.json")
+    assert doc["body"] == fitted.to_dict() and doc["body_estimated"] != doc["body"]
+    posed = anny_body.pose(fitted)
+    np.testing.assert_allclose(trimesh.load(first / "body.ply", process=False).vertices, posed.vertices, atol=1e-5)
+    assert main([str(inputs["image"]), "--body", str(first / "body.json"), "--out", str(second), *common]) == 0
+    again = json.loads((second / "recon.json").read_text())
+    assert again["body"] == doc["body"] and again["body_estimated"] is None
+    assert (second / "body.json").read_bytes() == (first / "body.json").read_bytes()
+    for mesh in doc["meshes"]:  # the same body gives the same meshes
+        a, b = (trimesh.load(d / f"{mesh}.ply", process=False) for d in (first, second))
+        assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces), mesh

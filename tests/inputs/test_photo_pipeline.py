@@ -124,12 +124,27 @@ def _person_on_white():
     return from_array(np.round(image * 255).astype(np.uint8))
 
 
-def test_segmentation_choice_colour_and_auto_on_a_clean_backdrop():
+def _found_at_centre(rgb):
+    """A stand-in for MediaPipe that finds a person (mask: the middle third of the columns) in any image."""
+    h, w = rgb.shape[:2]
+    mask = np.zeros((h, w), np.float32)
+    mask[:, w // 3:2 * w // 3] = 0.9
+    return PhotoPerson(mask=mask, keypoints=np.tile([w / 2, h / 2], (33, 1)), visibility=np.ones(33),
+                       world_landmarks=np.zeros((33, 3)), crop=None, note="found on the full image")
+
+
+def test_segmentation_choice_colour_and_auto_on_a_clean_backdrop(monkeypatch):
+    import refu.inputs.mask
+
     colour = foreground_mask(_person_on_white(), segmentation="colour")
     assert colour.source == "segmentation:plain" and colour.person is None and not colour.mediapipe_tried
+    monkeypatch.setattr(refu.inputs.mask, "mediapipe_available", lambda: True)
+    monkeypatch.setattr(refu.inputs.mask, "detect_person", _found_at_centre)
     auto = foreground_mask(_person_on_white(), segmentation="auto")  # a clean backdrop keeps the colour model
     assert auto.source == "segmentation:plain" and np.array_equal(auto.mask, colour.mask)
-    assert ("clean plain backdrop" in auto.note) or ("not installed" in auto.note)
+    assert "clean plain backdrop" in auto.note and auto.person is not None and auto.mediapipe_tried
+    forced = foreground_mask(_person_on_white(), segmentation="mediapipe")  # MediaPipe's mask, not the colour one
+    assert forced.source == "segmentation:mediapipe" and forced.mask[:, 40].all() and not forced.mask[:, 10].any()
     with pytest.raises(ValueError, match="segmentation must be"):
         foreground_mask(_person_on_white(), segmentation="blobs")
 

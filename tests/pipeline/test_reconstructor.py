@@ -112,3 +112,55 @@ def test_without_a_body_the_estimator_and_body_reference_optimisation_provide_on
     assert any(n.startswith("body: estimated") for n in out.notes)
     quick = rec.reconstruct(s.image, s.mask, None, options=ReconstructOptions(resolution=32, body_fit_steps=0))
     assert quick.posed.params == quick.posed.estimated
+
+
+# ------------------------------------------------------------------ photos by default (issue 15)
+def _as_photo(sample):
+    """The sample's framed view as a uint8 (H, W, 3) picture with no mask: the automatic segmentation's input."""
+    return (sample.image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+
+
+def _half_body(rgb):
+    """A stand-in MediaPipe detection with the knees and feet beyond the picture's bottom edge."""
+    from refu.inputs.photo import BODY_PARTS, LANDMARK_NAMES, PhotoPerson
+
+    h, w = rgb.shape[:2]
+    keypoints = np.tile([w / 2, h / 2], (33, 1))
+    for part, names in BODY_PARTS:
+        if part in ("knees", "feet"):
+            keypoints[[LANDMARK_NAMES.index(n) for n in names], 1] = 1.5 * h
+    mask = np.zeros((h, w), np.float32)
+    mask[4:-4, w // 3:2 * w // 3] = 1.0
+    return PhotoPerson(mask=mask, keypoints=keypoints, visibility=np.full(33, 0.9), world_landmarks=np.zeros((33, 3)),
+                       crop=None, note="found on the full image")
+
+
+def test_an_image_with_nobody_is_a_reconstruction_error_the_viewer_shows_as_it_is(checkpoints, monkeypatch):
+    import refu.inputs.mask
+    from refu.inputs.image import InputError
+    from refu_viewer.jobs import describe_error
+
+    monkeypatch.setattr(refu.inputs.mask, "mediapipe_available", lambda: True)
+    monkeypatch.setattr(refu.inputs.mask, "detect_person", lambda rgb: None)
+    rec = Reconstructor.from_checkpoint(checkpoints["initial"])
+    with pytest.raises(ReconstructionError) as err:
+        rec.reconstruct(_as_photo(checkpoints["sample"]), None, checkpoints["body"], options=OPTIONS)
+    message = str(err.value)
+    assert message.startswith("no person found in <array>: MediaPipe found nobody") and "--mask" in message
+    assert "\n" not in message and isinstance(err.value.__cause__, InputError)
+    assert describe_error(err.value) == message  # the viewer's "Reconstruction failed" notification, word for word
+    given = rec.reconstruct(_as_photo(checkpoints["sample"]), checkpoints["sample"].mask[0].numpy() > 0.5,
+                            checkpoints["body"], options=OPTIONS)  # with a mask MediaPipe is not asked
+    assert given.inputs.mask_source == "array"
+
+
+def test_a_partial_body_is_reconstructed_with_a_note(checkpoints, monkeypatch):
+    import refu.inputs.mask
+
+    monkeypatch.setattr(refu.inputs.mask, "mediapipe_available", lambda: True)
+    monkeypatch.setattr(refu.inputs.mask, "detect_person", _half_body)
+    rec = Reconstructor.from_checkpoint(checkpoints["initial"])
+    out = rec.reconstruct(_as_photo(checkpoints["sample"]), None, checkpoints["body"], options=OPTIONS)
+    partial = [n for n in out.notes if n.startswith("partial body:")]
+    assert len(partial) == 1 and "knees or feet" in partial[0] and "initial" in out.meshes
+    assert out.inputs.person is not None

@@ -13,7 +13,9 @@ source render is composited, through its exact mask, over a crop of one of sciki
 view, the square centre crop resized to the render's size). Per view:
 
 - mask IoU against the render's own mask of ``foreground_mask(segmentation="mediapipe")`` ("miss" when MediaPipe
-  finds nobody) and of ``segmentation="colour"``, and which mask the pipeline used (``segmentation="auto"``);
+  finds nobody) and of ``segmentation="colour"``, and which mask the pipeline used (``segmentation="auto"``; where
+  the default refuses the picture because MediaPipe finds nobody, the view is measured with ``"colour"``, marked
+  ``*``, and counted);
 - ``Reconstructor.reconstruct`` of the composite as a plain array (mask, framing and body all estimated, the
   pipeline's defaults): body error (cm, mean distance between corresponding vertices) of the estimator's body and
   of the fitted one against the true body in the source-canonical frame; with ``--keypoint-ablation`` (extra
@@ -102,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     from refu.inputs.image import InputError, from_array
     from refu.inputs.mask import foreground_mask, mask_iou
     from refu.inputs.photo import mediapipe_available
-    from refu.pipeline import Reconstructor, ReconstructOptions
+    from refu.pipeline import ReconstructionError, Reconstructor, ReconstructOptions
     from refu.training.body import subject_body
 
     rec_model = Reconstructor.from_checkpoint(ckpt)
@@ -126,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{'est cm':>7} {'fit cm':>7}" + (f" {'nokp cm':>7}" if args.keypoint_ablation and have_mp else "")
             + f" {'CD est':>7} {'CD gt':>7} {'s':>5}")
     print(head)
-    rows = []
+    rows, refused = [], 0
     for i in range(n_subjects):
         info = dataset.subjects[i]
         truth_world = subject_body(dataset, i)
@@ -154,7 +156,13 @@ def main(argv: list[str] | None = None) -> int:
                 except InputError:
                     pass
             image = np.round(composite * 255).astype(np.uint8)
-            rec = rec_model.reconstruct(image, None, None, options=options)
+            try:
+                view_options = options
+                rec = rec_model.reconstruct(image, None, None, options=view_options)
+            except ReconstructionError:  # the default refuses a picture MediaPipe finds nobody in: measure the
+                view_options = replace(options, segmentation="colour")  # colour model, as it did before issue 15
+                rec = rec_model.reconstruct(image, None, None, options=view_options)
+                refused += 1
             s, t = framed_similarity(rec.inputs.framing, rec.inputs.camera)
             back = lambda v: (np.asarray(v) - t) / s  # noqa: E731  framed world -> render's world
 
@@ -163,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
             est_cm, fit_cm = err(rec.posed.estimated), err(rec.posed.params)
             nokp_cm = float("nan")
             if args.keypoint_ablation and have_mp:
-                without = replace(options, resolution=32, keypoints="off")
+                without = replace(view_options, resolution=32, keypoints="off")
                 plain = rec_model.reconstruct(image, None, None, options=without)
                 nokp_cm = err(plain.posed.params)
 
@@ -176,8 +184,8 @@ def main(argv: list[str] | None = None) -> int:
             cd_est = chamfer(rec)
             framed_body = replace(true_mesh, vertices=true_mesh.vertices * s + t, joints=true_mesh.joints * s + t,
                                   keypoints=true_mesh.keypoints * s + t)
-            cd_gt = chamfer(rec_model.reconstruct(image, None, framed_body, options=options))
-            used = rec.inputs.mask_source.replace("segmentation:", "")
+            cd_gt = chamfer(rec_model.reconstruct(image, None, framed_body, options=view_options))
+            used = rec.inputs.mask_source.replace("segmentation:", "") + ("*" if view_options is not options else "")
             keypoints_used = rec.posed.keypoints is not None
             row = (iou_mp, iou_colour, est_cm, fit_cm, nokp_cm, cd_est, cd_gt, float(keypoints_used))
             rows.append(row)
@@ -198,6 +206,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  body error: estimator {table[:, 2].mean():.2f} cm, after body fit {table[:, 3].mean():.2f} cm"
           + (f" (without keypoints {np.nanmean(table[:, 4]):.2f} cm)" if args.keypoint_ablation and have_mp else "")
           + f"; keypoints used on {int(table[:, 7].sum())} of {len(rows)} views")
+    if refused:
+        print(f"  refused by the default (MediaPipe found nobody): {refused} of {len(rows)} views, measured with "
+              "segmentation='colour' (marked * under 'used')")
     print(f"  Chamfer ({final} mesh): estimated body {np.nanmean(table[:, 5]):.2f} cm, ground-truth body "
           f"{np.nanmean(table[:, 6]):.2f} cm")
     return 0

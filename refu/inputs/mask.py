@@ -140,8 +140,8 @@ def _segment(image: LoadedImage, segmenter: Segmenter, segmentation: Segmentatio
         colour = segment_person(rgb, segmenter=segmenter)
         if colour.plain_border and colour.border_fit >= CLEAN_BORDER_FIT:
             return MaskResult(mask=colour.mask, matte=colour.mask, source=f"segmentation:{colour.method}",
-                              note=f"clean plain backdrop, colour model kept (MediaPipe found the person, "
-                              f"{person.note}); {colour.note}", background=colour.background, person=person,
+                              note=f"clean plain backdrop, colour model kept; MediaPipe's person check: "
+                              f"{person.note}; {colour.note}", background=colour.background, person=person,
                               mediapipe_tried=True)
     fg = keep_components((person.mask > 0.5).astype(np.uint8)).astype(np.float32)
     if fg.mean() >= min_fraction or colour is None:  # "mediapipe": too small a mask is foreground_mask's error

@@ -213,16 +213,19 @@ def _mediapipe_chatter_dropped() -> Iterator[None]:
     """Drop MediaPipe's status lines (:data:`_CHATTER`) and protobuf's deprecation warning, which would surround
     refu's own messages (a refusal is one line): its C++ side writes them to file descriptor 2 directly, so that
     descriptor goes to a temporary file while MediaPipe runs and every other line is passed on afterwards (a
-    traceback or another thread's output is delayed, not lost)."""
+    traceback or another thread's output is delayed, not lost). Only on the main thread (refu-recon): the
+    descriptor is the process's, and two threads swapping it at once (the viewer's workers) could leave it
+    pointing at a closed temporary file; elsewhere the lines stay."""
     import os
     import sys
     import tempfile
+    import threading
     import warnings
 
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=r"SymbolDatabase\.GetPrototype\(\) is deprecated")
         try:
-            fd = sys.stderr.fileno()
+            fd = sys.stderr.fileno() if threading.current_thread() is threading.main_thread() else None
         except (AttributeError, OSError, ValueError):  # no descriptor behind sys.stderr: nothing to redirect
             fd = None
         if fd is None:

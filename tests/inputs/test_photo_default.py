@@ -148,3 +148,36 @@ def test_a_half_body_portrait_is_found_and_partial():
     missing = missing_parts(found.person)
     assert {"knees", "feet"} <= set(missing) and "head" not in missing and "shoulders" not in missing
     assert partial_body(found).startswith("partial body: MediaPipe sees no")
+
+
+def test_mediapipes_native_chatter_is_dropped_and_everything_else_passed_on():
+    """In a fresh process (refu-recon's case: the main thread, stderr a real descriptor); a worker thread keeps
+    the descriptor untouched."""
+    import os
+    import subprocess
+    import textwrap
+    from pathlib import Path
+
+    script = textwrap.dedent("""
+        import os, sys, threading
+        from refu.inputs.photo import _mediapipe_chatter_dropped
+        chatter = (b"INFO: Created TensorFlow Lite XNNPACK delegate for CPU.\\n"
+                   b"WARNING: All log messages before absl::InitializeLog() is called are written to STDERR\\n"
+                   b"W0000 00:00:1797616813.043893   13841 inference_feedback_manager.cc:114] Feedback manager\\n")
+        with _mediapipe_chatter_dropped():
+            os.write(2, chatter + b"E0000 00:00:1.0 1 graph.cc:1] a real error\\n")
+            print("python's own line", file=sys.stderr)
+        print("after", file=sys.stderr)
+        def worker():
+            with _mediapipe_chatter_dropped():
+                os.write(2, b"I0000 00:00:2.0 2 gl.cc:3] from a worker\\n")
+        t = threading.Thread(target=worker)
+        t.start()
+        t.join()
+    """)
+    root = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stderr.splitlines() == ["E0000 00:00:1.0 1 graph.cc:1] a real error", "python's own line", "after",
+                                        "I0000 00:00:2.0 2 gl.cc:3] from a worker"], done.stderr

@@ -16,6 +16,8 @@ KeypointTargets`: only the landmarks with a clear counterpart among the body mod
 (:data:`CORRESPONDENCES`: nose, eyes, ears, shoulders, elbows, wrists, hips, knees, ankles, heels, and the
 foot tip as the big toe), weighted by MediaPipe's visibility (those below ``min_visibility`` dropped) times
 a per-landmark weight (face and foot points count half: small, and the foot tip is only roughly a toe).
+:func:`missing_parts` names the body parts (:data:`BODY_PARTS`) a detection shows no landmark of, which is how
+a partial body (a half-body portrait) is noticed.
 """
 
 from __future__ import annotations

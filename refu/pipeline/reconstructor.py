@@ -54,9 +54,10 @@ class ReconstructOptions:
     """Drop small disconnected components of the meshes (off: artefacts stay visible)."""
     segmentation: Literal["auto", "mediapipe", "colour"] = "auto"
     """How the mask is found when none is given and the image has no usable alpha: ``mediapipe`` (the
-    ``photo`` extra), ``colour`` (plain-background model / grabCut), or ``auto`` (the colour model on a clean
-    backdrop or without the extra, MediaPipe otherwise, the colour model when MediaPipe finds nobody; see
-    ``refu.inputs.mask``)."""
+    ``photo`` extra), ``colour`` (plain-background model / grabCut, no person check), or ``auto`` (MediaPipe
+    checks there is a person, a :class:`ReconstructionError` when there is none, and its mask is used unless
+    the border is a clean backdrop, where the colour model's is; without the extra, the colour model,
+    unchecked; see ``refu.inputs.mask``)."""
     keypoints: Literal["auto", "off"] = "auto"
     """``auto``: when the body is estimated and the ``photo`` extra is installed, MediaPipe's keypoints (from
     the segmentation's detection, else a detection run for them) join body reference optimisation;

@@ -292,6 +292,12 @@ class FieldOutputs:
     """Fusion stage: ``(B, N, 2)`` pi_trg(p), normalised back-image coordinates; None in the initial stage."""
 
 
+QUERY_CHUNK = 8192
+"""Default points per field query of the grids, meshes, caches and guided renders: the paper-size MLP
+answered 60k points/s in 8192-point chunks against 43k in 65536-point ones on this 2-core CPU (its GEMMs
+then fit the caches; ``benchmarks/bench_speed.py``)."""
+
+
 QueryResult = Union[FieldOutputs, Mapping[str, torch.Tensor]]
 """What a point query returns: :class:`FieldOutputs`, or a mapping with its keys (analytic fields in tests)."""
 

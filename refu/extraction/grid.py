@@ -51,7 +51,7 @@ import torch
 
 from refu.extraction._sparse import (_CHILDREN, _Lattice, _SparseLevel, _dilate, _pairwise, _query_into,
                                      _refine_level, _world, query_alpha)
-from refu.fields import query_like
+from refu.fields import QUERY_CHUNK, query_like
 
 Storage = Literal["float16", "float32", "float64"]
 
@@ -236,7 +236,7 @@ class OccupancyGrid:
         return torch.stack([x, y, z], dim=-1).to(dtype=dtype, device=self.base.device)
 
     def refine(self, query: Any, band: tuple[float, float], *, margin: int | None = None,
-               chunk: int = 65536) -> OccupancyGrid:
+               chunk: int = QUERY_CHUNK) -> OccupancyGrid:
         """A grid of the same lattice covering ``band`` (pass the union with ``self.band`` to keep both),
         rerunning the coarse-to-fine pass with every value this grid holds taken as given; the result's
         ``num_queries`` counts only the new queries. A grid that covers ``band`` already (a dense one
@@ -266,7 +266,7 @@ def _check_common(resolution: int, bound: float, chunk: int) -> None:
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
 
 
-def evaluate_dense(query: Any, resolution: int, *, bound: float = 1.0, chunk: int = 65536,
+def evaluate_dense(query: Any, resolution: int, *, bound: float = 1.0, chunk: int = QUERY_CHUNK,
                    storage: Storage = "float32") -> OccupancyGrid:
     """Reference twin: query every one of the ``(R+1)^3`` vertices. Its band is ``(-inf, inf)``."""
     _check_common(resolution, bound, chunk)
@@ -283,7 +283,7 @@ def evaluate_dense(query: Any, resolution: int, *, bound: float = 1.0, chunk: in
 
 def evaluate_coarse_to_fine(query: Any, *, resolution: int = 256, coarse: int = 32,
                             band: tuple[float, float] = DEFAULT_BAND, margin: int = 0, bound: float = 1.0,
-                            chunk: int = 65536, storage: Storage = "float32") -> OccupancyGrid:
+                            chunk: int = QUERY_CHUNK, storage: Storage = "float32") -> OccupancyGrid:
     """The occupancy grid of ``query`` at ``resolution`` cells per axis, exact wherever the band matters.
 
     Args:

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from refu.extraction.grid import OccupancyGrid, band_cells
-from refu.fields import query_like, read_output
+from refu.fields import QUERY_CHUNK, query_like, read_output
 
 EXPORT_FORMATS = (".ply", ".obj", ".glb")
 
@@ -247,7 +247,7 @@ def query_vertex_values(query: Any, vertices: np.ndarray, keys: Sequence[str], *
 def extract_mesh(grid: OccupancyGrid, threshold: float = 0.5, *, query: Any = None,
                  color: str | None = "rgb_composited", attributes: Sequence[str] = ("gamma",),
                  remove_floaters: bool = False, min_component_fraction: float = 0.01,
-                 chunk: int = 65536) -> ExtractedMesh:
+                 chunk: int = QUERY_CHUNK) -> ExtractedMesh:
     """The surface ``alpha = threshold`` of ``grid`` as a world-frame mesh.
 
     Args:

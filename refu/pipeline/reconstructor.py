@@ -26,7 +26,7 @@ from refu.extraction.grid import DEFAULT_BAND
 from refu.fields import FieldConfig, ImplicitField
 from refu.pipeline.body import checked_params, estimated_body, keypoints_for, posed_body
 from refu.pipeline.records import FramedInputs, PosedBody, Reconstruction, ReconstructionError
-from refu.pipeline.stages import (build_surfaces, encode_fusion, encode_initial, frame_inputs,
+from refu.pipeline.stages import (build_surfaces, encode_fusion, encode_initial, frame_inputs, initial_grid,
                                   reconstruction_meshes, refine_back, render_back)
 from refu.refine.generator import RefineConfig, RefineGenerator
 
@@ -67,12 +67,18 @@ class ReconstructOptions:
     ``~/.cache/refu/smpl``; see ``refu.body.smpl_backend``)."""
     smpl_gender: Literal["auto", "neutral", "male", "female"] = "auto"
     """Which SMPL / SMPL-X model poses an SMPL body: ``auto`` = the file's gender, else neutral."""
+    back_view: Literal["guided", "exact"] = "guided"
+    """``guided``: the initial field's occupancy grid is built first and the back view queries the field only
+    near the surface it finds (``refu.rendering.guided``; the "back view" stage then includes that grid);
+    ``exact``: the exact renderer over the box interval of each ray (the reference twin, ~4-15x slower)."""
 
     def __post_init__(self) -> None:
         if self.segmentation not in ("auto", "mediapipe", "colour"):
             raise ValueError(f"segmentation must be 'auto', 'mediapipe' or 'colour', got {self.segmentation!r}")
         if self.keypoints not in ("auto", "off"):
             raise ValueError(f"keypoints must be 'auto' or 'off', got {self.keypoints!r}")
+        if self.back_view not in ("guided", "exact"):
+            raise ValueError(f"back_view must be 'guided' or 'exact', got {self.back_view!r}")
         if self.smpl_gender not in ("auto", "neutral", "male", "female"):
             raise ValueError(f"smpl_gender must be 'auto', 'neutral', 'male' or 'female', got {self.smpl_gender!r}")
 
@@ -189,7 +195,12 @@ class Reconstructor:
         clock.start("initial")
         initial = encode_initial(self.initial, inputs, posed)
         clock.start("back view")
-        back = render_back(initial, inputs.camera, self.preset.renderer)
+        # The exact band always holds the threshold, so any tau in (0, 1) is extracted from one grid pass.
+        band = (min(options.band[0], options.threshold), max(options.band[1], options.threshold))
+        grids = {}
+        if options.back_view == "guided":
+            grids["initial"] = initial_grid(initial, resolution=options.resolution, band=band)
+        back = render_back(initial, inputs.camera, self.preset.renderer, grid=grids.get("initial"))
         clock.start("refine")
         refined = refine_back(self.generator, inputs, back) if self.generator is not None else None
         if refined is None:
@@ -201,10 +212,9 @@ class Reconstructor:
         elif refined is None:
             notes.append("fusion used the coarse back view (no refine stage in the checkpoint)")
         clock.start("meshes")
-        # The exact band always holds the threshold, so any tau in (0, 1) is extracted from one grid pass.
-        band = (min(options.band[0], options.threshold), max(options.band[1], options.threshold))
         surfaces = build_surfaces(initial, fusion, inputs, back, refined, resolution=options.resolution,
-                                  band=band, remove_floaters=options.remove_floaters, progress=clock.fraction)
+                                  band=band, remove_floaters=options.remove_floaters, progress=clock.fraction,
+                                  grids=grids)
         meshes = reconstruction_meshes(surfaces, options.threshold)
         notes += [f"the {name} mesh is empty at threshold {options.threshold}: the field never reaches it"
                   for name, mesh in meshes.items() if mesh.is_empty]

@@ -6,7 +6,8 @@ so any stage re-runs from kept results (inference only: those that run networks 
     frame_inputs    image, mask                        -> FramedInputs
     (body)          FramedInputs, body                 -> PosedBody
     encode_initial  FramedInputs, PosedBody            -> FieldQuery (initial)
-    render_back     FieldQuery (initial)               -> BackView
+    initial_grid    FieldQuery (initial)               -> OccupancyGrid (guides the back view, kept by the surfaces)
+    render_back     FieldQuery (initial), OccupancyGrid -> BackView
     refine_back     FramedInputs, BackView             -> RefinedBack
     encode_fusion   FramedInputs, PosedBody, BackView, RefinedBack | None -> FieldQuery (fusion)
     build_surfaces  the fields, FramedInputs, BackView, RefinedBack | None -> Surfaces
@@ -14,21 +15,26 @@ so any stage re-runs from kept results (inference only: those that run networks 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, Literal
 
 import numpy as np
 import torch
 
 from refu.cameras import Camera
-from refu.extraction.grid import DEFAULT_BAND
+from refu.extraction.grid import DEFAULT_BAND, OccupancyGrid, evaluate_coarse_to_fine
 from refu.extraction.mesh import ExtractedMesh
 from refu.extraction.surfaces import Surfaces, reconstruction_rules
 from refu.fields import FieldQuery, ImplicitField
 from refu.pipeline.records import FramedInputs, PosedBody, ReconstructionError, RefinedBack
 from refu.refine.generator import RefineGenerator, composite_refined
 from refu.refine.warp import BackView, estimate_footprint, render_back_view
+from refu.rendering.guided import guide_from_grid
 from refu.rendering.volume import VolumeRendererConfig
+
+GUIDE_RESOLUTION = 128
+"""Cells per side of the guide's distance map (its Chebyshev transform costs ~0.25 s at 128^3, ~1.7 s at
+256^3); the guide still filters samples with the grid's own alpha at the grid's resolution."""
 
 
 def frame_inputs(image: Any, mask: Any, *, camera: Camera, background: tuple[float, float, float],
@@ -93,10 +99,23 @@ def encode_initial(field: ImplicitField, inputs: FramedInputs, body: PosedBody) 
 
 
 @torch.no_grad()
-def render_back(initial: FieldQuery, camera: Camera, renderer: VolumeRendererConfig) -> BackView:
-    """Stage 4: the initial field volume-rendered from the back (coarse I'_trg, mask, warp f), noise-free, on
-    the footprint of a quarter-resolution render; ``camera`` is the source camera at resolution S."""
+def initial_grid(initial: FieldQuery, *, resolution: int, band: tuple[float, float]) -> OccupancyGrid:
+    """The initial field's coarse-to-fine occupancy grid (built before the back view, which it guides, and
+    kept by the surfaces)."""
+    return evaluate_coarse_to_fine(initial, resolution=resolution, band=band)
+
+
+@torch.no_grad()
+def render_back(initial: FieldQuery, camera: Camera, renderer: VolumeRendererConfig, *,
+                grid: OccupancyGrid | None = None) -> BackView:
+    """Stage 4: the initial field volume-rendered from the back (coarse I'_trg, mask, warp f), noise-free;
+    ``camera`` is the source camera at resolution S. With the initial field's ``grid``: guided by it
+    (the field queried only near its surface, :mod:`refu.rendering.guided`); without: the exact renderer
+    on the footprint of a quarter-resolution render (the reference twin)."""
     config = renderer.deterministic()
+    if grid is not None:
+        guide = guide_from_grid(grid, resolution=min(GUIDE_RESOLUTION, grid.resolution))
+        return render_back_view(initial, camera, config=config, guide=guide)
     footprint = estimate_footprint(initial, camera, resolution=camera.resolution, config=config)
     return render_back_view(initial, camera, config=config, footprint=footprint)
 
@@ -127,14 +146,16 @@ def encode_fusion(field: ImplicitField, inputs: FramedInputs, body: PosedBody, b
 @torch.no_grad()
 def build_surfaces(initial: FieldQuery, fusion: FieldQuery | None, inputs: FramedInputs, back: BackView,
                    refined: RefinedBack | None, *, resolution: int = 256, band: tuple[float, float] = DEFAULT_BAND,
-                   remove_floaters: bool = False, progress: Callable[[float], None] | None = None) -> Surfaces:
+                   remove_floaters: bool = False, progress: Callable[[float], None] | None = None,
+                   grids: Mapping[str, OccupancyGrid] | None = None) -> Surfaces:
     """Stage 7: the surfaces' owner: coarse-to-fine grids of both fields and ReFu's three mesh rules (the
-    refined mesh coloured from the source and the refined back view)."""
+    refined mesh coloured from the source and the refined back view); ``grids`` already built (the initial
+    one, from :func:`initial_grid`) are kept, not rebuilt."""
     fields = {"initial": initial} | ({"fusion": fusion} if fusion is not None else {})
     views = None if refined is None else [(inputs.image, inputs.camera), (refined.image, back.camera[0])]
     rules = reconstruction_rules(fusion=fusion is not None, views=views)
     return Surfaces.build(fields, rules, resolution=resolution, band=band, remove_floaters=remove_floaters,
-                          progress=progress)
+                          progress=progress, grids=grids)
 
 
 def reconstruction_meshes(surfaces: Surfaces, threshold: float) -> dict[str, ExtractedMesh]:

@@ -3,7 +3,7 @@ from the back, and the map that tells each back pixel where to look in the sourc
 
 :func:`render_back_view` volume-renders the initial field (any :class:`~refu.rendering.volume.PointQuery`,
 e.g. ``ImplicitField.query_fn``) from a target camera, the source camera turned about +Y by
-``target_yaw`` (180 = the back view; any yaw works, so the 4-view variant is the same call). It
+``target.yaw`` (180 = the back view; any yaw works, so the 4-view variant is the same call). It
 composites, with occupancy as alpha (eq. 5), the colour c' (``rgb_composited``) into the coarse back
 view I'_trg and the source-image coordinates pi_src(p) (``uv_source``) into the warp f. The warp is
 normalised by the accumulated alpha, so it is a coordinate (``composite_normalised``), not a coordinate
@@ -25,6 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from refu.cameras import Camera
+from refu.rendering.guided import OccupancyGuide, render_rays_guided
 from refu.rendering.volume import PointQuery, VolumeRendererConfig, reference_tensor, render_rays
 
 OUTSIDE_FLOW = -2.0
@@ -80,10 +81,31 @@ def target_camera(source_camera: Camera, *, target_yaw: float = 180.0, target_pi
     return cam if resolution is None else cam.with_resolution(int(resolution))
 
 
-def render_back_view(query: PointQuery, source_camera: Camera | Sequence[Camera], *, target_yaw: float = 180.0,
-                     target_pitch: float = 0.0, resolution: int | None = None, config: VolumeRendererConfig,
-                     tau: float = 0.5, bound: float = 1.0, like: torch.Tensor | None = None,
-                     generator: torch.Generator | None = None, footprint: torch.Tensor | None = None) -> BackView:
+@dataclass(frozen=True)
+class TargetView:
+    """Where the back view is seen from, relative to the source camera (see :func:`target_camera`)."""
+
+    yaw: float = 180.0
+    """Degrees about +Y from the source view (180: the back; 90 / 270: the sides of the 4-view variant)."""
+    pitch: float = 0.0
+    """Degrees added to the source camera's pitch."""
+    resolution: int | None = None
+    """Image side in pixels (None: the source camera's)."""
+
+    def camera(self, source_camera: Camera) -> Camera:
+        """The target camera of ``source_camera``."""
+        return target_camera(source_camera, target_yaw=self.yaw, target_pitch=self.pitch,
+                             resolution=self.resolution)
+
+
+BACK = TargetView()
+"""The back view at the source's resolution."""
+
+
+def render_back_view(query: PointQuery, source_camera: Camera | Sequence[Camera], *, target: TargetView = BACK,
+                     config: VolumeRendererConfig, tau: float = 0.5, bound: float = 1.0,
+                     like: torch.Tensor | None = None, generator: torch.Generator | None = None,
+                     footprint: torch.Tensor | None = None, guide: OccupancyGuide | None = None) -> BackView:
     """Volume-render the initial field from the target view: coarse image, alpha, mask, warp and depth.
 
     Args:
@@ -91,7 +113,7 @@ def render_back_view(query: PointQuery, source_camera: Camera | Sequence[Camera]
             and ``uv_source (B, N, 2)`` (pi_src(p)); ``ImplicitField.query_fn(condition)`` or any mapping or
             dataclass with those names.
         source_camera: one Camera (the query holds one subject, B = 1) or one per subject (length B).
-        target_yaw, target_pitch, resolution: the target camera, see :func:`target_camera`.
+        target: the target camera relative to each source camera (default: the back view).
         config: sampling (pass ``config.deterministic()`` for a noise-free view); ``uv_source`` must not
             be in ``config.background_keys``.
         tau: mask threshold on the accumulated alpha, in (0, 1).
@@ -103,6 +125,10 @@ def render_back_view(query: PointQuery, source_camera: Camera | Sequence[Camera]
             skipping; the subject covers a fifth of a typical view). Pixels off it read as empty: the
             background colour, alpha 0, depth 0, :data:`OUTSIDE_FLOW`. Use the ground-truth mask dilated
             in training, or :func:`estimate_footprint` at inference.
+        guide: render instead with :func:`refu.rendering.guided.render_rays_guided`: the field queried only
+            at samples in cells the guide (from the same field's occupancy grid) calls occupied, each ray
+            stopped once opaque; ``config`` then gives only the background (one subject, B = 1; not with
+            ``footprint``). Samples are 2 bound / 128 apart.
 
     Call under ``torch.no_grad()`` unless gradients are wanted.
     """
@@ -115,11 +141,10 @@ def render_back_view(query: PointQuery, source_camera: Camera | Sequence[Camera]
     if not sources or not all(isinstance(c, Camera) for c in sources):
         raise ValueError(f"source_camera must be a Camera or a non-empty sequence of Cameras, got "
                          f"{type(source_camera).__name__}")
-    cams = tuple(target_camera(c, target_yaw=target_yaw, target_pitch=target_pitch, resolution=resolution)
-                 for c in sources)
+    cams = tuple(target.camera(c) for c in sources)
     if len({c.resolution for c in cams}) != 1:
         raise ValueError(f"the source cameras disagree on resolution {sorted({c.resolution for c in cams})}; "
-                         f"pass resolution=")
+                         f"pass target=TargetView(resolution=...)")
     ref = reference_tensor(query, like)
     rays = [c.rays() for c in cams]
     intervals = [c.box_interval(o, d, bound=bound) for c, (o, d) in zip(cams, rays)]
@@ -132,7 +157,9 @@ def render_back_view(query: PointQuery, source_camera: Camera | Sequence[Camera]
     near, far = stack([n for n, _ in intervals]), stack([f for _, f in intervals])
     B, H, W = len(cams), cams[0].resolution, cams[0].resolution
     keys = ("rgb_composited", "uv_source")
-    if footprint is None:
+    if guide is not None:
+        acc, values, t_depth = _render_guided(query, guide, origins, directions, footprint, config=config, keys=keys)
+    elif footprint is None:
         out = render_rays(query, origins, directions, near, far, config=config, generator=generator, values=keys)
         acc, values, t_depth = out.acc, out.values, out.depth  # (B, R), (B, R, C), (B, R)
     else:
@@ -152,6 +179,17 @@ def render_back_view(query: PointQuery, source_camera: Camera | Sequence[Camera]
     return BackView(coarse_back=image(values["rgb_composited"]), alpha=image(acc[..., None]),
                     mask=image(inside[..., None].to(acc.dtype)), warp=image(uv), depth=image(depth[..., None]),
                     camera=cams, tau=float(tau))
+
+
+def _render_guided(query, guide, origins, directions, footprint, *, config, keys):
+    """:func:`render_rays_guided` over the one subject's rays -> ``(B=1, R)`` acc, values, t (as ``render_rays``)."""
+    if origins.shape[0] != 1:
+        raise ValueError(f"a guided back view renders one subject, got {origins.shape[0]} source cameras")
+    if footprint is not None:
+        raise ValueError("pass footprint or guide, not both (the guide skips empty space itself)")
+    out = render_rays_guided(query, guide, origins[0], directions[0], values=keys, background=config.background,
+                             background_keys=config.background_keys)
+    return out.acc[None], {k: v[None] for k, v in out.values.items()}, out.depth[None]
 
 
 def _render_footprint(query, origins, directions, near, far, footprint, shape, *, config, generator, keys):
@@ -196,14 +234,14 @@ def _render_footprint(query, origins, directions, near, far, footprint, shape, *
 
 
 def estimate_footprint(query: PointQuery, source_camera: Camera | Sequence[Camera], *, resolution: int,
-                       config: VolumeRendererConfig, scale: int = 4, threshold: float = 0.02, dilate: int = 2,
-                       target_yaw: float = 180.0, target_pitch: float = 0.0, bound: float = 1.0,
+                       config: VolumeRendererConfig, target: TargetView = BACK, scale: int = 4,
+                       threshold: float = 0.02, dilate: int = 2, bound: float = 1.0,
                        like: torch.Tensor | None = None) -> torch.Tensor:
     """Pixels worth rendering at ``resolution``: a ``resolution // scale`` render's accumulated alpha above
     ``threshold``, dilated by ``dilate`` low-resolution pixels and upsampled (nearest) -> ``(B, 1, H, W)``
     bool. Parts thinner than ~``scale`` pixels can be missed; the dilation covers the usual misses."""
     low = max(1, int(resolution) // int(scale))
-    view = render_back_view(query, source_camera, target_yaw=target_yaw, target_pitch=target_pitch, resolution=low,
+    view = render_back_view(query, source_camera, target=replace(target, resolution=low),
                             config=config.deterministic(), tau=0.5, bound=bound, like=like)
     keep = (view.alpha > threshold).to(view.alpha.dtype)
     if dilate > 0:

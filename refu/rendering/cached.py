@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 
 from refu.cameras import Camera
-from refu.fields import PointQuery, query_like, read_output
+from refu.fields import QUERY_CHUNK, PointQuery, query_like, read_output
 from refu.rendering.compositing import (TRANSMITTANCE_EPS, composite, composite_background, expected_depth,
                                         transmittance)
 from refu.rendering.volume import RenderedImage
@@ -151,7 +151,7 @@ def _occupancy(alpha: torch.Tensor, eps: float, bound: float) -> tuple[torch.Ten
 
 
 def cache_field(query: PointQuery, *, resolution: int = 128,
-                keys: Sequence[str] = DEFAULT_KEYS, bound: float = 1.0, chunk: int = 65536,
+                keys: Sequence[str] = DEFAULT_KEYS, bound: float = 1.0, chunk: int = QUERY_CHUNK,
                 occupancy_grid: Any = None, eps: float = 1e-3) -> CachedVolume:
     """Sample ``query`` once on the ``(resolution + 1)^3`` vertex lattice over ``[-bound, bound]^3``.
 

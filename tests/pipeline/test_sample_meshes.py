@@ -21,7 +21,7 @@ from refu.pipeline import ReconstructOptions, Reconstructor
 ROOT = Path(__file__).resolve().parents[2]
 REFERENCE = ROOT / "tests" / "fixtures" / "sample_meshes.json"
 SAMPLE = ROOT / "assets" / "samples" / "heldout-subject_00000"
-OPTIONS = ReconstructOptions(resolution=64, threshold=0.5)
+OPTIONS = ReconstructOptions(resolution=64, threshold=0.5, back_view="exact")  # the reference twin: pinned
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

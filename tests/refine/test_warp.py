@@ -20,7 +20,7 @@ import torch.nn.functional as F
 
 from refu.cameras import Camera
 from refu.rendering.volume import VolumeRendererConfig
-from refu.refine.warp import (OUTSIDE_FLOW, BackView, render_back_view, resize_flow, target_camera, warp,
+from refu.refine.warp import (OUTSIDE_FLOW, BackView, TargetView, render_back_view, resize_flow, target_camera, warp,
                               warp_to_image)
 
 SLAB_COLOUR = (0.8, 0.3, 0.1)
@@ -51,7 +51,7 @@ CONFIG = VolumeRendererConfig(n_coarse=32, n_fine=16, chunk_rays=4096).determini
 @pytest.mark.parametrize("yaw", [180.0, 0.0])
 def test_orthographic_back_warp_of_a_slab_is_the_mirror_and_front_warp_the_identity(yaw):
     source = Camera(model="orthographic", resolution=32)
-    view = render_back_view(box_query(source, FRONT_SLAB), source, target_yaw=yaw, config=CONFIG)
+    view = render_back_view(box_query(source, FRONT_SLAB), source, target=TargetView(yaw=yaw), config=CONFIG)
     assert isinstance(view, BackView) and view.batch_size == 1 and view.resolution == (32, 32)
     assert view.camera[0] == source.with_yaw(yaw % 360.0)
     uv = torch.as_tensor(view.camera[0].pixel_centres(), dtype=torch.float32).permute(2, 0, 1)
@@ -104,7 +104,7 @@ def test_perspective_side_warp_matches_the_analytic_correspondence_of_two_slabs(
     boxes = [((0.3, -0.5, -0.7), (0.4, 0.5, -0.05)), ((-0.4, -0.5, 0.05), (-0.3, 0.5, 0.7))]
     source = Camera(model="perspective", distance=3.0, resolution=48)
     config = VolumeRendererConfig(n_coarse=64, n_fine=32, chunk_rays=4096).deterministic()
-    view = render_back_view(box_query(source, boxes), source, target_yaw=90.0, config=config)
+    view = render_back_view(box_query(source, boxes), source, target=TargetView(yaw=90.0), config=config)
     cam = view.camera[0]
     assert cam.yaw == 90.0 and cam.model == "perspective"
     o, d = cam.rays()
@@ -145,7 +145,7 @@ def test_back_view_of_an_implicit_field_reads_its_outputs():
     cams = [Camera(resolution=64, half_extent=2.0), Camera(resolution=64, half_extent=2.0, pitch=5.0)]
     with torch.no_grad():
         condition = field.encode(torch.rand(2, 3, 64, 64), torch.rand(2, 1, 32, 32, 32), cams)
-        view = render_back_view(field.query_fn(condition), cams, resolution=12, config=CONFIG, tau=0.3)
+        view = render_back_view(field.query_fn(condition), cams, target=TargetView(resolution=12), config=CONFIG, tau=0.3)
     assert view.coarse_back.shape == (2, 3, 12, 12) and view.warp.shape == (2, 2, 12, 12)
     assert view.alpha.shape == view.mask.shape == view.depth.shape == (2, 1, 12, 12)
     assert torch.equal(view.mask, (view.alpha > 0.3).float()) and 0.1 < view.mask.mean() < 0.9

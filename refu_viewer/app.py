@@ -36,7 +36,7 @@ import viser
 from refu.pipeline import MESH_NAMES, Reconstruction, Reconstructor, ReconstructOptions
 from refu_viewer import access
 from refu_viewer.camera import ViewCamera, named_view, view_rays
-from refu_viewer.frames import ExactRenderer, Frame, render_cached_frame, render_frame
+from refu_viewer.frames import Frame, render_cached_frame, render_frame, still_renderer
 from refu_viewer.memory import release_memory
 from refu_viewer.jobs import Job, ReconstructionJobs, describe_error
 from refu_viewer.panels import (Panels, build_panels, checkpoint_markdown, histogram_counts, occupancy_histogram,
@@ -295,9 +295,9 @@ class ViewerApp:
         if rec.posed.estimated is not None:
             body_estimated = self.reconstructor.body_model().pose(rec.posed.estimated)
         renderer = dataclasses.replace(self.reconstructor.preset.renderer, background=(1.0, 1.0, 1.0))
-        exact = {"initial": ExactRenderer(rec.initial_field, renderer)}
+        exact = {"initial": still_renderer(rec.initial_field, rec.surfaces.grids.get("initial"), renderer)}
         if rec.fusion_field is not None:
-            exact["fusion"] = ExactRenderer(rec.fusion_field, renderer)
+            exact["fusion"] = still_renderer(rec.fusion_field, rec.surfaces.grids.get("fusion"), renderer)
         grids = rec.surfaces.grids
         grid = grids.get("fusion", grids.get("initial"))
         counts = None if grid is None else histogram_counts(grid.alpha[grid.exact].cpu().numpy())

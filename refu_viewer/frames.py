@@ -1,10 +1,11 @@
 """Frames of the live view: a field volume-rendered through a browser camera's rays, turned into the
 background image (sRGB uint8) and depth (camera-frame z) Viser composites behind the meshes.
 
-:func:`render_frame` renders any browser camera with a :class:`RayRenderer`, e.g. :class:`ExactRenderer`,
-which queries the field itself through :func:`refu.rendering.volume.render_rays` (the reference, used
-when the camera is still): only the rays that cross the box, chunk by chunk, polling ``should_stop``
-between chunks so a newer camera interrupts a frame in flight. :func:`render_cached_frame` renders from
+:func:`render_frame` renders any browser camera with a :class:`RayRenderer`: :class:`GuidedRenderer` (used
+when the camera is still), which queries the field only near the surface its occupancy grid found
+(:mod:`refu.rendering.guided`), or :class:`ExactRenderer`, which queries it along whole rays through
+:func:`refu.rendering.volume.render_rays` (the reference); only the rays that cross the box, chunk by
+chunk, polling ``should_stop`` between chunks so a newer camera interrupts a frame in flight. :func:`render_cached_frame` renders from
 the grids cached by :func:`refu.rendering.cached.cache_field` (used while the camera moves); that
 renderer takes refu cameras, so it serves views that orbit the origin (:func:`refu_viewer.camera.
 orbit_camera`) and returns None for others, which then fall back to the exact renderer. The render modes are the paper's quantities: composited colour c' (``rgb_composited``),
@@ -15,6 +16,7 @@ warp (the volume-rendered source coordinates pi(p), coloured as :func:`refu.refi
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -81,6 +83,45 @@ class ExactRenderer:
         out = render_rays(self.query, origins, directions, near, far, config=self.config.deterministic(),
                           values=tuple(keys))
         return RayPass(values=dict(out.values), acc=out.acc, t=out.depth)
+
+
+class GuidedRenderer:
+    """The field's own answers composited near its surface only (``refu.rendering.guided``): the still
+    frame's renderer once the reconstruction has the field's occupancy grid. Its guide is built from the
+    grid on the first frame (~0.3-0.7 s, once per field; a lock makes concurrent first frames build it once)
+    and kept; the sample spacing is one voxel of a 256^3 grid, finer than the exact renderer's."""
+
+    name = "guided"
+
+    def __init__(self, query: Any, grid: Any, config: VolumeRendererConfig, *, n_samples: int = 256) -> None:
+        """``query``: the field (``FieldQuery``); ``grid``: its ``OccupancyGrid``; ``config``: background and
+        background keys as the exact renderer's."""
+        self.query, self.grid, self.config, self.n_samples = query, grid, config, int(n_samples)
+        self._guide = None
+        self._lock = threading.Lock()
+
+    def guide(self):
+        """The :class:`refu.rendering.guided.OccupancyGuide` of the grid (built once)."""
+        from refu.rendering.guided import guide_from_grid
+
+        with self._lock:
+            if self._guide is None:
+                self._guide = guide_from_grid(self.grid, resolution=min(128, int(self.grid.resolution)))
+            return self._guide
+
+    def __call__(self, origins, directions, near, far, keys) -> RayPass:
+        from refu.rendering.guided import render_rays_guided
+
+        out = render_rays_guided(self.query, self.guide(), origins, directions, n_samples=self.n_samples,
+                                 values=tuple(keys), background=self.config.background,
+                                 background_keys=self.config.background_keys)
+        return RayPass(values=dict(out.values), acc=out.acc, t=out.depth)
+
+
+def still_renderer(query: Any, grid: Any, config: VolumeRendererConfig) -> RayRenderer:
+    """The renderer of a still frame of ``query``: guided by its occupancy ``grid`` when there is one, else
+    the exact renderer."""
+    return ExactRenderer(query, config) if grid is None else GuidedRenderer(query, grid, config)
 
 
 @dataclass(frozen=True, eq=False)

@@ -76,3 +76,21 @@ def test_the_cached_renderer_agrees_with_the_exact_one_on_orbiting_views():
         assert diff.mean() < 12.0
     panned = dataclasses.replace(view, position=tuple(np.asarray(view.position) + (0.3, 0.0, 0.0)))
     assert render_cached_frame(volume, panned, height=16, mode="c'") is None
+
+
+@pytest.mark.parametrize("mode", ["c'", "alpha", "depth", "gamma", "warp"])
+def test_the_guided_still_frame_matches_the_exact_one(mode):
+    from refu.extraction.grid import evaluate_coarse_to_fine
+    from refu_viewer.frames import GuidedRenderer, still_renderer
+
+    grid = evaluate_coarse_to_fine(sphere, resolution=64, coarse=16)
+    guided = still_renderer(sphere, grid, CONFIG)
+    assert isinstance(guided, GuidedRenderer) and isinstance(still_renderer(sphere, None, CONFIG), ExactRenderer)
+    view = named_view(Camera(yaw=30.0), "front")
+    a = render_frame(guided, view_rays(view, 32), mode=mode)
+    b = render_frame(ExactRenderer(sphere, CONFIG), view_rays(view, 32), mode=mode)
+    assert a.renderer == "guided" and a.rgb.shape == b.rgb.shape
+    diff = np.abs(a.rgb.astype(int) - b.rgb.astype(int))
+    assert diff.mean() < 4.0  # 8-bit levels, silhouette pixels differ most
+    solid = (a.depth < FAR_DEPTH) & (b.depth < FAR_DEPTH)
+    assert np.abs(a.depth - b.depth)[solid].max() < 0.05

@@ -36,17 +36,18 @@ class ViewColours:
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(V, 3) unit area-weighted vertex normals of an outward mesh."""
-    tri = vertices[faces]
+    tri = vertices[faces].astype(np.float64)
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    vn = np.zeros_like(vertices, dtype=np.float64)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], fn)
+    # Scatter-add per axis with bincount (numpy's add.at is ~10x slower on 100k faces).
+    index = faces.reshape(-1)
+    vn = np.stack([np.bincount(index, weights=np.repeat(fn[:, a], 3), minlength=len(vertices)) for a in range(3)], 1)
     return (vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
 
 def visibility(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, camera: Camera, *,
-               tolerance: float = 0.01) -> np.ndarray:
-    """(V,) float32 in [0, 1]: |cos| between normal and view ray where ``camera`` sees the vertex, else 0."""
+               tolerance: float = 0.01, caster=None) -> np.ndarray:
+    """(V,) float32 in [0, 1]: |cos| between normal and view ray where ``camera`` sees the vertex, else 0.
+    ``caster``: a ``refu.data.render.RayCaster`` of this mesh, to share between views (built if None)."""
     from refu.data.render import RayCaster
 
     v = vertices.astype(np.float64)
@@ -57,7 +58,7 @@ def visibility(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, cam
         origins = np.broadcast_to(camera.centre, v.shape).copy()
         directions = v - origins
         directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    hits = RayCaster(vertices, faces).cast(origins, directions)
+    hits = (caster or RayCaster(vertices, faces)).cast(origins, directions)
     to_vertex = np.linalg.norm(v - origins, axis=1)
     seen = hits.hit & (np.abs(hits.t - to_vertex) < tolerance)
     facing = -(normals * directions).sum(1)
@@ -80,8 +81,12 @@ def colours_from_views(vertices: np.ndarray, faces: np.ndarray, views: Sequence[
         raise ValueError(f"vertices and fallback must both be (V, 3), got {vertices.shape} and {fallback.shape}")
     if len(vertices) == 0:
         return ViewColours(colors=fallback.astype(np.float32), weights=np.zeros((0, len(views)), np.float32))
+    from refu.data.render import RayCaster
+
     normals = vertex_normals(vertices, faces)
-    weights = np.stack([visibility(vertices, faces, normals, cam, tolerance=tolerance) for _, cam in views], 1)
+    caster = RayCaster(vertices, faces) if len(faces) else None  # one scene for every view
+    weights = np.stack([visibility(vertices, faces, normals, cam, tolerance=tolerance, caster=caster)
+                        for _, cam in views], 1)
     samples = np.stack([sample_colours(img, cam, vertices) for img, cam in views], 1)  # (V, K, 3)
     total = weights.sum(1, keepdims=True)
     blended = (weights[..., None] * samples).sum(1) / np.maximum(total, 1e-12)

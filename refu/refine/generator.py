@@ -51,6 +51,7 @@ from torch import nn
 from refu.nets.discriminator import DiscriminatorConfig
 from refu.nets.source_encoder import FeaturePyramid, SourceEncoder
 from refu.nets.stylegan import EqualConv2d, NoiseMode, StyleBlock, ToRGB, lrelu, upsample2x
+from refu.refine.warp import resize_flow
 
 ModulationSource = Literal["warped", "coarse_target", "adain"]
 
@@ -140,14 +141,17 @@ class RefineConfig:
 def _warp_features(features: torch.Tensor, warp: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Source features ``(B, C, h_s, w_s)`` read into the target view at their own size ``(h, w)`` along the
     warp ``(B, 2, H, W)`` (source coordinates per target pixel), multiplied by the target mask
-    ``(B, 1, H, W)``, both brought to ``(h, w)`` by a mask-weighted area average."""
+    ``(B, 1, H, W)``; the warp is brought to ``(h, w)`` by :func:`refu.refine.warp.resize_flow`, which
+    averages only pixels that are both in the mask and on the warp (not :data:`OUTSIDE_FLOW`).
+
+    The mask and the warp's own support differ in training, where the mask is the ground truth's and the
+    warp is rendered (issue 16): averaging ``warp * mask`` there let the warp's -2 "off the mask" values
+    leak into the coarse levels' sampling coordinates along the silhouettes' disagreement. At inference the
+    mask is the rendered one, where the two rules agree exactly."""
     size = tuple(features.shape[-2:])
-    m = mask.to(features.dtype)
-    flow = warp.to(features.dtype) * m
-    if tuple(warp.shape[-2:]) != size:
-        flow, m = F.interpolate(flow, size=size, mode="area"), F.interpolate(m, size=size, mode="area")
-    grid = (flow / m.clamp_min(1e-6)).permute(0, 2, 3, 1)  # where m is 0 the grid is 0, zeroed below anyway
-    return F.grid_sample(features, grid, mode="bilinear", padding_mode="zeros", align_corners=False) * m
+    flow, coverage = resize_flow(warp.to(features.dtype), size, mask=mask.to(features.dtype))
+    grid = torch.where(coverage > 0, flow, torch.zeros_like(flow)).permute(0, 2, 3, 1)
+    return F.grid_sample(features, grid, mode="bilinear", padding_mode="zeros", align_corners=False) * coverage
 
 
 class RefineGenerator(nn.Module):

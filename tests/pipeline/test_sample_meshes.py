@@ -57,4 +57,12 @@ def test_the_bundled_sample_gives_the_recorded_meshes_vertex_for_vertex():
     want = json.loads(REFERENCE.read_text())["meshes"]
     for name in ("initial", "refined", "fused"):
         for key in ("vertices", "faces", "colours", "gamma"):
-            assert got[name][key] == want[name][key], f"{name} mesh {key}: {got[name][key]} != {want[name][key]}"
+            g, w = got[name][key], want[name][key]
+            message = f"{name} mesh {key}: {g} != {w}"
+            if g is None or w is None:
+                assert g == w, message
+                continue
+            # The pin is the hash of the values rounded to 1e-6; the sum (kept to say how far off a failure
+            # is) is a float reduction, equal to ~1e-12 relative when the hash is.
+            assert g["shape"] == w["shape"] and g["sha256"] == w["sha256"], message
+            assert g["sum"] == pytest.approx(w["sum"], rel=1e-9, abs=1e-9), message

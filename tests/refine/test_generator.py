@@ -220,3 +220,50 @@ def test_the_shown_refined_view_keeps_the_coarse_view_off_the_rendered_mask():
     assert torch.equal(out[..., :2, :], refined[..., :2, :]) and torch.equal(out[..., 2:, :], coarse[..., 2:, :])
     with pytest.raises(ValueError, match="one-channel"):
         composite_refined(refined, coarse, torch.zeros(1, 3, 4, 4))
+
+
+def test_warped_features_never_read_the_off_mask_warp_value_where_the_mask_is_wider():
+    """Issue 16: in training the mask is the ground truth's, wider here than the rendered warp's support; the
+    coarse levels' sampling coordinates must average only the warp's own pixels, never its -2 "outside"."""
+    from refu.refine.generator import _warp_features
+    from refu.refine.warp import OUTSIDE_FLOW
+
+    H = 32
+    ys, xs = torch.meshgrid(torch.linspace(-0.9, 0.9, H), torch.linspace(-0.9, 0.9, H), indexing="ij")
+    warp = torch.stack([xs, ys])[None].clone()  # the identity warp
+    rendered = torch.zeros(1, 1, H, H)
+    rendered[..., 8:24, 8:20] = 1.0
+    warp = torch.where(rendered > 0, warp, torch.full_like(warp, OUTSIDE_FLOW))
+    wide = torch.zeros(1, 1, H, H)
+    wide[..., 6:26, 6:24] = 1.0  # the ground-truth mask: two pixels wider on every side
+    # Features that read out the x coordinate they are sampled at (align_corners=False pixel centres).
+    features = torch.linspace(-1 + 1 / 8, 1 - 1 / 8, 8).expand(1, 1, 8, 8).contiguous()
+    out = _warp_features(features, warp, wide)  # at 8 x 8: every coarse pixel averages 4 x 4 fine ones
+    coverage = torch.nn.functional.interpolate(rendered, size=(8, 8), mode="area")
+    assert float(out[coverage == 0].abs().max()) == 0.0  # off the warp: nothing, not a read at -2
+    xs_mean = torch.nn.functional.interpolate((warp[:, :1] * rendered).clamp(-1, 1), size=(8, 8), mode="area")
+    expected = (xs_mean / coverage.clamp_min(1e-6)).clamp(-1 + 1 / 8, 1 - 1 / 8)  # inside the outer pixel centres
+    inside = coverage > 0
+    # The value read is the mean x of the warp's own pixels (times the coverage of warp and mask), so the
+    # -2 values of the pixels the wide mask adds never pull it towards the left edge.
+    assert torch.allclose(out[inside] / coverage[inside], expected[inside], atol=1e-5)
+
+
+def test_with_the_rendered_mask_the_warped_features_are_as_before():
+    """At inference the mask is the warp's own support: the fix changes nothing there (the bundled
+    checkpoint's outputs stay; tests/pipeline/test_sample_meshes.py pins them)."""
+    from refu.refine.generator import _warp_features
+    from refu.refine.warp import OUTSIDE_FLOW
+
+    torch.manual_seed(0)
+    H = 32
+    warp = torch.rand(1, 2, H, H) * 1.8 - 0.9
+    mask = (torch.rand(1, 1, H, H) > 0.4).float()
+    warp = torch.where(mask > 0, warp, torch.full_like(warp, OUTSIDE_FLOW))
+    features = torch.randn(1, 5, 8, 8)
+    m = torch.nn.functional.interpolate(mask, size=(8, 8), mode="area")
+    flow = torch.nn.functional.interpolate(warp * mask, size=(8, 8), mode="area")
+    grid = (flow / m.clamp_min(1e-6)).permute(0, 2, 3, 1)
+    before = torch.nn.functional.grid_sample(features, grid, mode="bilinear", padding_mode="zeros",
+                                             align_corners=False) * m
+    assert torch.allclose(_warp_features(features, warp, mask), before, atol=1e-6)

@@ -123,7 +123,7 @@ class Donor:
 
 
 @torch.no_grad()
-def bench_paper(resolution: int) -> None:
+def bench_paper(resolution: int, *, new_only: bool = False) -> None:
     from refu.configs import paper
     from refu.fields import ImplicitField
     from refu.pipeline import Reconstructor, ReconstructOptions
@@ -176,7 +176,7 @@ def bench_paper(resolution: int) -> None:
         print(f"  {mode}: {sum(x.points for x in donors):,} field queries")
         return times
 
-    runs = {"old": run("exact"), "new": run("guided")}
+    runs = {"new": run("guided")} if new_only else {"old": run("exact"), "new": run("guided")}
     _print_profile(f"paper preset networks on the demo's surface, bundled sample, {resolution}^3, "
                    f"{torch.get_num_threads()} threads (seconds; '(donor)' subtracts the demo field's answers):",
                    runs)
@@ -190,12 +190,13 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=None, help="a refu-synth folder: PSNR against the true back view")
     ap.add_argument("--split", default="test")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--new-only", action="store_true", help="paper preset: skip the old path (no ratio)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if not args.paper_only:
         bench_demo(args.resolution, args.data, args.split)
     if args.paper or args.paper_only:
-        bench_paper(args.resolution)
+        bench_paper(args.resolution, new_only=args.new_only)
 
 
 if __name__ == "__main__":

@@ -202,13 +202,60 @@ def _query_points(query: PointQuery, points: torch.Tensor, keys: Sequence[str], 
     return torch.cat(alphas), [torch.cat(v) for v in vals]
 
 
+SEGMENT = 4
+"""Samples per ray queried at a time (a ray that stops wastes at most ``SEGMENT - 1`` queries)."""
+
+
+class _Sums:
+    """The running composites of ``N`` rays (acc, sum of w t, sum of w v per key) and the queries spent."""
+
+    def __init__(self, like: torch.Tensor, keys: Sequence[str]) -> None:
+        self.acc, self.depth = like.new_zeros(like.shape[0]), like.new_zeros(like.shape[0])
+        self.values: list[torch.Tensor | None] = [None] * len(keys)
+        self.queries = 0
+
+
+def _march_segment(query: PointQuery, guide: OccupancyGuide, rays: tuple[torch.Tensor, ...], step: float,
+                   keys: Sequence[str], sums: _Sums) -> tuple[torch.Tensor, ...]:
+    """One round: the active ``rays`` = (index, origin, direction, k, last, transmittance) jump over empty
+    cells, query their next :data:`SEGMENT` samples (those the grid does not call empty) and composite them
+    into ``sums``; returns the rays still going."""
+    active, o, d, k, last, trans = rays
+    k = first_occupied(guide, o, d, k, last, step)
+    go = (k <= last).nonzero()[:, 0]  # rays with nothing more before their end are done
+    active, o, d, k, last, trans = (x[go] for x in (active, o, d, k, last, trans))
+    if not active.numel():
+        return active, o, d, k, last, trans
+    kk = k[:, None] + torch.arange(SEGMENT, dtype=o.dtype, device=o.device)
+    t = (kk + 0.5) * step
+    points = torch.addcmul(o[:, None], t[..., None], d[:, None])
+    valid = (kk <= last[:, None]) & (guide.grid_alpha(points) > guide.eps)  # query only what may be non-empty
+    alpha = o.new_zeros(valid.shape)
+    vals: list[torch.Tensor] = []
+    if bool(valid.any()):
+        a, vals = _query_points(query, points[valid], keys, QUERY_CHUNK)
+        sums.queries += int(valid.sum())
+        alpha[valid] = a.to(o.dtype)
+    T = transmittance(alpha) * trans[:, None]
+    w = alpha * T
+    sums.acc.index_add_(0, active, w.sum(-1))
+    sums.depth.index_add_(0, active, (w * t).sum(-1))
+    rows = active[:, None].expand_as(valid)[valid]
+    for i, v in enumerate(vals):  # weighted values of the queried samples only (every other weight is 0)
+        if sums.values[i] is None:
+            sums.values[i] = sums.acc.new_zeros(sums.acc.shape[0], v.shape[-1])
+        sums.values[i].index_add_(0, rows, w[valid][:, None] * v.to(o.dtype))
+    trans = T[:, -1] * (1.0 - alpha[:, -1] + TRANSMITTANCE_EPS)
+    return active, o, d, k + SEGMENT, last, trans
+
+
 def render_rays_guided(query: PointQuery, guide: OccupancyGuide, origins: torch.Tensor, directions: torch.Tensor, *,
                        n_samples: int = 128, values: Sequence[str] = ("rgb_composited",),
                        background: Sequence[float] | None = None, background_keys: Sequence[str] = (),
-                       early_stop: float = 1e-3, segment: int = 4, chunk: int = QUERY_CHUNK) -> GuidedRays:
+                       early_stop: float = 1e-3) -> GuidedRays:
     """Composite the field along rays ``origins + t directions`` (world, ``(N, 3)``, unit directions) at the
-    samples ``(k + 1/2) 2 bound / n_samples`` that lie in cells ``guide`` calls occupied, each ray stopped once
-    its transmittance is below ``early_stop``.
+    samples ``(k + 1/2) 2 bound / n_samples`` that lie in cells ``guide`` calls occupied and where the grid's
+    alpha exceeds ``guide.eps``, each ray stopped once its transmittance is below ``early_stop``.
 
     Args:
         query: one subject's field: world points ``(1, M, 3)`` -> ``alpha`` and each of ``values``.
@@ -219,14 +266,13 @@ def render_rays_guided(query: PointQuery, guide: OccupancyGuide, origins: torch.
         values: per-point outputs to composite.
         background: colour behind ``background_keys`` (None: every key premultiplied).
         early_stop: transmittance below which a ray stops (0: never).
-        segment: samples per ray queried at a time (a ray that stops wastes at most ``segment - 1``).
-        chunk: points per query call (8192 keeps the paper-size MLP near its measured GEMM rate here).
 
-    Runs under ``torch.no_grad``; outputs take the rays' dtype and device.
+    Runs under ``torch.no_grad`` with :data:`refu.fields.QUERY_CHUNK` points per query call; outputs take
+    the rays' dtype and device.
     """
     keys = tuple(values)
-    if int(n_samples) != n_samples or n_samples < 1 or int(segment) != segment or segment < 1:
-        raise ValueError(f"n_samples and segment must be positive integers, got {n_samples!r}, {segment!r}")
+    if int(n_samples) != n_samples or n_samples < 1:
+        raise ValueError(f"n_samples must be a positive integer, got {n_samples!r}")
     if not 0 <= early_stop < 1:
         raise ValueError(f"early_stop must be in [0, 1), got {early_stop}")
     if origins.ndim != 2 or origins.shape[-1] != 3 or directions.shape != origins.shape:
@@ -234,62 +280,30 @@ def render_rays_guided(query: PointQuery, guide: OccupancyGuide, origins: torch.
                          f"{tuple(directions.shape)}")
     N, step = origins.shape[0], 2.0 * guide.bound / int(n_samples)
     with torch.no_grad():
-        acc, depth_sum = origins.new_zeros(N), origins.new_zeros(N)
-        sums: list[torch.Tensor | None] = [None] * len(keys)
-        queries = 0
+        sums = _Sums(origins, keys)
         if guide.bounds is not None and N:
-            lo, hi = guide.bounds[0].to(origins), guide.bounds[1].to(origins)
-            near, far = aabb_interval(origins, directions, lo, hi)
+            near, far = aabb_interval(origins, directions, guide.bounds[0].to(origins), guide.bounds[1].to(origins))
             k, last = torch.ceil(near / step - 0.5), torch.floor(far / step - 0.5)
             active = ((far > near) & (last >= k)).nonzero()[:, 0]
-            o, d, k, last = origins[active], directions[active], k[active], last[active]
-            trans = origins.new_ones(active.numel())
-            while active.numel():
-                # Jump over empty cells (before the subject, or where the ray has left it), then drop the rays
-                # that found nothing more before their end.
-                k = first_occupied(guide, o, d, k, last, step)
-                go = (k <= last).nonzero()[:, 0]
-                active, o, d, k, last, trans = (x[go] for x in (active, o, d, k, last, trans))
-                if not active.numel():
-                    break
-                kk = k[:, None] + torch.arange(int(segment), dtype=o.dtype, device=o.device)
-                t = (kk + 0.5) * step
-                points = torch.addcmul(o[:, None], t[..., None], d[:, None])
-                # Query only the samples the grid does not already call empty.
-                valid = (kk <= last[:, None]) & (guide.grid_alpha(points) > guide.eps)
-                points = points[valid]
-                alpha = o.new_zeros(valid.shape)
-                vals: list[torch.Tensor] = []
-                if points.shape[0]:
-                    a, vals = _query_points(query, points, keys, int(chunk))
-                    queries += points.shape[0]
-                    alpha[valid] = a.to(o.dtype)
-                T = transmittance(alpha) * trans[:, None]
-                w = alpha * T
-                acc.index_add_(0, active, w.sum(-1))
-                depth_sum.index_add_(0, active, (w * t).sum(-1))
-                for i, v in enumerate(vals):
-                    if sums[i] is None:
-                        sums[i] = origins.new_zeros(N, v.shape[-1])
-                    # Weighted values of the queried samples only (every other weight is 0).
-                    rows = torch.arange(valid.shape[0], device=o.device)[:, None].expand_as(valid)[valid]
-                    sums[i].index_add_(0, active[rows], w[valid][:, None] * v.to(o.dtype))
-                trans = T[:, -1] * (1.0 - alpha[:, -1] + TRANSMITTANCE_EPS)
-                k = k + int(segment)
-                keep = ((trans >= early_stop) & (k <= last)).nonzero()[:, 0]
-                active, o, d, k, last, trans = (x[keep] for x in (active, o, d, k, last, trans))
+            rays = (active, origins[active], directions[active], k[active], last[active],
+                    origins.new_ones(active.numel()))
+            while rays[0].numel():
+                rays = _march_segment(query, guide, rays, step, keys, sums)
+                keep = ((rays[5] >= early_stop) & (rays[3] <= rays[4])).nonzero()[:, 0]
+                rays = tuple(x[keep] for x in rays)
         out = {}
         for i, key in enumerate(keys):
-            v = sums[i]
+            v = sums.values[i]
             if v is None:  # no ray reached the subject: one query tells the channel count
                 _, (probe,) = _query_points(query, origins.new_zeros(1, 3), (key,), 1)
-                queries += 1
+                sums.queries += 1
                 v = origins.new_zeros(N, probe.shape[-1])
             if background is not None and key in background_keys:
-                v = composite_background(v, acc, background)
+                v = composite_background(v, sums.acc, background)
             out[key] = v
-        depth = torch.where(acc > 0, depth_sum / acc.clamp_min(1e-10), torch.zeros_like(acc))
-    return GuidedRays(values=out, acc=acc, depth=depth, num_queries=queries)
+        acc = sums.acc
+        depth = torch.where(acc > 0, sums.depth / acc.clamp_min(1e-10), torch.zeros_like(acc))
+    return GuidedRays(values=out, acc=acc, depth=depth, num_queries=sums.queries)
 
 
 def render_rays_reference(query: PointQuery, origins: torch.Tensor, directions: torch.Tensor, *, n_samples: int = 128,

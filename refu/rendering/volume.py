@@ -232,10 +232,11 @@ def _unbatch(p: RenderPass) -> RenderPass:
                       t=None if p.t is None else p.t[0], weights=None if p.weights is None else p.weights[0])
 
 
-def _render_chunk(query, origins, directions, near, far, noise_coarse, noise_fine, background, *,
+def _render_chunk(query, origins, directions, near, far, noise, background, *,
                   config: VolumeRendererConfig, keys: Sequence[str], keep_samples: bool
                   ) -> tuple[RenderPass, RenderPass]:
-    """Coarse and fine passes over one chunk of (B, R) rays."""
+    """Coarse and fine passes over one chunk of (B, R) rays; ``noise`` = (coarse, fine) jitter or Nones."""
+    noise_coarse, noise_fine = noise
     # Rays that miss the box (far <= near) are empty: occupancy alpha has no step length to vanish with.
     valid = (far > near).to(origins.dtype)[..., None]
     opts = dict(background=background, background_keys=config.background_keys, keep_samples=keep_samples)
@@ -272,9 +273,8 @@ def render_rays(query: PointQuery, origins: torch.Tensor, directions: torch.Tens
     fine, coarse = [], []
     for start in range(0, R, config.chunk_rays):
         sl = slice(start, min(R, start + config.chunk_rays))
-        f, c = _render_chunk(query, origins[:, sl], directions[:, sl], near[:, sl], far[:, sl],
-                             None if noise_c is None else noise_c[:, sl],
-                             None if noise_f is None else noise_f[:, sl],
+        noise = (None if noise_c is None else noise_c[:, sl], None if noise_f is None else noise_f[:, sl])
+        f, c = _render_chunk(query, origins[:, sl], directions[:, sl], near[:, sl], far[:, sl], noise,
                              None if bg is None else bg[:, sl],
                              config=config, keys=tuple(values), keep_samples=keep_samples)
         fine.append(f)

@@ -97,6 +97,43 @@ def _layer_of(layer: str, p: np.ndarray, lm: Landmarks, top: str | None, bottom:
     return {"thigh": "skin", "shin": "skin"}.get(layer, layer)
 
 
+_PREVIEW_OUTFITS = [  # (top, wanted top look, bottom, wanted bottom look): every kind, pattern and detail shows
+    ("tshirt", {"front_detail": "logo", "logo_shape": "letters"}, "jeans", {}),
+    ("longsleeve", {"pattern": "stripes_h", "back_detail": "number"}, "trousers", {}),
+    ("shirt", {"pattern": "plaid", "back_detail": "yoke"}, "jeans", {}),
+    ("jacket", {"pattern": "denim"}, "trousers", {}),
+    ("tshirt", {"pattern": "print", "back_detail": "number"}, "shorts", {"pattern": "camo"}),
+    ("dress", {"pattern": "print"}, None, {}), ("shirt", {"pattern": "checks"}, "skirt", {"pattern": "plaid"}),
+    ("longsleeve", {"front_detail": "logo", "logo_shape": "star"}, "jeans", {}),
+    ("tshirt", {"pattern": "heather", "front_detail": "pocket"}, "skirt", {"pattern": "solid"}),
+    ("jacket", {"front_detail": "zipper", "pattern": "solid"}, "jeans", {}),
+    ("shirt", {"pattern": "stripes_v"}, "shorts", {"pattern": "denim"}), ("dress", {"pattern": "dots"}, None, {})]
+
+
+def _preview_view(lm, caps, top, bottom, looks, axis, box, px):
+    """The mannequin ``caps`` dressed in ``looks`` (landmarks ``lm``), rendered looking along -axis (0 = from
+    +X, 2 = from +Z, -2 = from -Z) over box (cols, rows) in m, ``px`` m per pixel."""
+    d = np.zeros(3)
+    d[abs(axis)] = -np.sign(axis + 0.5)
+    cols = 2 if abs(axis) == 0 else 0
+    (x0, x1), (y0, y1) = box
+    gx, gy = np.meshgrid(np.arange(x0, x1, px) + px / 2, np.arange(y1, y0, -px) - px / 2)
+    o = np.full((gx.size, 3), -2.0 * d)
+    o[:, cols], o[:, 1] = gx.ravel(), gy.ravel()
+    t, part = _capsule_hits(o, d, [c[:4] for c in caps])
+    img = np.full((len(o), 3), 0.82, np.float32)
+    hit = np.flatnonzero(part >= 0)
+    pts = o[hit] + t[hit, None] * d
+    layers = np.array([_layer_of(caps[k][4], q, lm, top, bottom) for k, q in zip(part[hit], pts)])
+    for name in np.unique(layers):
+        sel = layers == name
+        name = "skin" if name == "eye" else name  # only eye caps are visible: find eyes by the landmarks
+        fn = {"skin": skin_colors, "hair": hair_colors, "shoe": shoe_colors}.get(name, garment_colors)
+        img[hit[sel]] = fn(looks[name], pts[sel], lm)
+    img = (img.reshape(gx.shape + (3,)) * 255).astype(np.uint8)[..., ::-1]
+    return img if axis == 2 else img[:, ::-1]  # as a camera sees it: +X on the left from behind
+
+
 def render_preview(path: str, *, seed: int = 0) -> np.ndarray:
     """Paint sampled looks of every garment kind on a capsule mannequin, front and back side by side,
     plus face close-ups of skin tones; write the PNG (OpenCV) and return it (H, W, 3) uint8 BGR."""
@@ -107,17 +144,6 @@ def render_preview(path: str, *, seed: int = 0) -> np.ndarray:
     t, _ = _capsule_hits(lm.mouth[None] + [0.0, 0.0, 1.0], np.array([0.0, 0.0, -1.0]), [head[:4]])
     lm = replace(lm, mouth=lm.mouth + [0.0, 0.0, 1.0 - t[0]])
     rng = np.random.default_rng(seed)
-    outfits = [  # (top, wanted top look, bottom, wanted bottom look): every kind, pattern and detail shows
-        ("tshirt", {"front_detail": "logo", "logo_shape": "letters"}, "jeans", {}),
-        ("longsleeve", {"pattern": "stripes_h", "back_detail": "number"}, "trousers", {}),
-        ("shirt", {"pattern": "plaid", "back_detail": "yoke"}, "jeans", {}),
-        ("jacket", {"pattern": "denim"}, "trousers", {}),
-        ("tshirt", {"pattern": "print", "back_detail": "number"}, "shorts", {"pattern": "camo"}),
-        ("dress", {"pattern": "print"}, None, {}), ("shirt", {"pattern": "checks"}, "skirt", {"pattern": "plaid"}),
-        ("longsleeve", {"front_detail": "logo", "logo_shape": "star"}, "jeans", {}),
-        ("tshirt", {"pattern": "heather", "front_detail": "pocket"}, "skirt", {"pattern": "solid"}),
-        ("jacket", {"front_detail": "zipper", "pattern": "solid"}, "jeans", {}),
-        ("shirt", {"pattern": "stripes_v"}, "shorts", {"pattern": "denim"}), ("dress", {"pattern": "dots"}, None, {})]
 
     def wanted(kind, attrs):
         for _ in range(500):
@@ -126,37 +152,15 @@ def render_preview(path: str, *, seed: int = 0) -> np.ndarray:
                 return look
         return look
 
-    def view(caps, top, bottom, looks, axis, box, px):
-        """Render looking along -axis (0 = from +X, 2 = from +Z, -2 = from -Z) over box (cols, rows) in m."""
-        d = np.zeros(3)
-        d[abs(axis)] = -np.sign(axis + 0.5)
-        cols = 2 if abs(axis) == 0 else 0
-        (x0, x1), (y0, y1) = box
-        gx, gy = np.meshgrid(np.arange(x0, x1, px) + px / 2, np.arange(y1, y0, -px) - px / 2)
-        o = np.full((gx.size, 3), -2.0 * d)
-        o[:, cols], o[:, 1] = gx.ravel(), gy.ravel()
-        t, part = _capsule_hits(o, d, [c[:4] for c in caps])
-        img = np.full((len(o), 3), 0.82, np.float32)
-        hit = np.flatnonzero(part >= 0)
-        pts = o[hit] + t[hit, None] * d
-        layers = np.array([_layer_of(caps[k][4], q, lm, top, bottom) for k, q in zip(part[hit], pts)])
-        for name in np.unique(layers):
-            sel = layers == name
-            name = "skin" if name == "eye" else name  # only eye caps are visible: find eyes by the landmarks
-            fn = {"skin": skin_colors, "hair": hair_colors, "shoe": shoe_colors}.get(name, garment_colors)
-            img[hit[sel]] = fn(looks[name], pts[sel], lm)
-        img = (img.reshape(gx.shape + (3,)) * 255).astype(np.uint8)[..., ::-1]
-        return img if axis == 2 else img[:, ::-1]  # as a camera sees it: +X on the left from behind
-
     panels = []
-    for top, top_attrs, bottom, bottom_attrs in outfits:
+    for top, top_attrs, bottom, bottom_attrs in _PREVIEW_OUTFITS:
         looks = {"top": wanted(top, top_attrs), "skin": sample_skin_tone(rng), "hair": sample_hair_look(rng),
                  "shoe": sample_shoe_look(rng)}
         if bottom:
             looks["bottom" if bottom != "skirt" else "skirt"] = wanted(bottom, bottom_attrs)
         caps = _mannequin(lm, top, bottom, long_hair=rng.random() < 0.4)
         box = ((-0.55, 0.55), (lm.floor_y - 0.02, lm.head_top_y + 0.03))
-        panel = np.concatenate([view(caps, top, bottom, looks, s, box, 0.0045) for s in (2, -2)], 1)
+        panel = np.concatenate([_preview_view(lm, caps, top, bottom, looks, s, box, 0.0045) for s in (2, -2)], 1)
         label = f"{top}" + (f" + {bottom}" if bottom else "") + "   (front | back)"
         cv2.putText(panel, label, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
         panels.append(panel)
@@ -165,14 +169,14 @@ def render_preview(path: str, *, seed: int = 0) -> np.ndarray:
         looks = {"skin": sample_skin_tone(rng, darkness=k / 5), "hair": sample_hair_look(rng),
                  "top": sample_garment_look("tshirt", rng)}
         caps = _mannequin(lm, "tshirt", None, long_hair=k % 2 == 1)
-        close.append(view(caps, "tshirt", None, looks, 2, ((-0.11, 0.11), (lm.neck_y - 0.02, lm.head_top_y + 0.02)),
+        close.append(_preview_view(lm, caps, "tshirt", None, looks, 2, ((-0.11, 0.11), (lm.neck_y - 0.02, lm.head_top_y + 0.02)),
                           0.0008))
     for k in range(4):
         looks = {"shoe": sample_shoe_look(rng), "skin": sample_skin_tone(rng),
                  "bottom": sample_garment_look("jeans", rng)}
         caps = _mannequin(lm, None, "jeans", long_hair=False)
         heel = lm.leg_l[2, 2] - 0.1
-        shoe = view(caps, None, "jeans", looks, 0, ((heel, heel + 0.4), (lm.floor_y - 0.01, lm.ankle_y + 0.2)), 0.0008)
+        shoe = _preview_view(lm, caps, None, "jeans", looks, 0, ((heel, heel + 0.4), (lm.floor_y - 0.01, lm.ankle_y + 0.2)), 0.0008)
         close.append(cv2.resize(shoe, (int(shoe.shape[1] * close[0].shape[0] / shoe.shape[0]), close[0].shape[0])))
     rows = [np.concatenate(panels[i:i + 6], 1) for i in (0, 6)]
     strip = np.concatenate(close, 1)

@@ -5,10 +5,11 @@ background image (sRGB uint8) and depth (camera-frame z) Viser composites behind
 when the camera is still), which queries the field only near the surface its occupancy grid found
 (:mod:`refu.rendering.guided`), or :class:`ExactRenderer`, which queries it along whole rays through
 :func:`refu.rendering.volume.render_rays` (the reference); only the rays that cross the box, chunk by
-chunk, polling ``should_stop`` between chunks so a newer camera interrupts a frame in flight. :func:`render_cached_frame` renders from
-the grids cached by :func:`refu.rendering.cached.cache_field` (used while the camera moves); that
-renderer takes refu cameras, so it serves views that orbit the origin (:func:`refu_viewer.camera.
-orbit_camera`) and returns None for others, which then fall back to the exact renderer. The render modes are the paper's quantities: composited colour c' (``rgb_composited``),
+chunk, polling ``should_stop`` between chunks so a newer camera interrupts a frame in flight.
+:func:`render_cached_frame` renders from the grids cached by :func:`refu.rendering.cached.cache_field` (used
+while the camera moves); that renderer takes refu cameras, so it serves views that orbit the origin
+(:func:`refu_viewer.camera.orbit_camera`) and returns None for others, which then fall back to the still
+frame's renderer. The render modes are the paper's quantities: composited colour c' (``rgb_composited``),
 predicted colour c (``rgb``), occupancy (accumulated alpha), depth, gamma (the Fig. C code of
 :func:`refu.pipeline.gamma_rgb`: red = predicted colour, green = source image, blue = back view) and the
 warp (the volume-rendered source coordinates pi(p), coloured as :func:`refu.refine.warp.warp_to_image`).

@@ -52,7 +52,7 @@ def save_page(page, out: Path) -> None:
     page.screenshot(path=str(out))
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m refu_viewer.snapshot", description=__doc__.split("\n\n")[0])
     parser.add_argument("--ckpt", type=Path, default=None, help="checkpoint to load (default: the bundled demo)")
     parser.add_argument("--data", type=Path, default=None, help="data folder whose --subject is reconstructed "
@@ -77,30 +77,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--url", default=None, help="photograph an already running refu-view at this URL instead "
                         "(after --wait seconds), as a user's browser sees it")
     parser.add_argument("--wait", type=float, default=120.0, help="seconds to wait with --url (default 120)")
-    args = parser.parse_args(argv)
+    return parser
 
+
+def _photograph_url(args: argparse.Namespace) -> None:
+    """Photograph an already running viewer at ``args.url``."""
     from playwright.sync_api import sync_playwright
 
-    if args.url is not None:
-        width, height = (int(v) for v in args.size.split("x"))
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=args.chromium, args=CHROMIUM_ARGS)
-            page = browser.new_page(viewport={"width": width, "height": height})
-            page.goto(args.url)
-            page.wait_for_timeout(args.wait * 1000)
-            save_page(page, args.out)
-            browser.close()
-        print(f"wrote {args.out}")
-        return 0
+    width, height = (int(v) for v in args.size.split("x"))
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=args.chromium, args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": width, "height": height})
+        page.goto(args.url)
+        page.wait_for_timeout(args.wait * 1000)
+        save_page(page, args.out)
+        browser.close()
 
-    from refu.cameras import Camera
+
+def _load_sample(args: argparse.Namespace, parser: argparse.ArgumentParser):
+    """The reconstructor of ``args.ckpt`` and the sample to reconstruct."""
     from refu.pipeline import Reconstructor
-    from refu_viewer.app import ViewerApp, ViewerConfig
-    from refu_viewer.camera import view_of_camera
-    from refu_viewer.cli import SAMPLES
+    from refu_viewer.cli import DEMO_CHECKPOINT, SAMPLES
     from refu_viewer.samples import bundled_samples, dataset_samples
-
-    from refu_viewer.cli import DEMO_CHECKPOINT
 
     reconstructor = Reconstructor.from_checkpoint(args.ckpt or DEMO_CHECKPOINT)
     if args.data is not None:
@@ -110,6 +108,58 @@ def main(argv: list[str] | None = None) -> int:
         if not bundled:
             parser.error(f"no bundled samples in {SAMPLES}; pass --data")
         sample = bundled[min(args.subject, len(bundled) - 1)]
+    return reconstructor, sample
+
+
+def _set_up_view(app, page, args: argparse.Namespace) -> None:
+    """Reconstruct the app's sample and set the panel and the camera as ``args`` say."""
+    from refu.cameras import Camera
+    from refu_viewer.camera import view_of_camera
+
+    p = app.panels
+    p.live.value = args.live
+    p.live_mode.value = args.render
+    sample = next(iter(app.samples.values()))
+    job = app.submit(sample)
+    if not app.jobs.wait(job, args.timeout):
+        raise TimeoutError(f"the reconstruction took over {args.timeout:.0f} s")
+    if app.current is None or app.current.number != job.number:
+        raise RuntimeError(f"the reconstruction failed: {app.panels.status.content}")
+    shown = {m.strip() for m in args.meshes.split(",") if m.strip()}
+    wires = {m.strip() for m in args.wireframes.split(",") if m.strip()}
+    for name, box in p.show_mesh.items():
+        box.value = name in shown and not box.disabled
+        p.show_wire[name].value = name in wires and not p.show_wire[name].disabled
+    if args.warp_lines:
+        p.warp_density.value = args.warp_lines
+        p.show_warp_lines.value = True
+    p.colour_mode.value = args.colour
+    client = next(iter(app.server.get_clients().values()))
+    if args.yaw is not None:
+        cam = Camera(yaw=args.yaw, pitch=10.0, distance=app.current.rec.inputs.camera.distance, half_extent=1.15)
+        view = view_of_camera(cam)
+        client.camera.fov = view.fov
+        client.camera.position = view.position
+        client.camera.look_at = (0.0, 0.0, 0.0)
+    else:
+        app._camera_button(client, args.camera)
+    for folder in (f.strip() for f in args.toggle.split(",") if f.strip()):
+        page.get_by_text(folder, exact=True).first.click()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.url is not None:
+        _photograph_url(args)
+        print(f"wrote {args.out}")
+        return 0
+
+    from playwright.sync_api import sync_playwright
+
+    from refu_viewer.app import ViewerApp, ViewerConfig
+
+    reconstructor, sample = _load_sample(args, parser)
     config = ViewerConfig(full_height=args.full_height, grid_resolution=str(args.resolution),
                           grid_resolutions=(str(args.resolution),))
     app = ViewerApp(reconstructor, samples=[sample], port=free_port(), config=config)
@@ -120,35 +170,7 @@ def main(argv: list[str] | None = None) -> int:
             page = browser.new_page(viewport={"width": width, "height": height})
             page.goto(app.url)
             wait_for(lambda: app.worker_count() == 1, 60, "the page to connect")
-            p = app.panels
-            p.live.value = args.live
-            p.live_mode.value = args.render
-            job = app.submit(sample)
-            if not app.jobs.wait(job, args.timeout):
-                raise TimeoutError(f"the reconstruction took over {args.timeout:.0f} s")
-            if app.current is None or app.current.number != job.number:
-                raise RuntimeError(f"the reconstruction failed: {app.panels.status.content}")
-            shown = {m.strip() for m in args.meshes.split(",") if m.strip()}
-            wires = {m.strip() for m in args.wireframes.split(",") if m.strip()}
-            for name, box in p.show_mesh.items():
-                box.value = name in shown and not box.disabled
-                p.show_wire[name].value = name in wires and not p.show_wire[name].disabled
-            if args.warp_lines:
-                p.warp_density.value = args.warp_lines
-                p.show_warp_lines.value = True
-            p.colour_mode.value = args.colour
-            client = next(iter(app.server.get_clients().values()))
-            if args.yaw is not None:
-                cam = Camera(yaw=args.yaw, pitch=10.0, distance=app.current.rec.inputs.camera.distance,
-                             half_extent=1.15)
-                view = view_of_camera(cam)
-                client.camera.fov = view.fov
-                client.camera.position = view.position
-                client.camera.look_at = (0.0, 0.0, 0.0)
-            else:
-                app._camera_button(client, args.camera)
-            for folder in (f.strip() for f in args.toggle.split(",") if f.strip()):
-                page.get_by_text(folder, exact=True).first.click()
+            _set_up_view(app, page, args)
             app.last_frames.clear()
             if args.live:
                 wait_for(lambda: any(f.rgb.shape[0] == args.full_height for f in app.last_frames.values()),

@@ -44,6 +44,7 @@ on that device. Everything runs under ``torch.no_grad`` in chunks of ``chunk`` p
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -51,6 +52,7 @@ import torch
 
 from refu.extraction._sparse import (_CHILDREN, _Lattice, _SparseLevel, _dilate, _pairwise, _query_into,
                                      _refine_level, _world, query_alpha)
+from refu.extraction.recorded import Recorder, VertexValues
 from refu.fields import QUERY_CHUNK, query_like
 
 Storage = Literal["float16", "float32", "float64"]
@@ -127,6 +129,9 @@ class OccupancyGrid:
     """Coarse cells of dilation around the band's cells at each doubling."""
     num_queries: int = 0
     """Points this grid's construction queried (a refined grid counts only its new ones)."""
+    recorded: VertexValues | None = None
+    """Field outputs recorded at the queried vertices (``evaluate_coarse_to_fine(record=...)``), which colour
+    meshes without new queries (:mod:`refu.extraction.recorded`); None when nothing was recorded."""
 
     def __post_init__(self) -> None:
         b = self.base
@@ -245,7 +250,8 @@ class OccupancyGrid:
             return self
         return _coarse_to_fine(query, resolution=self.resolution, coarse=self.coarse, band=band,
                                margin=self.margin if margin is None else margin, bound=self.bound, chunk=chunk,
-                               storage=self.base.dtype, prior=self)
+                               storage=self.base.dtype, prior=self,
+                               record=() if self.recorded is None else self.recorded.keys)
 
 
 # ------------------------------------------------------------------------------------- evaluation
@@ -283,7 +289,8 @@ def evaluate_dense(query: Any, resolution: int, *, bound: float = 1.0, chunk: in
 
 def evaluate_coarse_to_fine(query: Any, *, resolution: int = 256, coarse: int = 32,
                             band: tuple[float, float] = DEFAULT_BAND, margin: int = 0, bound: float = 1.0,
-                            chunk: int = QUERY_CHUNK, storage: Storage = "float32") -> OccupancyGrid:
+                            chunk: int = QUERY_CHUNK, storage: Storage = "float32",
+                            record: Sequence[str] = ()) -> OccupancyGrid:
     """The occupancy grid of ``query`` at ``resolution`` cells per axis, exact wherever the band matters.
 
     Args:
@@ -297,11 +304,13 @@ def evaluate_coarse_to_fine(query: Any, *, resolution: int = 256, coarse: int = 
         bound: the lattice spans ``[-bound, bound]^3``.
         chunk: points per query call.
         storage: dtype of the stored alpha.
+        record: output keys to keep at every queried vertex (``grid.recorded``), e.g. ``("rgb_composited",
+            "gamma")`` to colour meshes without querying again (a refined grid records the same keys).
 
     Returns an :class:`OccupancyGrid` whose ``num_queries`` says how many points were queried.
     """
     return _coarse_to_fine(query, resolution=resolution, coarse=coarse, band=band, margin=margin, bound=bound,
-                           chunk=chunk, storage=storage, prior=None)
+                           chunk=chunk, storage=storage, prior=None, record=tuple(record))
 
 
 def _known_points(prior: OccupancyGrid, lattices: list[_Lattice]) -> list[tuple[torch.Tensor, torch.Tensor] | None]:
@@ -323,8 +332,10 @@ def _known_points(prior: OccupancyGrid, lattices: list[_Lattice]) -> list[tuple[
 
 def _coarse_to_fine(query: Any, *, resolution: int, coarse: int, band: tuple[float, float], margin: int,
                     bound: float, chunk: int, storage: Storage | torch.dtype,
-                    prior: OccupancyGrid | None) -> OccupancyGrid:
+                    prior: OccupancyGrid | None, record: tuple[str, ...] = ()) -> OccupancyGrid:
     _check_common(resolution, bound, chunk)
+    if record:
+        query = Recorder(query, record, resolution=int(resolution), bound=float(bound))
     if int(coarse) != coarse or coarse < 1:
         raise ValueError(f"coarse must be a positive integer (cells per axis), got {coarse!r}")
     R, n = int(resolution), int(coarse)
@@ -374,5 +385,9 @@ def _coarse_to_fine(query: Any, *, resolution: int, coarse: int, band: tuple[flo
         count += queried
         out.append(GridLevel(resolution=lattices[depth].n, index=lattices[depth].dense(levels[-1].keys).long(),
                              alpha=levels[-1].alpha))
+    recorded = None
+    if record:
+        recorded = query.values(prior.recorded if prior is not None and prior.recorded is not None
+                                and set(record) <= set(prior.recorded.keys) else None)
     return OccupancyGrid(base=base, levels=tuple(out), band=band, bound=float(bound), margin=int(margin),
-                         num_queries=count)
+                         num_queries=count, recorded=recorded)

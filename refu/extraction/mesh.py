@@ -224,6 +224,21 @@ def keep_large_components(vertices: np.ndarray, faces: np.ndarray, *, min_fracti
     return vertices[kept], remap[faces], kept
 
 
+def _vertex_values(grid: OccupancyGrid, query: Any, index: np.ndarray, start: tuple[int, int, int],
+                   vertices: np.ndarray, keys: Sequence[str], *, chunk: int) -> dict[str, np.ndarray]:
+    """Per-vertex values of a mesh just extracted from ``grid``: interpolated along each vertex's lattice edge
+    from the values the grid recorded (``grid.recorded``), the vertices it lacks queried; else all queried."""
+    recorded = grid.recorded
+    if recorded is None or not set(keys) <= set(recorded.keys) or recorded.resolution != grid.resolution:
+        return query_vertex_values(query, vertices, keys, chunk=chunk)
+    values, missing = recorded.on_edges(index, start, keys)
+    if missing.any():
+        queried = query_vertex_values(query, vertices[missing], keys, chunk=chunk)
+        for k in keys:
+            values[k][missing] = queried[k]
+    return values
+
+
 def query_vertex_values(query: Any, vertices: np.ndarray, keys: Sequence[str], *, chunk: int
                         ) -> dict[str, np.ndarray]:
     """Per-vertex values: world ``vertices (V, 3)`` -> key -> ``(V, C)`` float32, queried in chunks of
@@ -296,12 +311,14 @@ def extract_mesh(grid: OccupancyGrid, threshold: float = 0.5, *, query: Any = No
     # (normals up the gradient's descent in index space) into counter-clockwise seen from outside.
     vertices = grid_to_world(index, grid, start)
     faces = faces.astype(np.int64)
+    kept = None
     if remove_floaters:
-        vertices, faces, _ = keep_large_components(vertices, faces, min_fraction=min_component_fraction)
+        vertices, faces, kept = keep_large_components(vertices, faces, min_fraction=min_component_fraction)
     if query is None:
         return ExtractedMesh(vertices=vertices, faces=faces, threshold=threshold)
     keys = ([color] if color is not None else []) + [k for k in attributes if k != color]
-    values = query_vertex_values(query, vertices, keys, chunk=int(chunk)) if keys else {}
+    values = _vertex_values(grid, query, index[kept] if kept is not None else index, start, vertices, keys,
+                            chunk=int(chunk)) if keys else {}
     colors = None
     if color is not None:
         colors = values[color]

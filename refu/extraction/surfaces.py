@@ -88,13 +88,15 @@ class Surfaces:
     def build(cls, fields: Mapping[str, PointQuery], rules: Mapping[str, MeshRule], *, resolution: int = 256,
               band: tuple[float, float] = DEFAULT_BAND, remove_floaters: bool = False,
               progress: Callable[[float], None] | None = None,
-              grids: Mapping[str, OccupancyGrid] | None = None) -> Surfaces:
+              grids: Mapping[str, OccupancyGrid] | None = None, record: Sequence[str] = ()) -> Surfaces:
         """Evaluate each field's grid coarse-to-fine (``resolution`` cells per side, exact in ``band``; fields
-        in ``grids`` keep the grid given there); ``progress`` gets the fraction done after each field."""
+        in ``grids`` keep the grid given there), recording ``record`` at the queried vertices (meshes are then
+        coloured from them, :mod:`refu.extraction.recorded`); ``progress`` gets the fraction done after each
+        field."""
         grids = dict(grids or {})
         for i, (name, query) in enumerate(fields.items()):
             if name not in grids:
-                grids[name] = evaluate_coarse_to_fine(query, resolution=resolution, band=band)
+                grids[name] = evaluate_coarse_to_fine(query, resolution=resolution, band=band, record=record)
             if progress is not None:
                 progress((i + 0.5) / len(fields))
         return cls(fields, grids, rules, remove_floaters=remove_floaters)

@@ -26,8 +26,8 @@ from refu.extraction.grid import DEFAULT_BAND
 from refu.fields import FieldConfig, ImplicitField
 from refu.pipeline.body import checked_params, estimated_body, keypoints_for, posed_body
 from refu.pipeline.records import FramedInputs, PosedBody, Reconstruction, ReconstructionError
-from refu.pipeline.stages import (build_surfaces, encode_fusion, encode_initial, frame_inputs, initial_grid,
-                                  reconstruction_meshes, refine_back, render_back)
+from refu.pipeline.stages import (MESH_KEYS, build_surfaces, encode_fusion, encode_initial, frame_inputs,
+                                  initial_grid, reconstruction_meshes, refine_back, render_back)
 from refu.refine.generator import RefineConfig, RefineGenerator
 
 STAGES = ("inputs", "body", "initial", "back view", "refine", "fusion", "meshes")
@@ -71,12 +71,18 @@ class ReconstructOptions:
     """``guided``: the initial field's occupancy grid is built first and the back view queries the field only
     near the surface it finds (``refu.rendering.guided``; the "back view" stage then includes that grid);
     ``exact``: the exact renderer over the box interval of each ray (the reference twin, ~4-15x slower)."""
+    mesh_colours: Literal["grid", "query"] = "grid"
+    """``grid``: the grids record c' and gamma at the vertices they query and each mesh vertex takes them
+    interpolated along its lattice edge (no query; ``refu.extraction.recorded``); ``query``: the field is
+    queried at every mesh vertex (the reference twin)."""
 
     def __post_init__(self) -> None:
         if self.segmentation not in ("auto", "mediapipe", "colour"):
             raise ValueError(f"segmentation must be 'auto', 'mediapipe' or 'colour', got {self.segmentation!r}")
         if self.keypoints not in ("auto", "off"):
             raise ValueError(f"keypoints must be 'auto' or 'off', got {self.keypoints!r}")
+        if self.mesh_colours not in ("grid", "query"):
+            raise ValueError(f"mesh_colours must be 'grid' or 'query', got {self.mesh_colours!r}")
         if self.back_view not in ("guided", "exact"):
             raise ValueError(f"back_view must be 'guided' or 'exact', got {self.back_view!r}")
         if self.smpl_gender not in ("auto", "neutral", "male", "female"):
@@ -197,9 +203,9 @@ class Reconstructor:
         clock.start("back view")
         # The exact band always holds the threshold, so any tau in (0, 1) is extracted from one grid pass.
         band = (min(options.band[0], options.threshold), max(options.band[1], options.threshold))
-        grids = {}
+        grids, record = {}, MESH_KEYS if options.mesh_colours == "grid" else ()
         if options.back_view == "guided":
-            grids["initial"] = initial_grid(initial, resolution=options.resolution, band=band)
+            grids["initial"] = initial_grid(initial, resolution=options.resolution, band=band, record=record)
         back = render_back(initial, inputs.camera, self.preset.renderer, grid=grids.get("initial"))
         clock.start("refine")
         refined = refine_back(self.generator, inputs, back) if self.generator is not None else None
@@ -214,7 +220,7 @@ class Reconstructor:
         clock.start("meshes")
         surfaces = build_surfaces(initial, fusion, inputs, back, refined, resolution=options.resolution,
                                   band=band, remove_floaters=options.remove_floaters, progress=clock.fraction,
-                                  grids=grids)
+                                  grids=grids, record=record)
         meshes = reconstruction_meshes(surfaces, options.threshold)
         notes += [f"the {name} mesh is empty at threshold {options.threshold}: the field never reaches it"
                   for name, mesh in meshes.items() if mesh.is_empty]

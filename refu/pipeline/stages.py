@@ -15,7 +15,7 @@ so any stage re-runs from kept results (inference only: those that run networks 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -98,11 +98,17 @@ def encode_initial(field: ImplicitField, inputs: FramedInputs, body: PosedBody) 
     return field.query_fn(cond)
 
 
+MESH_KEYS = ("rgb_composited", "gamma")
+"""The outputs a mesh carries per vertex (colour c' and gamma): recorded by the grids when meshes are coloured
+from them (``ReconstructOptions(mesh_colours="grid")``)."""
+
+
 @torch.no_grad()
-def initial_grid(initial: FieldQuery, *, resolution: int, band: tuple[float, float]) -> OccupancyGrid:
+def initial_grid(initial: FieldQuery, *, resolution: int, band: tuple[float, float],
+                 record: Sequence[str] = ()) -> OccupancyGrid:
     """The initial field's coarse-to-fine occupancy grid (built before the back view, which it guides, and
-    kept by the surfaces)."""
-    return evaluate_coarse_to_fine(initial, resolution=resolution, band=band)
+    kept by the surfaces), recording ``record`` at the vertices it queries."""
+    return evaluate_coarse_to_fine(initial, resolution=resolution, band=band, record=record)
 
 
 @torch.no_grad()
@@ -147,15 +153,15 @@ def encode_fusion(field: ImplicitField, inputs: FramedInputs, body: PosedBody, b
 def build_surfaces(initial: FieldQuery, fusion: FieldQuery | None, inputs: FramedInputs, back: BackView,
                    refined: RefinedBack | None, *, resolution: int = 256, band: tuple[float, float] = DEFAULT_BAND,
                    remove_floaters: bool = False, progress: Callable[[float], None] | None = None,
-                   grids: Mapping[str, OccupancyGrid] | None = None) -> Surfaces:
+                   grids: Mapping[str, OccupancyGrid] | None = None, record: Sequence[str] = ()) -> Surfaces:
     """Stage 7: the surfaces' owner: coarse-to-fine grids of both fields and ReFu's three mesh rules (the
     refined mesh coloured from the source and the refined back view); ``grids`` already built (the initial
-    one, from :func:`initial_grid`) are kept, not rebuilt."""
+    one, from :func:`initial_grid`) are kept, not rebuilt; ``record``: see :func:`initial_grid`."""
     fields = {"initial": initial} | ({"fusion": fusion} if fusion is not None else {})
     views = None if refined is None else [(inputs.image, inputs.camera), (refined.image, back.camera[0])]
     rules = reconstruction_rules(fusion=fusion is not None, views=views)
     return Surfaces.build(fields, rules, resolution=resolution, band=band, remove_floaters=remove_floaters,
-                          progress=progress, grids=grids)
+                          progress=progress, grids=grids, record=record)
 
 
 def reconstruction_meshes(surfaces: Surfaces, threshold: float) -> dict[str, ExtractedMesh]:

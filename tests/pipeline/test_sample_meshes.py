@@ -21,7 +21,8 @@ from refu.pipeline import ReconstructOptions, Reconstructor
 ROOT = Path(__file__).resolve().parents[2]
 REFERENCE = ROOT / "tests" / "fixtures" / "sample_meshes.json"
 SAMPLE = ROOT / "assets" / "samples" / "heldout-subject_00000"
-OPTIONS = ReconstructOptions(resolution=64, threshold=0.5, back_view="exact")  # the reference twin: pinned
+# The reference twins (the exact back view, colours queried at every vertex) are what is pinned.
+OPTIONS = ReconstructOptions(resolution=64, threshold=0.5, back_view="exact", mesh_colours="query")
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

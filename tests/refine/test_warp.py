@@ -145,7 +145,8 @@ def test_back_view_of_an_implicit_field_reads_its_outputs():
     cams = [Camera(resolution=64, half_extent=2.0), Camera(resolution=64, half_extent=2.0, pitch=5.0)]
     with torch.no_grad():
         condition = field.encode(torch.rand(2, 3, 64, 64), torch.rand(2, 1, 32, 32, 32), cams)
-        view = render_back_view(field.query_fn(condition), cams, target=TargetView(resolution=12), config=CONFIG, tau=0.3)
+        view = render_back_view(field.query_fn(condition), cams, target=TargetView(resolution=12), config=CONFIG,
+                                tau=0.3)
     assert view.coarse_back.shape == (2, 3, 12, 12) and view.warp.shape == (2, 2, 12, 12)
     assert view.alpha.shape == view.mask.shape == view.depth.shape == (2, 1, 12, 12)
     assert torch.equal(view.mask, (view.alpha > 0.3).float()) and 0.1 < view.mask.mean() < 0.9

@@ -169,14 +169,15 @@ def render_preview(path: str, *, seed: int = 0) -> np.ndarray:
         looks = {"skin": sample_skin_tone(rng, darkness=k / 5), "hair": sample_hair_look(rng),
                  "top": sample_garment_look("tshirt", rng)}
         caps = _mannequin(lm, "tshirt", None, long_hair=k % 2 == 1)
-        close.append(_preview_view(lm, caps, "tshirt", None, looks, 2, ((-0.11, 0.11), (lm.neck_y - 0.02, lm.head_top_y + 0.02)),
-                          0.0008))
+        face = ((-0.11, 0.11), (lm.neck_y - 0.02, lm.head_top_y + 0.02))
+        close.append(_preview_view(lm, caps, "tshirt", None, looks, 2, face, 0.0008))
     for k in range(4):
         looks = {"shoe": sample_shoe_look(rng), "skin": sample_skin_tone(rng),
                  "bottom": sample_garment_look("jeans", rng)}
         caps = _mannequin(lm, None, "jeans", long_hair=False)
         heel = lm.leg_l[2, 2] - 0.1
-        shoe = _preview_view(lm, caps, None, "jeans", looks, 0, ((heel, heel + 0.4), (lm.floor_y - 0.01, lm.ankle_y + 0.2)), 0.0008)
+        foot = ((heel, heel + 0.4), (lm.floor_y - 0.01, lm.ankle_y + 0.2))
+        shoe = _preview_view(lm, caps, None, "jeans", looks, 0, foot, 0.0008)
         close.append(cv2.resize(shoe, (int(shoe.shape[1] * close[0].shape[0] / shoe.shape[0]), close[0].shape[0])))
     rows = [np.concatenate(panels[i:i + 6], 1) for i in (0, 6)]
     strip = np.concatenate(close, 1)

@@ -98,17 +98,29 @@ class VertexValues:
         interpolated along its lattice edge; ``missing`` marks vertices whose edge ends were not recorded
         (their values are 0, to be queried)."""
         pos = torch.as_tensor(np.asarray(index, np.float64) + np.asarray(start, np.float64))  # (V, 3) z, y, x
-        low = torch.floor(pos + 1e-9)
-        frac = (pos - low).clamp(0.0, 1.0)
-        axis = frac.argmax(1)  # the edge's direction: the one fractional coordinate (0 for lattice points)
+        return self._interpolate(pos, keys)
+
+    def at_world(self, vertices: np.ndarray, keys: Sequence[str]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """:meth:`on_edges` for world ``vertices (V, 3)`` (x, y, z) of a mesh marched on this lattice."""
+        v = torch.as_tensor(np.asarray(vertices, np.float64))
+        return self._interpolate((v.flip(1) + self.bound) * (self.resolution / (2.0 * self.bound)), keys)
+
+    def _interpolate(self, pos: torch.Tensor, keys: Sequence[str]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        # A marching-cubes vertex has two integer coordinates and one in between (its edge's axis); positions
+        # from float32 world coordinates are integers only to ~1e-5, hence the snap.
+        near = torch.round(pos)
+        on_lattice = (pos - near).abs() < SNAP
+        pos = torch.where(on_lattice, near, pos)
+        low = torch.floor(pos)
+        frac = pos - low
+        axis = frac.argmax(1)  # the one fractional coordinate (0 for a vertex on a lattice point)
         t = frac.gather(1, axis[:, None])[:, 0]
         a = low.long()
         b = a.clone()
         b[torch.arange(len(b)), axis] += (t > 0).long()
-        xyz_a, xyz_b = a.flip(1), b.flip(1)
-        found_a, row_a = self.rows(flat_index(xyz_a, self.resolution))
-        found_b, row_b = self.rows(flat_index(xyz_b, self.resolution))
-        ok = found_a & found_b
+        found_a, row_a = self.rows(flat_index(a.flip(1), self.resolution))
+        found_b, row_b = self.rows(flat_index(b.flip(1), self.resolution))
+        ok = found_a & found_b & (on_lattice.sum(1) >= 2)
         out = {}
         w = t.float()[:, None]
         for k in keys:
@@ -116,3 +128,7 @@ class VertexValues:
             mixed = v[row_a] * (1.0 - w) + v[row_b] * w
             out[k] = torch.where(ok[:, None], mixed, torch.zeros_like(mixed)).numpy().astype(np.float32)
         return out, (~ok).numpy()
+
+
+SNAP = 1e-3
+"""Distance (in lattice steps) within which a vertex coordinate counts as a lattice coordinate."""

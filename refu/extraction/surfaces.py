@@ -7,10 +7,13 @@ decides on its own how to answer:
 
 - **cached** (no field query): tau inside the grid's band and a cached volume of that field built: marching
   cubes on the block of the grid that holds the crossings (:func:`refu.extraction.mesh.extract_region`),
-  colours and gammas looked up in the cached volume (:func:`refu.rendering.cached.cached_values`);
+  colours and gammas from the values the grid recorded at its vertices (interpolated along each vertex's
+  edge, :mod:`refu.extraction.recorded`), else looked up in the cached volume
+  (:func:`refu.rendering.cached.cached_values`);
 - **field query**: otherwise: the grid is first widened to tau when tau leaves its band
-  (``OccupancyGrid.refine``, which queries only the new shell), then :func:`extract_mesh` queries colours
-  and gammas at the new vertices. This is the exact path; a reconstruction's own meshes come from it.
+  (``OccupancyGrid.refine``, which queries only the new shell), then :func:`extract_mesh` colours the
+  vertices from the grid's record where it has one, else queries colours and gammas at the vertices. A
+  reconstruction's own meshes come from it.
 
 Then the mesh's colouring rule applies: a rule with ``views`` (the refined mesh: the source image and the
 refined back view with their cameras) recolours every vertex a view sees from that view
@@ -189,14 +192,23 @@ class Surfaces:
             vertices, faces, _ = keep_large_components(vertices, faces, min_fraction=0.01)
         if len(faces) == 0:
             return ExtractedMesh(vertices=vertices, faces=faces, threshold=threshold)
-        points = torch.from_numpy(vertices)
-
-        def lookup(key: str) -> np.ndarray:
-            return np.clip(cached_values(volume, key, points).float().cpu().numpy(), 0.0, 1.0)
-
-        attributes = {"gamma": lookup("gamma")} if "gamma" in volume.keys else {}
+        keys = ("rgb_composited",) + (("gamma",) if "gamma" in volume.keys else ())
+        recorded = grid.recorded
+        if recorded is not None and set(keys) <= set(recorded.keys) and recorded.resolution == grid.resolution:
+            values, missing = recorded.at_world(vertices, keys)  # exact at the lattice, along each edge
+        else:
+            values, missing = {}, np.ones(len(vertices), bool)
+        if missing.any():  # no record of them: the cached volume's trilinear values
+            points = torch.from_numpy(vertices[missing])
+            for key in keys:
+                looked_up = cached_values(volume, key, points).float().cpu().numpy()
+                if key not in values:
+                    values[key] = np.zeros((len(vertices), looked_up.shape[1]), np.float32)
+                values[key][missing] = looked_up
+        values = {k: np.clip(v, 0.0, 1.0) for k, v in values.items()}
+        attributes = {"gamma": values["gamma"]} if "gamma" in values else {}
         return ExtractedMesh(vertices=vertices, faces=faces, threshold=threshold,
-                             vertex_colors=lookup("rgb_composited"), attributes=attributes)
+                             vertex_colors=values["rgb_composited"], attributes=attributes)
 
 
 def _coloured(mesh: ExtractedMesh, rule: MeshRule) -> ExtractedMesh:

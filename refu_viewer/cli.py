@@ -1,5 +1,6 @@
 """``refu-view``: serve the Viser debug viewer for a checkpoint in the browser.
 
+``--ckpt-b PATH`` adds a second checkpoint that reconstructs every input again, for the Compare folder.
 ``refu-view`` alone opens the bundled demo checkpoint (``assets/demo.safetensors``) and the bundled samples
 (``assets/samples/``); ``refu-view --ckpt PATH [--image IMG [--mask M] [--body B]] [--data DIR]`` opens
 another checkpoint with an image of your own and/or subjects of a training-data folder. The server binds
@@ -35,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      "checkpoint in the browser (default: the bundled demo checkpoint and samples).")
     parser.add_argument("--ckpt", type=Path, default=None,
                         help=f"checkpoint (.safetensors) to load; default: the bundled {DEMO_CHECKPOINT.name}")
+    parser.add_argument("--ckpt-b", type=Path, default=None,
+                        help="a second checkpoint (e.g. an ablation): it reconstructs each input again as B, "
+                             "compared with A in the Compare folder (split view or side by side)")
     parser.add_argument("--image", type=Path, default=None, help="an image to reconstruct (PNG/JPEG/WebP)")
     parser.add_argument("--mask", type=Path, default=None, help="its foreground mask (default: alpha or segmentation)")
     parser.add_argument("--body", type=Path, default=None,
@@ -74,6 +78,9 @@ def main(argv: list[str] | None = None) -> int:
     if not Path(ckpt).is_file():
         print(f"refu-view: --ckpt {ckpt}: no such file", file=sys.stderr)
         return 2
+    if args.ckpt_b is not None and not args.ckpt_b.is_file():
+        print(f"refu-view: --ckpt-b {args.ckpt_b}: no such file", file=sys.stderr)
+        return 2
 
     from refu.checkpoint import CheckpointError
     from refu.pipeline import ReconstructionError, Reconstructor
@@ -82,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         reconstructor = Reconstructor.from_checkpoint(ckpt, device=args.device)
+        reconstructor_b = (None if args.ckpt_b is None else
+                           Reconstructor.from_checkpoint(args.ckpt_b, device=args.device))
     except (CheckpointError, ReconstructionError) as err:
         print(f"refu-view: {err}", file=sys.stderr)
         return 2
@@ -109,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
                           smpl_dir=None if args.smpl_dir is None else str(args.smpl_dir))
     try:
         app = ViewerApp(reconstructor, samples=samples, host=args.host, port=args.port, config=config,
-                        require_token=True if args.require_token else None, allowed_hosts=tuple(args.allow_host))
+                        require_token=True if args.require_token else None, allowed_hosts=tuple(args.allow_host),
+                        reconstructor_b=reconstructor_b)
     except (OSError, RuntimeError) as err:
         print(f"refu-view: {err}", file=sys.stderr)
         return 2

@@ -7,7 +7,7 @@ stages present and missing, provenance), input (samples dropdown, reconstruct bu
 the input image, mask and notes), meshes (toggles, wireframes, body meshes, source camera, colour mode,
 camera buttons, threshold slider and histogram), live view (volume-rendered background, field, render
 mode, frame times), warp (warp image, source warped to the back view, coarse and refined back views, 3D
-segments and their density) and export.
+segments and their density, the coarse | refined A/B slider) and export.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import numpy as np
 from refu.pipeline import MESH_NAMES
 from refu_viewer.frames import RENDER_MODES
 from refu_viewer.scene import COLOUR_MODES
+from refu_viewer.truth import DISTANCE_LABEL, DISTANCE_MODE
 
 PLACEHOLDER = np.full((64, 64, 3), 235, dtype=np.uint8)
 """Grey square shown where an image will appear after a reconstruction."""
@@ -62,6 +63,8 @@ class Panels:
     back_views: Any
     show_warp_lines: Any
     warp_density: Any
+    back_split: Any
+    back_compare: Any
     export_glb: Any
     export_ply: Any
     export_view: Any
@@ -98,8 +101,9 @@ def build_panels(gui: Any, *, checkpoint_text: str, sample_names: list[str],
         show_body_optimised = gui.add_checkbox("body (used)", False, disabled=True)
         show_body_estimated = gui.add_checkbox("body (estimated)", False, disabled=True)
         show_source_camera = gui.add_checkbox("source camera", True)
-        colour_mode = gui.add_dropdown("Colour", list(COLOUR_MODES), initial_value="colour",
-                                       hint="; ".join(f"{k}: {v}" for k, v in COLOUR_MODES.items()))
+        modes = {**COLOUR_MODES, DISTANCE_MODE: DISTANCE_LABEL}
+        colour_mode = gui.add_dropdown("Colour", list(modes), initial_value="colour",
+                                       hint="; ".join(f"{k}: {v}" for k, v in modes.items()))
         camera_buttons = gui.add_button_group("Camera", ["front", "side", "back"])
         threshold = gui.add_slider("Threshold", min=0.05, max=0.95, step=0.01, initial_value=0.5,
                                    hint="Occupancy level tau of the meshes (re-extracted from the kept grids)")
@@ -117,6 +121,9 @@ def build_panels(gui: Any, *, checkpoint_text: str, sample_names: list[str],
                                    label="source warped to the back | coarse back | refined back")
         show_warp_lines = gui.add_checkbox("3D warp segments", False)
         warp_density = gui.add_slider("Segments", min=10, max=2000, step=10, initial_value=200)
+        back_split = gui.add_slider("coarse | refined", min=0.0, max=1.0, step=0.01, initial_value=0.5,
+                                    hint="Split of the picture below: coarse back view left, refined right")
+        back_compare = gui.add_image(PLACEHOLDER, label="coarse back I'_trg | refined back I^_trg", format="png")
     with gui.add_folder("Export", expand_by_default=False):
         export_glb = gui.add_button("Meshes (GLB)", icon="download")
         export_ply = gui.add_button("Meshes (PLY, zip)", icon="download")
@@ -129,7 +136,8 @@ def build_panels(gui: Any, *, checkpoint_text: str, sample_names: list[str],
                   show_source_camera=show_source_camera, colour_mode=colour_mode, camera_buttons=camera_buttons,
                   threshold=threshold, histogram=histogram, threshold_status=threshold_status, live=live,
                   live_field=live_field, live_mode=live_mode, frame_status=frame_status, warp_image=warp_image,
-                  back_views=back_views, show_warp_lines=show_warp_lines, warp_density=warp_density, export_glb=export_glb,
+                  back_views=back_views, show_warp_lines=show_warp_lines, warp_density=warp_density,
+                  back_split=back_split, back_compare=back_compare, export_glb=export_glb,
                   export_ply=export_ply, export_view=export_view)
 
 
@@ -218,4 +226,8 @@ def show_reconstruction(p: Panels, rec: Any, *, histogram: np.ndarray | None, ha
     if rec.refined is not None:
         strip[2] = image_hwc(rec.refined.image)
     p.back_views.image = back_view_strip(strip)
+    if back is not None:
+        from refu_viewer.compare import back_split_image
+
+        p.back_compare.image = back_split_image(rec, float(p.back_split.value))
     p.histogram.image = occupancy_histogram(histogram, float(p.threshold.value))

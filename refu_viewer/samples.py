@@ -37,6 +37,9 @@ class Sample:
     aliases: tuple[tuple[str, str], ...] = ()
     """(text, shown as) pairs for messages about this sample: what the pipeline calls an input it was
     given as bytes or as a server-side copy (``<bytes>``, a temporary path) -> the user's file name."""
+    truth: Any = None
+    """A :class:`refu_viewer.truth.GroundTruth` (the true surface and back view of a ``--data`` subject), or
+    None: the viewer then has no distance colouring or metrics for it."""
 
 
 def bundled_samples(folder: str | Path) -> list[Sample]:
@@ -67,8 +70,10 @@ def file_sample(image: str | Path, *, mask: str | Path | None = None, body: str 
 
 def dataset_samples(root: str | Path, preset: Any, *, count: int = 4) -> list[Sample]:
     """The first ``count`` training subjects of a ``refu-synth`` (or scan) folder rendered from yaw 0 at the
-    checkpoint's size, with their ground-truth masks and body parameters (framed tensors)."""
+    checkpoint's size, with their ground-truth masks and body parameters (framed tensors) and their ground
+    truth (true mesh and back view: :class:`refu_viewer.truth.GroundTruth`)."""
     from refu.data.dataset import RefuDataset
+    from refu_viewer.truth import dataset_truth
 
     config = dataclasses.replace(preset.sample_config("refine"), source_yaws=(0.0,), pitch_range=(0.0, 0.0))
     dataset = RefuDataset(root, split="train", config=config, seed=0, views_per_subject=1)
@@ -76,7 +81,7 @@ def dataset_samples(root: str | Path, preset: Any, *, count: int = 4) -> list[Sa
     for i, subject in enumerate(dataset.subjects[:count]):
         sample = dataset.assemble(i)
         out.append(Sample(name=f"{Path(root).name}/{subject.id}", image=sample.image, mask=sample.mask,
-                          body=BodyParams.load(subject.body_path)))
+                          body=BodyParams.load(subject.body_path), truth=dataset_truth(dataset, i, sample)))
     return out
 
 

@@ -106,7 +106,7 @@ class ComparePanel:
 def build_compare_panel(gui: Any, *, has_b_checkpoint: bool = False) -> ComparePanel:
     """Add the "Compare" folder to ``gui``."""
     with gui.add_folder("Compare", expand_by_default=has_b_checkpoint):
-        mode = gui.add_dropdown("Compare", list(COMPARE_MODES), initial_value="off",
+        mode = gui.add_dropdown("A | B view", list(COMPARE_MODES), initial_value="off",
                                 hint="split: live view A | B at the slider (hide meshes to see it); "
                                      "side by side: B's meshes beside A's")
         split = gui.add_slider("Split", min=0.0, max=1.0, step=0.01, initial_value=0.5,

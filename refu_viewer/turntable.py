@@ -152,7 +152,8 @@ def write_video(frames: Sequence[np.ndarray], path: str | Path, *, fps: int, for
     elif format == "gif":
         from PIL import Image
 
-        images = [Image.fromarray(f) for f in frames]
+        # Pillow's default quantiser (median cut) took 12.7 s for 60 frames of 512^2; fast octree ~1 s.
+        images = [Image.fromarray(f).quantize(colors=256, method=Image.Quantize.FASTOCTREE) for f in frames]
         images[0].save(path, save_all=True, append_images=images[1:], duration=max(1, round(1000 / fps)), loop=0)
     else:
         raise ValueError(f"format must be one of {FORMATS}, got {format!r}")

@@ -1,9 +1,9 @@
 """``refu-view``: serve the Viser debug viewer for a checkpoint in the browser.
 
-``--ckpt-b PATH`` adds a second checkpoint that reconstructs every input again, for the Compare folder.
 ``refu-view`` alone opens the bundled demo checkpoint (``assets/demo.safetensors``) and the bundled samples
 (``assets/samples/``); ``refu-view --ckpt PATH [--image IMG [--mask M] [--body B]] [--data DIR]`` opens
-another checkpoint with an image of your own and/or subjects of a training-data folder. The server binds
+another checkpoint with an image of your own and/or subjects of a training-data folder; ``--ckpt-b PATH`` adds a
+second checkpoint that reconstructs every input again as B of the Compare folder. The server binds
 to 127.0.0.1 unless ``--host`` says otherwise (``0.0.0.0`` shares it with the network, with a warning and an
 access token in the URL) and prints the URL it actually serves: Viser moves to the next port when the asked
 one is taken. Every request's Host and Origin are checked (:mod:`refu_viewer.access`). SIGTERM stops it

@@ -226,3 +226,11 @@ class _Blank:
         R = origins.shape[0]
         return RayPass(values={k: origins.new_zeros(R, 3) for k in keys}, acc=origins.new_zeros(R),
                        t=origins.new_zeros(R))
+
+
+def test_refu_view_refuses_a_missing_b_checkpoint(viewer_checkpoint, tmp_path, capsys):
+    from refu_viewer.cli import build_parser, main
+
+    assert build_parser().parse_args(["--ckpt-b", "b.safetensors"]).ckpt_b.name == "b.safetensors"
+    assert main(["--ckpt", str(viewer_checkpoint), "--ckpt-b", str(tmp_path / "none.safetensors")]) == 2
+    assert "--ckpt-b" in capsys.readouterr().err

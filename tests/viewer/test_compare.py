@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from refu.configs import preset
 from refu.evaluation.protocol import EvalConfig, evaluate_view
 from refu.pipeline import Reconstructor
 from refu_viewer.app import ViewerApp, ViewerConfig
@@ -234,3 +235,38 @@ def test_refu_view_refuses_a_missing_b_checkpoint(viewer_checkpoint, tmp_path, c
     assert build_parser().parse_args(["--ckpt-b", "b.safetensors"]).ckpt_b.name == "b.safetensors"
     assert main(["--ckpt", str(viewer_checkpoint), "--ckpt-b", str(tmp_path / "none.safetensors")]) == 2
     assert "--ckpt-b" in capsys.readouterr().err
+
+
+def test_a_dataset_subject_s_truth_is_its_mesh_in_the_source_frame(tmp_path):
+    """``dataset_truth`` (what ``dataset_samples`` attaches): the scan's mesh turned into the source-canonical
+    frame of the sample's yaw, with its cm scale and the sample's back view."""
+    import trimesh
+
+    from refu.data.dataset import source_canonical_rotation
+    from refu.data.scans import list_scan_folder, load_scan
+    from refu_viewer.truth import dataset_truth
+
+    person = trimesh.creation.box(extents=(0.4, 1.7, 0.25))
+    person.apply_translation((0.3, 0.85, 0.0))  # off the axis: a turn shows
+    (tmp_path / "alice").mkdir()
+    person.export(tmp_path / "alice" / "scan.ply")
+    listing = list_scan_folder(tmp_path, units="m", up_axis="y")
+    scan = load_scan(listing.subjects[0])
+    cam = preset("test").camera.with_yaw(180.0)
+
+    class Dataset:
+        subjects, views_per_subject = listing.subjects, 1
+
+    class Item:  # the fields of a refine-stage TrainingSample that dataset_truth reads
+        subject_id, source_yaw, cm_per_unit = "alice", torch.tensor(90.0), torch.tensor(scan.cm_per_unit)
+        image, back_camera = torch.zeros(3, 64, 64), cam
+        back_image, back_mask = torch.ones(3, 64, 64), torch.ones(1, 64, 64)
+
+    truth = dataset_truth(Dataset(), 0, Item())
+    expected = np.asarray(scan.mesh.vertices) @ source_canonical_rotation(90.0).T
+    np.testing.assert_allclose(truth.vertices, expected, atol=1e-6)
+    assert not np.allclose(truth.vertices, scan.mesh.vertices, atol=1e-3)
+    assert truth.cm_per_unit == pytest.approx(scan.cm_per_unit) and truth.back_camera is cam
+    Item.back_image = None
+    with pytest.raises(ValueError, match="back view"):
+        dataset_truth(Dataset(), 0, Item())

@@ -8,7 +8,9 @@ a new one cancels the running one), threshold changes (``thresholds``: only the 
 extracted, from the kept grids), and each browser's live background (its
 :class:`refu_viewer.render_loop.RenderWorker`: a low-resolution preview while the camera moves, the exact
 full-resolution frame once it is still; a disconnected browser's worker is closed). A cache thread builds
-the cached volumes once per reconstruction.
+the cached volumes once per reconstruction. The B side of a comparison (``compare``, its ``--ckpt-b``
+reconstructions), the ground-truth metrics (``truth``) and turntable exports (``turntable``) each run on
+their own LatestWorker too; B is a frozen ``Current`` record held by ``compare`` and swapped whole.
 
 The threading rule: the reconstruction on screen is one frozen :class:`refu_viewer.state.Current` record
 owned by ``state`` (:class:`refu_viewer.state.ViewerState`). No thread changes a record; a change makes a

@@ -254,6 +254,9 @@ class TruthView:
             truth = self.truth_for(rec)
             if truth is None or should_stop():
                 continue
+            for mesh in rec.meshes.values():  # warm the memo: the distance mode then recolours at once
+                if not mesh.is_empty:
+                    self.distances(mesh, truth)
             tables[label] = truth_metrics(rec, truth)
         if should_stop():
             return

@@ -14,14 +14,14 @@ in the live view's render mode.
 Files go to a folder of the viewer's own under the system temporary folder (one new file per export, created
 exclusively: nothing there is ever overwritten). The export runs on one
 :class:`refu_viewer.worker.LatestWorker` and reports its progress in the panel's progress bar and in a
-notification of the browser that asked.
+notification of the browser that asked. The frames are kept in memory until encoded (512^2 x 60: 47 MB; the
+panel's largest, 1024^2 x 240: 755 MB).
 """
 
 from __future__ import annotations
 
 import os
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -233,10 +233,8 @@ class TurntableExporter:
         self.cache_resolution = int(cache_resolution)
         self.last_path: Path | None = None
         self.last_seconds: float | None = None
-        self._lock = threading.Lock()
         self._worker: LatestWorker[TurntableRequest] = LatestWorker(self._export, on_error=self._failed,
                                                                     name="turntable")
-        self._notes: dict[int, Any] = {}
 
     def options_from_panel(self) -> TurntableOptions:
         p = self.panel

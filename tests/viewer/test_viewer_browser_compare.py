@@ -67,8 +67,13 @@ def test_compare_truth_and_turntable_in_the_page(viewer_checkpoint, sample_facto
             # Distance colouring of the data subject: the meshes are resent and the page changes.
             before = _view_pixels(page, tmp_path / "colour.png")
             app.panels.colour_mode.value = DISTANCE_MODE
-            page.wait_for_timeout(1500)
-            after = _view_pixels(page, tmp_path / "distance.png")
+            # Poll: the distances are computed on a worker and the GLB reloads (1.5 s was not always enough
+            # on the loaded 2-core machine).
+            for _ in range(40):
+                page.wait_for_timeout(500)
+                after = _view_pixels(page, tmp_path / "distance.png")
+                if np.abs(after - before).mean() > 1.0:
+                    break
             assert np.abs(after - before).mean() > 1.0, "the distance colouring did not reach the page"
             assert app.truth.wait_idle(120)
             assert "P2S" in app.truth.panel.metrics.content and "**A**" in app.truth.panel.metrics.content

@@ -54,6 +54,20 @@ def test_recon_writes_every_output_and_never_overwrites(inputs, tmp_path, capsys
     assert main(args + ["--overwrite"]) == 0
 
 
+def test_exact_takes_the_reference_paths(inputs, tmp_path):
+    """--exact: the exact back view and colours queried at every vertex (the twins the pin keeps); the same
+    geometry for the initial mesh, recorded in recon.json."""
+    runs = {}
+    for flag in ([], ["--exact"]):
+        out = tmp_path / ("exact" if flag else "default")
+        assert main([str(inputs["image"]), "--body", str(inputs["body"]), "--ckpt", str(inputs["ckpt"]),
+                     "--out", str(out), "--resolution", "32"] + flag) == 0
+        runs[bool(flag)] = (json.loads((out / "recon.json").read_text()),
+                            trimesh.load(out / "initial.ply", process=False))
+    assert runs[True][0]["settings"]["exact"] is True and runs[False][0]["settings"]["exact"] is False
+    assert np.allclose(runs[True][1].vertices, runs[False][1].vertices)
+
+
 def _write(path, array):
     cv2.imwrite(str(path), array)
     return path

@@ -69,6 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "unless the background is a clean backdrop; the colour model, unchecked, without the extra)")
     p.add_argument("--no-keypoints", action="store_true", help="do not use MediaPipe's keypoints in the body fit")
     p.add_argument("--obj", action="store_true", help="also write OBJ meshes")
+    p.add_argument("--exact", action="store_true", help="the reference paths: the back view rendered along whole "
+                   "rays and mesh colours queried at every vertex (slower; default: guided by the grids)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, ... (default cpu)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs in --out")
     return p
@@ -146,7 +148,8 @@ def _settings(args: argparse.Namespace, ckpt: Path) -> dict:
     return {"image": str(args.image), "mask": None if args.mask is None else str(args.mask),
             "body": None if args.body is None else str(args.body), "checkpoint": str(ckpt),
             "resolution": args.resolution, "threshold": args.threshold, "device": args.device,
-            "smpl_dir": None if args.smpl_dir is None else str(args.smpl_dir), "smpl_gender": args.smpl_gender}
+            "smpl_dir": None if args.smpl_dir is None else str(args.smpl_dir), "smpl_gender": args.smpl_gender,
+            "exact": bool(args.exact)}
 
 
 def _reconstruct(args: argparse.Namespace, ckpt: Path):
@@ -171,7 +174,9 @@ def _reconstruct(args: argparse.Namespace, ckpt: Path):
         options = ReconstructOptions(resolution=args.resolution, threshold=args.threshold,
                                      segmentation=args.segmentation,
                                      keypoints="off" if args.no_keypoints else "auto",
-                                     smpl_dir=args.smpl_dir, smpl_gender=args.smpl_gender)
+                                     smpl_dir=args.smpl_dir, smpl_gender=args.smpl_gender,
+                                     back_view="exact" if args.exact else "guided",
+                                     mesh_colours="query" if args.exact else "grid")
         return reconstructor.reconstruct(args.image, args.mask, args.body, options=options, progress=progress)
     except (InputError, ReconstructionError, CheckpointError, ValueError) as err:
         return str(err)

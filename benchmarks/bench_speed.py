@@ -128,7 +128,8 @@ def bench_paper(resolution: int, *, new_only: bool = False) -> None:
     from refu.fields import ImplicitField
     from refu.pipeline import Reconstructor, ReconstructOptions
     from refu.pipeline.body import posed_body
-    from refu.pipeline.stages import build_surfaces, initial_grid, reconstruction_meshes, refine_back, render_back
+    from refu.pipeline.stages import (MESH_KEYS, GridSettings, build_surfaces, initial_grid, reconstruction_meshes,
+                                      refine_back, render_back)
     from refu.refine.generator import RefineGenerator
 
     p = paper()
@@ -145,7 +146,7 @@ def bench_paper(resolution: int, *, new_only: bool = False) -> None:
         mask=(F.interpolate(d.inputs.mask[None], size=(S, S), mode="bilinear", align_corners=False)[0] > 0.5).float(),
         camera=d.inputs.camera.with_resolution(S))
     posed = posed_body(d.posed.mesh, p.body_resolution, params=d.posed.params)
-    band = (0.25, 0.75)
+    settings = GridSettings(resolution=resolution, record=MESH_KEYS)
 
     def run(mode: str) -> dict[str, float]:
         times, donors = {}, []
@@ -159,8 +160,7 @@ def bench_paper(resolution: int, *, new_only: bool = False) -> None:
         cond = stage("initial", lambda: initial_net.encode(inputs.image[None], posed.volume[None], [inputs.camera]))
         initial = Donor(initial_net.query_fn(cond), d.initial_field)
         donors.append(initial)
-        grid = stage("grid init.", lambda: initial_grid(initial, resolution=resolution, band=band)) \
-            if mode == "guided" else None
+        grid = stage("grid init.", lambda: initial_grid(initial, settings)) if mode == "guided" else None
         back = stage("back view", lambda: render_back(initial, inputs.camera, p.renderer, grid=grid))
         refined = stage("refine", lambda: refine_back(generator, inputs, back))
         fcond = stage("fusion", lambda: fusion_net.encode(inputs.image[None], posed.volume[None], [inputs.camera],
@@ -169,8 +169,8 @@ def bench_paper(resolution: int, *, new_only: bool = False) -> None:
         fusion = Donor(fusion_net.query_fn(fcond), d.fusion_field)
         donors.append(fusion)
         grids = {} if grid is None else {"initial": grid}
-        surfaces = stage("grids", lambda: build_surfaces(initial, fusion, inputs, back, refined,
-                                                         resolution=resolution, band=band, grids=grids))
+        surfaces = stage("grids", lambda: build_surfaces(initial, fusion, inputs, back, refined, grid=settings,
+                                                         grids=grids))
         stage("meshes", lambda: reconstruction_meshes(surfaces, 0.5))
         times["(donor)"] = -sum(x.donor_seconds for x in donors)
         print(f"  {mode}: {sum(x.points for x in donors):,} field queries")

@@ -26,7 +26,7 @@ from refu.extraction.grid import DEFAULT_BAND
 from refu.fields import FieldConfig, ImplicitField
 from refu.pipeline.body import checked_params, estimated_body, keypoints_for, posed_body
 from refu.pipeline.records import FramedInputs, PosedBody, Reconstruction, ReconstructionError
-from refu.pipeline.stages import (MESH_KEYS, build_surfaces, encode_fusion, encode_initial, frame_inputs,
+from refu.pipeline.stages import (MESH_KEYS, GridSettings, build_surfaces, encode_fusion, encode_initial, frame_inputs,
                                   initial_grid, reconstruction_meshes, refine_back, render_back)
 from refu.refine.generator import RefineConfig, RefineGenerator
 
@@ -203,9 +203,9 @@ class Reconstructor:
         clock.start("back view")
         # The exact band always holds the threshold, so any tau in (0, 1) is extracted from one grid pass.
         band = (min(options.band[0], options.threshold), max(options.band[1], options.threshold))
-        grids, record = {}, MESH_KEYS if options.mesh_colours == "grid" else ()
-        if options.back_view == "guided":
-            grids["initial"] = initial_grid(initial, resolution=options.resolution, band=band, record=record)
+        grid = GridSettings(resolution=options.resolution, band=band,
+                            record=MESH_KEYS if options.mesh_colours == "grid" else ())
+        grids = {"initial": initial_grid(initial, grid)} if options.back_view == "guided" else {}
         back = render_back(initial, inputs.camera, self.preset.renderer, grid=grids.get("initial"))
         clock.start("refine")
         refined = refine_back(self.generator, inputs, back) if self.generator is not None else None
@@ -218,9 +218,8 @@ class Reconstructor:
         elif refined is None:
             notes.append("fusion used the coarse back view (no refine stage in the checkpoint)")
         clock.start("meshes")
-        surfaces = build_surfaces(initial, fusion, inputs, back, refined, resolution=options.resolution,
-                                  band=band, remove_floaters=options.remove_floaters, progress=clock.fraction,
-                                  grids=grids, record=record)
+        surfaces = build_surfaces(initial, fusion, inputs, back, refined, grid=grid,
+                                  remove_floaters=options.remove_floaters, progress=clock.fraction, grids=grids)
         meshes = reconstruction_meshes(surfaces, options.threshold)
         notes += [f"the {name} mesh is empty at threshold {options.threshold}: the field never reaches it"
                   for name, mesh in meshes.items() if mesh.is_empty]

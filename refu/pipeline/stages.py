@@ -6,7 +6,7 @@ so any stage re-runs from kept results (inference only: those that run networks 
     frame_inputs    image, mask                        -> FramedInputs
     (body)          FramedInputs, body                 -> PosedBody
     encode_initial  FramedInputs, PosedBody            -> FieldQuery (initial)
-    initial_grid    FieldQuery (initial)               -> OccupancyGrid (guides the back view, kept by the surfaces)
+    initial_grid    FieldQuery (initial), GridSettings -> OccupancyGrid (guides the back view, kept by the surfaces)
     render_back     FieldQuery (initial), OccupancyGrid -> BackView
     refine_back     FramedInputs, BackView             -> RefinedBack
     encode_fusion   FramedInputs, PosedBody, BackView, RefinedBack | None -> FieldQuery (fusion)
@@ -15,7 +15,8 @@ so any stage re-runs from kept results (inference only: those that run networks 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -103,12 +104,24 @@ MESH_KEYS = ("rgb_composited", "gamma")
 from them (``ReconstructOptions(mesh_colours="grid")``)."""
 
 
+@dataclass(frozen=True)
+class GridSettings:
+    """How the reconstruction's occupancy grids are evaluated."""
+
+    resolution: int = 256
+    """Cells per side of the finest level."""
+    band: tuple[float, float] = DEFAULT_BAND
+    """Thresholds the grids serve exactly (re-extraction without a query)."""
+    record: tuple[str, ...] = ()
+    """Outputs recorded at the queried vertices (:data:`MESH_KEYS` to colour meshes from them)."""
+
+
 @torch.no_grad()
-def initial_grid(initial: FieldQuery, *, resolution: int, band: tuple[float, float],
-                 record: Sequence[str] = ()) -> OccupancyGrid:
+def initial_grid(initial: FieldQuery, settings: GridSettings = GridSettings()) -> OccupancyGrid:
     """The initial field's coarse-to-fine occupancy grid (built before the back view, which it guides, and
-    kept by the surfaces), recording ``record`` at the vertices it queries."""
-    return evaluate_coarse_to_fine(initial, resolution=resolution, band=band, record=record)
+    kept by the surfaces)."""
+    return evaluate_coarse_to_fine(initial, resolution=settings.resolution, band=settings.band,
+                                   record=settings.record)
 
 
 @torch.no_grad()
@@ -151,17 +164,17 @@ def encode_fusion(field: ImplicitField, inputs: FramedInputs, body: PosedBody, b
 
 @torch.no_grad()
 def build_surfaces(initial: FieldQuery, fusion: FieldQuery | None, inputs: FramedInputs, back: BackView,
-                   refined: RefinedBack | None, *, resolution: int = 256, band: tuple[float, float] = DEFAULT_BAND,
-                   remove_floaters: bool = False, progress: Callable[[float], None] | None = None,
-                   grids: Mapping[str, OccupancyGrid] | None = None, record: Sequence[str] = ()) -> Surfaces:
-    """Stage 7: the surfaces' owner: coarse-to-fine grids of both fields and ReFu's three mesh rules (the
-    refined mesh coloured from the source and the refined back view); ``grids`` already built (the initial
-    one, from :func:`initial_grid`) are kept, not rebuilt; ``record``: see :func:`initial_grid`."""
+                   refined: RefinedBack | None, *, grid: GridSettings = GridSettings(), remove_floaters: bool = False,
+                   progress: Callable[[float], None] | None = None,
+                   grids: Mapping[str, OccupancyGrid] | None = None) -> Surfaces:
+    """Stage 7: the surfaces' owner: coarse-to-fine grids of both fields (as ``grid`` says) and ReFu's three
+    mesh rules (the refined mesh coloured from the source and the refined back view); ``grids`` already built
+    (the initial one, from :func:`initial_grid`) are kept, not rebuilt."""
     fields = {"initial": initial} | ({"fusion": fusion} if fusion is not None else {})
     views = None if refined is None else [(inputs.image, inputs.camera), (refined.image, back.camera[0])]
     rules = reconstruction_rules(fusion=fusion is not None, views=views)
-    return Surfaces.build(fields, rules, resolution=resolution, band=band, remove_floaters=remove_floaters,
-                          progress=progress, grids=grids, record=record)
+    return Surfaces.build(fields, rules, resolution=grid.resolution, band=grid.band,
+                          remove_floaters=remove_floaters, progress=progress, grids=grids, record=grid.record)
 
 
 def reconstruction_meshes(surfaces: Surfaces, threshold: float) -> dict[str, ExtractedMesh]:

@@ -12,7 +12,7 @@ import torch
 from refu.body.model import BodyParams
 from refu.extraction.surfaces import Surfaces
 from refu.pipeline import FramedInputs, PosedBody, ReconstructOptions, Reconstructor
-from refu.pipeline.stages import (MESH_KEYS, build_surfaces, encode_fusion, encode_initial, frame_inputs, initial_grid,
+from refu.pipeline.stages import (MESH_KEYS, GridSettings, build_surfaces, encode_fusion, encode_initial, frame_inputs, initial_grid,
                                   reconstruction_meshes, refine_back, render_back)
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -71,14 +71,14 @@ def test_the_stages_by_hand_give_what_reconstruct_gives(run):
     assert torch.equal(body.volume, out.posed.volume)
     initial = encode_initial(rec.initial, inputs, body)
     band = (min(OPTIONS.band[0], OPTIONS.threshold), max(OPTIONS.band[1], OPTIONS.threshold))
-    grid = initial_grid(initial, resolution=OPTIONS.resolution, band=band, record=MESH_KEYS)
+    settings = GridSettings(resolution=OPTIONS.resolution, band=band, record=MESH_KEYS)
+    grid = initial_grid(initial, settings)
     back = render_back(initial, inputs.camera, rec.preset.renderer, grid=grid)
     assert torch.equal(back.warp, out.back_view.warp)
     refined = refine_back(rec.generator, inputs, back)
     assert torch.equal(refined.image, out.refined.image)
     fusion = encode_fusion(rec.fusion, inputs, body, back, refined)
-    surfaces = build_surfaces(initial, fusion, inputs, back, refined, resolution=OPTIONS.resolution,
-                              grids={"initial": grid}, record=MESH_KEYS)
+    surfaces = build_surfaces(initial, fusion, inputs, back, refined, grid=settings, grids={"initial": grid})
     same_meshes(reconstruction_meshes(surfaces, OPTIONS.threshold), out.meshes)
     # A later stage re-runs from the kept records of the earlier ones.
     assert torch.equal(refine_back(rec.generator, out.inputs, out.back_view).image, out.refined.image)

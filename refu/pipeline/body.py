@@ -1,19 +1,23 @@
-"""Stage 2, the body: from given parameters (refu's own or SMPL / SMPL-X), a posed mesh, or the checkpoint's
-estimator followed by body reference optimisation against the initial field and the mask (with MediaPipe's
-keypoints when the ``photo`` extra finds them), to a :class:`refu.pipeline.records.PosedBody`: the body
-posed by the body model it was given and voxelised into V_O once.
+"""Stage 2, the body: from given parameters (refu's own or SMPL / SMPL-X), a posed mesh, or an estimate followed
+by body reference optimisation against the initial field and the mask (with MediaPipe's keypoints when the
+``photo`` extra finds them), to a :class:`refu.pipeline.records.PosedBody`: the body posed by the body model it
+was given and voxelised into V_O once. The estimate starts from MediaPipe's 3D world landmarks when there are
+some (``refu.inputs.landmark_init``), from the checkpoint's estimator otherwise (:class:`BodyStageSettings`).
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 from refu.body.model import BodyMesh, BodyModel, BodyParams
 from refu.body.voxelize import voxelize
 from refu.fields import ImplicitField
+from refu.inputs.body_fit import BodyFitSettings, BodyFitWeights
 from refu.pipeline.records import FramedInputs, PosedBody, ReconstructionError
 from refu.pipeline.stages import encode_initial
 
@@ -63,30 +67,107 @@ def keypoints_for(inputs: FramedInputs, *, enabled: bool) -> tuple[KeypointTarge
                      f"body fit ({person.note})",)
 
 
-def estimated_body(estimator: BodyEstimator, model: BodyModel, initial: ImplicitField, inputs: FramedInputs, *,
-                   steps: int, resolution: int, keypoints: KeypointTargets | None = None) -> PosedBody:
-    """The estimator's two most likely facing directions, each refined by ``steps`` of body reference
-    optimisation against the initial field conditioned on that body and against the mask; the fit with the
-    lower energy wins (front/back confusion is the estimator's usual failure)."""
-    from refu.inputs.body_fit import optimise_body
+@dataclass(frozen=True)
+class BodyStageSettings:
+    """How :func:`estimated_body` starts and fits the body (defaults: measured by ``benchmarks/bench_body_init.py``)."""
 
-    dev = next(estimator.parameters()).device
-    candidates = estimator.predict_sectors(inputs.image.to(dev), inputs.mask.to(dev), body=model, k=2)[0]
+    start: Literal["landmarks", "estimator"] = "landmarks"
+    """``landmarks``: start from MediaPipe's 3D world landmarks when the keypoints carry them
+    (``refu.inputs.landmark_init``), the estimator's sectors otherwise; ``estimator``: always the estimator."""
+    sectors: int = 2
+    """The estimator's most likely facing directions fitted when it starts the body (lowest energy wins)."""
+    estimator_after_landmarks: int = 0
+    """Estimator sectors fitted too after a landmark start (0: the landmark start alone; on held-out renders the
+    landmark start always had the lower energy, so extra sectors only cost time)."""
+    landmark_steps: int = 20
+    """At most this many fit steps after a landmark start (it starts close: 50 steps fitted no better than 20)."""
+    fit: BodyFitSettings = BodyFitSettings(occupancy_vertices=500, coverage_pixels=300)
+    """Sampling and learning rate of body reference optimisation (500 occupancy vertices: one field query of
+    500 points per step instead of 2000)."""
+    weights: BodyFitWeights = BodyFitWeights()
+    """The fit's energy weights."""
+
+    def __post_init__(self) -> None:
+        if self.start not in ("landmarks", "estimator"):
+            raise ValueError(f"start must be 'landmarks' or 'estimator', got {self.start!r}")
+        if not 1 <= self.sectors or self.estimator_after_landmarks < 0 or self.landmark_steps < 0:
+            raise ValueError("sectors must be >= 1, estimator_after_landmarks and landmark_steps >= 0")
+
+
+LEGACY_BODY_STAGE = BodyStageSettings(start="estimator", sectors=2, fit=BodyFitSettings())
+"""The body stage before landmark starts (issue 15): two estimator sectors, 2000 occupancy vertices."""
+
+
+def estimated_body(estimator: BodyEstimator | None, model: BodyModel, initial: ImplicitField, inputs: FramedInputs, *,
+                   steps: int, resolution: int, keypoints: KeypointTargets | None = None,
+                   settings: BodyStageSettings = BodyStageSettings()) -> PosedBody:
+    """The body from MediaPipe's 3D landmarks (when ``keypoints`` carry them, ``refu.inputs.landmark_init``; with
+    the estimator's shape when there is an estimator) or, without them, the estimator's ``settings.sectors`` most
+    likely facing directions, each refined by ``steps`` (at most ``settings.landmark_steps`` after a landmark
+    start) of body reference optimisation against the initial field conditioned on that body, the mask and
+    ``keypoints``; the fit with the lower energy wins. A face turned towards the camera
+    (``refu.inputs.landmark_init.face_towards_camera``) never ends with a body facing more than 90 degrees
+    away: such a fit is turned back to 90 degrees about the vertical."""
+    from refu.inputs.body_fit import optimise_body
+    from refu.inputs.landmark_init import facing_camera, landmark_body
+
+    dev = inputs.image.device if estimator is None else next(estimator.parameters()).device
+    sectors = settings.sectors
+    landmark = None
+    guess = None
+    if estimator is not None:
+        guess = estimator.predict_sectors(inputs.image.to(dev), inputs.mask.to(dev), body=model,
+                                          k=max(sectors, settings.estimator_after_landmarks, 1))[0]
+    if settings.start == "landmarks" and keypoints is not None and keypoints.world is not None:
+        landmark = landmark_body(model, keypoints, inputs.camera, shape=None if guess is None else guess[0].shape)
+    if landmark is not None:
+        candidates = [("landmarks", 0, landmark[0])] + [("estimator", r, g) for r, g in enumerate(
+            (guess or [])[:settings.estimator_after_landmarks])]
+        keypoints = landmark[1].targets  # sides swapped back when the face said so
+    elif guess is not None:
+        candidates = [("estimator", r, g) for r, g in enumerate(guess[:sectors])]
+    else:
+        raise ReconstructionError("no body parameters: this checkpoint has no body estimator and MediaPipe gave no "
+                                  "3D landmarks to start a body from")
+    front = landmark is not None and landmark[1].face_visible
+    if landmark is not None:
+        steps = min(steps, settings.landmark_steps)
     if steps <= 0:
-        return posed_body(model.pose(candidates[0]), resolution, params=candidates[0], estimated=candidates[0],
-                          notes=("body: estimated, no body reference optimisation (body_fit_steps = 0)",))
+        source, rank, params = candidates[0]
+        return posed_body(model.pose(params), resolution, params=params, estimated=params,
+                          notes=(f"body: {_said(source, rank, landmark)}, no body reference optimisation "
+                                 "(body_fit_steps = 0)",))
     best = None
-    for rank, candidate in enumerate(candidates):
+    for source, rank, candidate in candidates:
         start = posed_body(model.pose(candidate), resolution, params=candidate)
         occupancy = encode_initial(initial, inputs, start)
         with torch.enable_grad():
             fit = optimise_body(model, candidate, occupancy=occupancy, mask=inputs.mask[0].to(dev),
-                                camera=inputs.camera, steps=steps, keypoints=keypoints)
+                                camera=inputs.camera, steps=steps, keypoints=keypoints, settings=settings.fit,
+                                weights=settings.weights)
         energy = float(fit.losses[fit.best_step]["total"])
         if best is None or energy < best[0]:
-            best = (energy, fit, rank)
-    energy, fit, rank = best
-    note = (f"body: estimated ({'most likely' if rank == 0 else 'second most likely'} facing direction), "
-            f"{steps} steps of body reference optimisation (energy {energy:.4g})")
-    return posed_body(model.pose(fit.after), resolution, params=fit.after, estimated=fit.before,
-                      keypoints=keypoints, notes=(note,))
+            best = (energy, fit, rank, source)
+    energy, fit, rank, source = best
+    after, turned = fit.after, ""
+    if front:
+        R = Rotation.from_rotvec(after.global_rotation).as_matrix()
+        R_front = facing_camera(R, inputs.camera)
+        if not np.allclose(R, R_front):
+            after = replace(after, global_rotation=tuple(float(a) for a in Rotation.from_matrix(R_front).as_rotvec()))
+            turned = "; the fit faced away from a face seen from the front and was turned back to 90 degrees"
+    note = (f"body: {_said(source, rank, landmark)}, {steps} steps of body reference optimisation "
+            f"(energy {energy:.4g}){turned}")
+    return posed_body(model.pose(after), resolution, params=after, estimated=fit.before, keypoints=keypoints,
+                      notes=(note,))
+
+
+def _said(source: str, rank: int, landmark) -> str:
+    """How the winning start was found, for the body note."""
+    if source == "landmarks":
+        lp = landmark[1]
+        return (f"estimated from MediaPipe's 3D landmarks (facing {lp.facing_deg:.0f} degrees"
+                f"{', face towards the camera' if lp.face_visible else ''}"
+                f"{', its left and right swapped back' if lp.swapped else ''})")
+    which = {0: "most likely", 1: "second most likely"}.get(rank, f"{rank + 1}th most likely")
+    return f"estimated ({which} facing direction of the estimator)"

@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{n} subject(s) of {args.data} x yaws {yaws}; MediaPipe {'installed' if mediapipe_available() else 'ABSENT'}"
           f"; {args.threads} thread(s); old: {args.steps_old} steps x 2 estimator sectors, 2000 occupancy vertices; "
           f"new: {args.steps_new} steps from the landmarks (+{args.after_landmarks} sectors), "
-          f"{new_settings.fit.occupancy_vertices} vertices")
+          f"{new_settings.occupancy_vertices} vertices")
     print(f"{'subject':>14} {'yaw':>4} {'facing':>6} {'det s':>5} " + " ".join(
         f"{name + ' cm':>7} {name + ' deg':>7} {name + ' s':>6}" for name, _, _ in paths) + "  new path's start")
     rows = []

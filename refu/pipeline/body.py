@@ -17,13 +17,12 @@ from scipy.spatial.transform import Rotation
 from refu.body.model import BodyMesh, BodyModel, BodyParams
 from refu.body.voxelize import voxelize
 from refu.fields import ImplicitField
-from refu.inputs.body_fit import BodyFitSettings, BodyFitWeights
 from refu.pipeline.records import FramedInputs, PosedBody, ReconstructionError
 from refu.pipeline.stages import encode_initial
 
 if TYPE_CHECKING:
     from refu.inputs.body_estimator import BodyEstimator
-    from refu.inputs.body_fit import KeypointTargets
+    from refu.inputs.body_fit import BodyFitWeights, KeypointTargets
 
 
 def posed_body(mesh: BodyMesh, resolution: int, *, params: BodyParams | None = None, **record: Any) -> PosedBody:
@@ -81,11 +80,15 @@ class BodyStageSettings:
     landmark start always had the lower energy, so extra sectors only cost time)."""
     landmark_steps: int = 20
     """At most this many fit steps after a landmark start (it starts close: 50 steps fitted no better than 20)."""
-    fit: BodyFitSettings = BodyFitSettings(occupancy_vertices=500, coverage_pixels=300)
-    """Sampling and learning rate of body reference optimisation (500 occupancy vertices: one field query of
-    500 points per step instead of 2000)."""
-    weights: BodyFitWeights = BodyFitWeights()
-    """The fit's energy weights."""
+    occupancy_vertices: int = 500
+    """Skin vertices the fit's occupancy terms query per step (``BodyFitSettings.occupancy_vertices``; 2000 before:
+    the field's forward and backward pass over them was a third of a step)."""
+    coverage_pixels: int = 300
+    """Mask pixels of the fit's coverage term (``BodyFitSettings.coverage_pixels``)."""
+    lr: float = 0.01
+    """The fit's learning rate (``BodyFitSettings.lr``)."""
+    weights: BodyFitWeights | None = None
+    """The fit's energy weights (None: ``BodyFitWeights()``)."""
 
     def __post_init__(self) -> None:
         if self.start not in ("landmarks", "estimator"):
@@ -94,7 +97,7 @@ class BodyStageSettings:
             raise ValueError("sectors must be >= 1, estimator_after_landmarks and landmark_steps >= 0")
 
 
-LEGACY_BODY_STAGE = BodyStageSettings(start="estimator", sectors=2, fit=BodyFitSettings())
+LEGACY_BODY_STAGE = BodyStageSettings(start="estimator", sectors=2, occupancy_vertices=2000, coverage_pixels=500)
 """The body stage before landmark starts (issue 15): two estimator sectors, 2000 occupancy vertices."""
 
 
@@ -108,7 +111,7 @@ def estimated_body(estimator: BodyEstimator | None, model: BodyModel, initial: I
     ``keypoints``; the fit with the lower energy wins. A face turned towards the camera
     (``refu.inputs.landmark_init.face_towards_camera``) never ends with a body facing more than 90 degrees
     away: such a fit is turned back to 90 degrees about the vertical."""
-    from refu.inputs.body_fit import optimise_body
+    from refu.inputs.body_fit import BodyFitSettings, BodyFitWeights, optimise_body
     from refu.inputs.landmark_init import facing_camera, landmark_body
 
     dev = inputs.image.device if estimator is None else next(estimator.parameters()).device
@@ -137,14 +140,16 @@ def estimated_body(estimator: BodyEstimator | None, model: BodyModel, initial: I
         return posed_body(model.pose(params), resolution, params=params, estimated=params,
                           notes=(f"body: {_said(source, rank, landmark)}, no body reference optimisation "
                                  "(body_fit_steps = 0)",))
+    fit_settings = BodyFitSettings(lr=settings.lr, occupancy_vertices=settings.occupancy_vertices,
+                                   coverage_pixels=settings.coverage_pixels)
     best = None
     for source, rank, candidate in candidates:
         start = posed_body(model.pose(candidate), resolution, params=candidate)
         occupancy = encode_initial(initial, inputs, start)
         with torch.enable_grad():
             fit = optimise_body(model, candidate, occupancy=occupancy, mask=inputs.mask[0].to(dev),
-                                camera=inputs.camera, steps=steps, keypoints=keypoints, settings=settings.fit,
-                                weights=settings.weights)
+                                camera=inputs.camera, steps=steps, keypoints=keypoints, settings=fit_settings,
+                                weights=settings.weights or BodyFitWeights())
         energy = float(fit.losses[fit.best_step]["total"])
         if best is None or energy < best[0]:
             best = (energy, fit, rank, source)

@@ -1,11 +1,12 @@
 """The body stage, old path and new side by side on held-out synthetic renders: the estimator's two facing sectors
 with 50 steps of body reference optimisation (``LEGACY_BODY_STAGE``) against MediaPipe's 3D landmarks as the start
-(``refu.inputs.landmark_init``) with a shorter fit (``BodyStageSettings()``): per-vertex body error (cm), facing
+(``refu.inputs.landmark_init``; a person whose face is not towards the camera from the estimator's sectors that
+agree with MediaPipe's facing) with a shorter fit (``BodyStageSettings()``): per-vertex body error (cm), facing
 error (degrees) and the stage's seconds.
 
     python benchmarks/bench_body_init.py --ckpt assets/demo.safetensors --data data/heldout_s1
                                          [--yaws 0,30,330,90,270,180] [--steps-old 50] [--steps-new 20]
-                                         [--after-landmarks 0] [--threads 1] [--subjects N]
+                                         [--after-landmarks 0] [--away estimator] [--threads 1] [--subjects N]
 
 Held-out data: ``refu-synth --out data/heldout_s1 --subjects 6 --seed 1 --test-fraction 1`` (seed 1: subjects the
 demo checkpoint never trained on). Every subject is rendered from every ``--yaws`` source yaw (the dataset's own
@@ -53,6 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--after-landmarks", type=int, default=0,
                    help="estimator sectors fitted after the landmark start too (new path)")
     p.add_argument("--no-old", action="store_true", help="measure the new path only")
+    p.add_argument("--away", choices=("landmarks", "estimator"), default="estimator",
+                   help="new path: what starts a person whose face is not towards the camera (BodyStageSettings.away)")
     p.add_argument("--estimator-path", action="store_true",
                    help="also the path without MediaPipe: the estimator's sectors with the new fit sampling "
                         "(--steps-old steps)")
@@ -73,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"{args.ckpt} has no body stage")
     body, preset = rec.body_model(), rec.preset
     yaws = [float(y) for y in args.yaws.split(",") if y.strip()]
-    new_settings = BodyStageSettings(estimator_after_landmarks=args.after_landmarks, landmark_steps=args.steps_new)
+    new_settings = BodyStageSettings(estimator_after_landmarks=args.after_landmarks, landmark_steps=args.steps_new,
+                                     away=args.away)
     paths = ([] if args.no_old else [("old", LEGACY_BODY_STAGE, args.steps_old)]) + [
         ("new", new_settings, args.steps_new)]
     if args.estimator_path:

@@ -78,6 +78,12 @@ class BodyStageSettings:
     estimator_after_landmarks: int = 0
     """Estimator sectors fitted too after a landmark start (0: the landmark start alone; on held-out renders the
     landmark start always had the lower energy, so extra sectors only cost time)."""
+    away: Literal["landmarks", "estimator"] = "estimator"
+    """A person whose face is not turned towards the camera (seen from behind or the side) starts from
+    ``landmarks``, or from the ``estimator``'s sectors that face within 90 degrees of the landmarks' facing
+    (the landmarks when none does). On held-out renders MediaPipe's facing stayed reliable from behind, its limbs
+    did not (15-50 degrees off): on 18 side and back views the estimator's agreeing sectors fitted to 13.8 cm,
+    the landmark start to 17.5 cm."""
     landmark_steps: int = 20
     """At most this many fit steps after a landmark start (it starts close: 50 steps fitted no better than 20)."""
     occupancy_vertices: int = 500
@@ -91,8 +97,9 @@ class BodyStageSettings:
     """The fit's energy weights (None: ``BodyFitWeights()``)."""
 
     def __post_init__(self) -> None:
-        if self.start not in ("landmarks", "estimator"):
-            raise ValueError(f"start must be 'landmarks' or 'estimator', got {self.start!r}")
+        for name in ("start", "away"):
+            if getattr(self, name) not in ("landmarks", "estimator"):
+                raise ValueError(f"{name} must be 'landmarks' or 'estimator', got {getattr(self, name)!r}")
         if not 1 <= self.sectors or self.estimator_after_landmarks < 0 or self.landmark_steps < 0:
             raise ValueError("sectors must be >= 1, estimator_after_landmarks and landmark_steps >= 0")
 
@@ -104,36 +111,22 @@ LEGACY_BODY_STAGE = BodyStageSettings(start="estimator", sectors=2, occupancy_ve
 def estimated_body(estimator: BodyEstimator | None, model: BodyModel, initial: ImplicitField, inputs: FramedInputs, *,
                    steps: int, resolution: int, keypoints: KeypointTargets | None = None,
                    settings: BodyStageSettings = BodyStageSettings()) -> PosedBody:
-    """The body from MediaPipe's 3D landmarks (when ``keypoints`` carry them, ``refu.inputs.landmark_init``; with
-    the estimator's shape when there is an estimator) or, without them, the estimator's ``settings.sectors`` most
-    likely facing directions, each refined by ``steps`` (at most ``settings.landmark_steps`` after a landmark
-    start) of body reference optimisation against the initial field conditioned on that body, the mask and
-    ``keypoints``; the fit with the lower energy wins. A face turned towards the camera
-    (``refu.inputs.landmark_init.face_towards_camera``) never ends with a body facing more than 90 degrees
-    away: such a fit is turned back to 90 degrees about the vertical."""
+    """The body from MediaPipe's 3D landmarks when ``keypoints`` carry them (``refu.inputs.landmark_init``, with
+    the estimator's shape when there is an estimator; a person whose face is not towards the camera from the
+    estimator's sectors that agree with the landmarks' facing, ``settings.away``) or, without them, from the
+    estimator's ``settings.sectors`` most likely facing directions; each start is refined by ``steps`` (at most
+    ``settings.landmark_steps`` when there are landmarks) of body reference optimisation against the initial field
+    conditioned on that body, the mask and ``keypoints``; the fit with the lower energy wins. A face turned towards
+    the camera (``refu.inputs.landmark_init.face_towards_camera``) never ends with a body facing more than 90
+    degrees away: such a fit is turned back to 90 degrees about the vertical."""
     from refu.inputs.body_fit import BodyFitSettings, BodyFitWeights, optimise_body
-    from refu.inputs.landmark_init import facing_camera, landmark_body
+    from refu.inputs.landmark_init import facing_camera
 
+    candidates, landmark = _starts(estimator, model, inputs, keypoints, settings)
     dev = inputs.image.device if estimator is None else next(estimator.parameters()).device
-    sectors = settings.sectors
-    landmark = None
-    guess = None
-    if estimator is not None:
-        guess = estimator.predict_sectors(inputs.image.to(dev), inputs.mask.to(dev), body=model,
-                                          k=max(sectors, settings.estimator_after_landmarks, 1))[0]
-    if settings.start == "landmarks" and keypoints is not None and keypoints.world is not None:
-        landmark = landmark_body(model, keypoints, inputs.camera, shape=None if guess is None else guess[0].shape)
+    front = landmark is not None and landmark.face_visible
     if landmark is not None:
-        candidates = [("landmarks", 0, landmark[0])] + [("estimator", r, g) for r, g in enumerate(
-            (guess or [])[:settings.estimator_after_landmarks])]
-        keypoints = landmark[1].targets  # sides swapped back when the face said so
-    elif guess is not None:
-        candidates = [("estimator", r, g) for r, g in enumerate(guess[:sectors])]
-    else:
-        raise ReconstructionError("no body parameters: this checkpoint has no body estimator and MediaPipe gave no "
-                                  "3D landmarks to start a body from")
-    front = landmark is not None and landmark[1].face_visible
-    if landmark is not None:
+        keypoints = landmark.targets  # sides swapped back when the face said so
         steps = min(steps, settings.landmark_steps)
     if steps <= 0:
         source, rank, params = candidates[0]
@@ -167,12 +160,54 @@ def estimated_body(estimator: BodyEstimator | None, model: BodyModel, initial: I
                       notes=(note,))
 
 
+def _starts(estimator: BodyEstimator | None, model: BodyModel, inputs: FramedInputs,
+            keypoints: KeypointTargets | None, settings: BodyStageSettings) -> tuple[list[tuple[str, int, BodyParams]],
+                                                                                      Any]:
+    """The starts of the body fit, ``(source, estimator rank, params)`` each, and the landmarks'
+    ``LandmarkPose`` (None without 3D landmarks); see :func:`estimated_body`."""
+    from refu.inputs.landmark_init import landmark_body
+
+    guess = None
+    if estimator is not None:
+        dev = next(estimator.parameters()).device
+        guess = estimator.predict_sectors(inputs.image.to(dev), inputs.mask.to(dev), body=model,
+                                          k=max(settings.sectors, settings.estimator_after_landmarks))[0]
+    landmark = None
+    if settings.start == "landmarks" and keypoints is not None and keypoints.world is not None:
+        landmark = landmark_body(model, keypoints, inputs.camera, shape=None if guess is None else guess[0].shape)
+    if landmark is None:
+        if guess is None:
+            raise ReconstructionError("no body parameters: this checkpoint has no body estimator and MediaPipe gave "
+                                      "no 3D landmarks to start a body from")
+        return [("estimator", r, g) for r, g in enumerate(guess[:settings.sectors])], None
+    params, found = landmark
+    if not found.face_visible and settings.away == "estimator" and guess is not None:
+        agree = [("estimator", r, g) for r, g in enumerate(guess[:settings.sectors])
+                 if _angle(_facing(g.global_rotation), found.facing_deg) <= 90.0]
+        if agree:
+            return agree, found
+    return [("landmarks", 0, params)] + [("estimator", r, g) for r, g in enumerate(
+        (guess or [])[:settings.estimator_after_landmarks])], found
+
+
+def _facing(rotvec) -> float:
+    """Yaw (degrees) of the forward axis of a body with global rotation ``rotvec``."""
+    R = Rotation.from_rotvec(rotvec).as_matrix()
+    return float(np.degrees(np.arctan2(R[0, 2], R[2, 2])))
+
+
+def _angle(a: float, b: float) -> float:
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
 def _said(source: str, rank: int, landmark) -> str:
     """How the winning start was found, for the body note."""
     if source == "landmarks":
-        lp = landmark[1]
+        lp = landmark
         return (f"estimated from MediaPipe's 3D landmarks (facing {lp.facing_deg:.0f} degrees"
                 f"{', face towards the camera' if lp.face_visible else ''}"
                 f"{', its left and right swapped back' if lp.swapped else ''})")
     which = {0: "most likely", 1: "second most likely"}.get(rank, f"{rank + 1}th most likely")
-    return f"estimated ({which} facing direction of the estimator)"
+    agreed = (f", agreeing with MediaPipe's facing of {landmark.facing_deg:.0f} degrees, face not towards the camera"
+              if landmark is not None else "")
+    return f"estimated ({which} facing direction of the estimator{agreed})"

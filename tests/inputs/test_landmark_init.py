@@ -3,6 +3,7 @@ yaws and pitches give back its facing and its limb directions; a face turned tow
 facing away, even when the detector swapped the sides; the body stage starts from the landmarks when they are there
 and from the estimator when MediaPipe is absent (``refu.pipeline.body.estimated_body``)."""
 
+import importlib.util
 import types
 from dataclasses import replace
 
@@ -197,3 +198,49 @@ def test_a_front_fit_is_turned_back_to_the_camera(anny_body, stage, monkeypatch)
                            steps=1, resolution=stage.preset.body_resolution)
     assert _wrapped(_yaw(Rotation.from_rotvec(posed.params.global_rotation).as_matrix()), 0.0) <= 90.0 + 1e-6
     assert "turned back" in posed.notes[0]
+
+
+@pytest.mark.skipif(importlib.util.find_spec("mediapipe") is None, reason="needs the photo extra (mediapipe)")
+@pytest.mark.parametrize("sample", ["heldout-subject_00000", "heldout-subject_00001", "heldout-subject_00002"])
+def test_mediapipe_world_axes_on_renders_of_known_bodies(anny_body, sample):
+    """MediaPipe itself on the bundled held-out renders (their true bodies known): the axes of its world landmarks
+    as ``PhotoPerson.world_landmarks_ours`` reads them give the true facing within 20 degrees, towards the camera."""
+    from pathlib import Path
+
+    import imageio.v3 as iio
+
+    from refu.body.model import BodyParams
+    from refu.inputs.framing import pixels_to_uv
+    from refu.inputs.photo import detect_person, keypoint_targets
+
+    folder = Path(__file__).resolve().parents[2] / "assets" / "samples" / sample
+    image = iio.imread(folder / "image.png")[..., :3]
+    truth = BodyParams.load(folder / "body.json")
+    camera = Camera(resolution=image.shape[0])
+    person = detect_person(image)
+    assert person is not None
+    targets = keypoint_targets(person, to_uv=lambda px: pixels_to_uv(px, image.shape[0]))
+    _, found = landmark_body(anny_body, targets, camera)
+    true_facing = _yaw(Rotation.from_rotvec(truth.global_rotation).as_matrix())
+    assert found.face_visible and not found.swapped
+    assert _wrapped(found.facing_deg, true_facing) < 20.0
+
+
+def test_a_person_seen_from_behind_starts_from_an_estimator_sector_that_agrees(anny_body, stage):
+    """No face towards the camera: the estimator's sectors facing within 90 degrees of MediaPipe's facing start
+    the fit (``away="estimator"``), the landmarks when none does or with ``away="landmarks"``."""
+    from refu.pipeline.body import BodyStageSettings, estimated_body
+
+    camera = stage.inputs.camera
+    back = _landmarks(anny_body, camera, yaw=180, face=False)
+    common = dict(steps=1, resolution=stage.preset.body_resolution, keypoints=back.targets)
+    posed = estimated_body(stage.estimator, anny_body, stage.field, stage.inputs, **common)
+    if "agreeing with MediaPipe's facing" in posed.notes[0]:
+        assert _wrapped(_yaw(Rotation.from_rotvec(posed.estimated.global_rotation).as_matrix()), 180.0) <= 90.0
+    else:
+        assert "MediaPipe's 3D landmarks" in posed.notes[0]
+    kept = estimated_body(stage.estimator, anny_body, stage.field, stage.inputs,
+                          settings=BodyStageSettings(away="landmarks"), **common)
+    assert "MediaPipe's 3D landmarks" in kept.notes[0]
+    with pytest.raises(ValueError, match="away"):
+        BodyStageSettings(away="never")

@@ -171,8 +171,16 @@ def test_the_body_stage_starts_from_landmarks_or_from_the_estimator(anny_body, s
                                     keypoints=stage.scene.targets, **common)
     assert "MediaPipe's 3D landmarks" in from_landmarks.notes[0] and "2 steps" in from_landmarks.notes[0]
     assert _wrapped(_yaw(Rotation.from_rotvec(from_landmarks.params.global_rotation).as_matrix()), 20.0) < 15.0
-    # MediaPipe absent (no keypoints): the estimator's sectors, as before.
-    from_estimator = estimated_body(stage.estimator, anny_body, stage.field, stage.inputs, keypoints=None, **common)
+    # MediaPipe absent: no keypoints for the fit, and the estimator's sectors start it, as before.
+    import refu.inputs.photo as photo
+    from refu.pipeline.body import keypoints_for
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(photo, "mediapipe_available", lambda: False)
+        keypoints, notes = keypoints_for(stage.inputs, enabled=True)
+    assert keypoints is None and notes == ()
+    from_estimator = estimated_body(stage.estimator, anny_body, stage.field, stage.inputs, keypoints=keypoints,
+                                    **common)
     assert from_estimator.notes[0].startswith("body: estimated (") and "3 steps" in from_estimator.notes[0]
     assert from_estimator.params is not None and from_estimator.volume.shape[1:] == (stage.preset.body_resolution,) * 3
     # Keypoints without 3D landmarks start from the estimator too.

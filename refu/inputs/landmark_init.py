@@ -34,11 +34,11 @@ import numpy as np
 import torch
 
 from refu.body.anny_backend import AnnyBody
-from refu.body.frames import R_world_anny, Normalisation
+from refu.body.frames import TARGET_HEIGHT, Normalisation, R_world_anny
 from refu.body.model import BodyParams
 from refu.body.rotations import frame_from_axes, matrix_to_rotvec, shortest_arc, yaw_of
 from refu.cameras import Camera
-from refu.inputs.body_fit import KeypointTargets, keypoint_regressor
+from refu.inputs.body_fit import KeypointTargets
 
 TORSO = ("left_shoulder", "right_shoulder", "left_hip", "right_hip")
 """Keypoints of the torso frame (all four are needed)."""
@@ -60,7 +60,7 @@ class LandmarkPose:
     global_rotation: np.ndarray
     """(3, 3) rotation of the body about its root (our axes)."""
     pose: dict[str, tuple[float, float, float]]
-    """Anny local-ref axis-angles (radians) of the limbs whose two landmarks were seen."""
+    """Anny local-ref axis-angles (radians) of the :data:`LIMBS` whose two landmarks were used."""
     facing_deg: float
     """Yaw of the body's forward axis (degrees, 0 = towards the camera at yaw 0, +-180 = away)."""
     face_visible: bool
@@ -212,16 +212,15 @@ def placement(body: AnnyBody, params: BodyParams, targets: KeypointTargets, came
     """The normalisation (scale, translation) of the metric body ``params`` into ``camera``'s world box that puts
     its keypoints' projections on ``targets.uv`` (weighted least squares over scale and the image-plane
     translation, Gauss-Newton through the camera's projection; depth: the body's box centre at z = 0)."""
-    names, W = keypoint_regressor(body)
-    index = [names.index(n) for n in targets.names]
     mesh = body.pose(params)  # metres (no normalisation yet)
+    index = [mesh.keypoint_names.index(n) for n in targets.names]
     K = torch.as_tensor(mesh.keypoints[index], dtype=torch.float64)
     lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
     centre = torch.as_tensor(0.5 * (lo + hi), dtype=torch.float64)
     w = torch.as_tensor(targets.weight, dtype=torch.float64)
     uv = torch.as_tensor(targets.uv, dtype=torch.float64)
-    # Start: the data's rule (1.8 units tall), centred; the keypoints then decide.
-    scale0 = 1.8 / max(float(hi[1] - lo[1]), 1e-3)
+    # Start: the data's rule (TARGET_HEIGHT units tall), centred; the keypoints then decide.
+    scale0 = TARGET_HEIGHT / max(float(hi[1] - lo[1]), 1e-3)
     x = torch.tensor([np.log(scale0), 0.0, 0.0], dtype=torch.float64)
 
     def residual(x: torch.Tensor) -> torch.Tensor:

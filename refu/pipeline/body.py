@@ -7,6 +7,8 @@ some (``refu.inputs.landmark_init``), from the checkpoint's estimator otherwise 
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -95,17 +97,27 @@ class BodyStageSettings:
     """The fit's learning rate (``BodyFitSettings.lr``)."""
     weights: BodyFitWeights | None = None
     """The fit's energy weights (None: ``BodyFitWeights()``)."""
+    threads: int | None = 1
+    """Torch threads while the body is fitted, restored after (None: as the caller set them). The fit's kernels
+    are small (a body of 13,718 vertices, 500 field queries a step): on the shared 2-core machine two threads
+    took 8-17 s for the stage that one thread ran in 1.4 s minutes later (OpenMP's waiting threads spin), and
+    on a quiet moment two threads saved ~10% of a fit. Torch's thread count is process-wide, so other torch work
+    of the process runs on one thread meanwhile."""
 
     def __post_init__(self) -> None:
         for name in ("start", "away"):
             if getattr(self, name) not in ("landmarks", "estimator"):
                 raise ValueError(f"{name} must be 'landmarks' or 'estimator', got {getattr(self, name)!r}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be None or >= 1, got {self.threads!r}")
         if not 1 <= self.sectors or self.estimator_after_landmarks < 0 or self.landmark_steps < 0:
             raise ValueError("sectors must be >= 1, estimator_after_landmarks and landmark_steps >= 0")
 
 
-LEGACY_BODY_STAGE = BodyStageSettings(start="estimator", sectors=2, occupancy_vertices=2000, coverage_pixels=500)
-"""The body stage before landmark starts (issue 15): two estimator sectors, 2000 occupancy vertices."""
+LEGACY_BODY_STAGE = BodyStageSettings(start="estimator", sectors=2, occupancy_vertices=2000, coverage_pixels=500,
+                                      threads=None)
+"""The body stage before landmark starts (issue 15): two estimator sectors, 2000 occupancy vertices, the caller's
+torch threads."""
 
 
 def estimated_body(estimator: BodyEstimator | None, model: BodyModel, initial: ImplicitField, inputs: FramedInputs, *,
@@ -118,7 +130,17 @@ def estimated_body(estimator: BodyEstimator | None, model: BodyModel, initial: I
     ``settings.landmark_steps`` when there are landmarks) of body reference optimisation against the initial field
     conditioned on that body, the mask and ``keypoints``; the fit with the lower energy wins. A face turned towards
     the camera (``refu.inputs.landmark_init.face_towards_camera``) never ends with a body facing more than 90
-    degrees away: such a fit is turned back to 90 degrees about the vertical."""
+    degrees away: such a fit is turned back to 90 degrees about the vertical. Runs on ``settings.threads`` torch
+    threads."""
+    with _torch_threads(settings.threads):
+        return _estimated_body(estimator, model, initial, inputs, steps=steps, resolution=resolution,
+                               keypoints=keypoints, settings=settings)
+
+
+def _estimated_body(estimator: BodyEstimator | None, model: BodyModel, initial: ImplicitField, inputs: FramedInputs,
+                    *, steps: int, resolution: int, keypoints: KeypointTargets | None,
+                    settings: BodyStageSettings) -> PosedBody:
+    """:func:`estimated_body` on the threads it set."""
     from refu.inputs.body_fit import BodyFitSettings, BodyFitWeights, optimise_body
     from refu.inputs.landmark_init import facing_camera
 
@@ -188,6 +210,18 @@ def _starts(estimator: BodyEstimator | None, model: BodyModel, inputs: FramedInp
             return agree, found
     return [("landmarks", 0, params)] + [("estimator", r, g) for r, g in enumerate(
         (guess or [])[:settings.estimator_after_landmarks])], found
+
+
+@contextmanager
+def _torch_threads(threads: int | None) -> Iterator[None]:
+    """Run the block with ``threads`` torch threads (None: unchanged), then restore the caller's count."""
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _facing(rotvec) -> float:

@@ -190,22 +190,28 @@ def test_the_body_stage_starts_from_landmarks_or_from_the_estimator(anny_body, s
 
 
 def test_a_front_fit_is_turned_back_to_the_camera(anny_body, stage, monkeypatch):
-    """Whatever the fit does, a face towards the camera ends with a body facing at most 90 degrees away."""
+    """Whatever the fit does, a face towards the camera ends with a body facing at most 90 degrees away; the fit runs
+    on one torch thread and the caller's thread count is restored."""
     import refu.inputs.body_fit as body_fit
     from refu.pipeline.body import estimated_body
 
     real = body_fit.optimise_body
+    threads_seen = []
 
     def turned_away(model, initial, **kwargs):
+        threads_seen.append(torch.get_num_threads())
         fit = real(model, initial, **kwargs)
         away = Rotation.from_euler("Y", 170, degrees=True) * Rotation.from_rotvec(fit.after.global_rotation)
         return replace(fit, after=replace(fit.after, global_rotation=tuple(away.as_rotvec())))
 
     monkeypatch.setattr(body_fit, "optimise_body", turned_away)
+    torch.set_num_threads(2)  # the fixture restores the count after the test
     posed = estimated_body(stage.estimator, anny_body, stage.field, stage.inputs, keypoints=stage.scene.targets,
                            steps=1, resolution=stage.preset.body_resolution)
     assert _wrapped(_yaw(Rotation.from_rotvec(posed.params.global_rotation).as_matrix()), 0.0) <= 90.0 + 1e-6
     assert "turned back" in posed.notes[0]
+    # The fit ran on one torch thread (BodyStageSettings.threads) and the caller's count came back.
+    assert threads_seen == [1] and torch.get_num_threads() == 2
 
 
 @pytest.mark.skipif(importlib.util.find_spec("mediapipe") is None, reason="needs the photo extra (mediapipe)")

@@ -1,15 +1,20 @@
-"""Stage 2, the body: from given parameters (refu's own or SMPL / SMPL-X), a posed mesh, or the checkpoint's
-estimator followed by body reference optimisation against the initial field and the mask (with MediaPipe's
-keypoints when the ``photo`` extra finds them), to a :class:`refu.pipeline.records.PosedBody`: the body
-posed by the body model it was given and voxelised into V_O once.
+"""Stage 2, the body: from given parameters (refu's own or SMPL / SMPL-X), a posed mesh, or an estimate followed
+by body reference optimisation against the initial field and the mask (with MediaPipe's keypoints when the
+``photo`` extra finds them), to a :class:`refu.pipeline.records.PosedBody`: the body posed by the body model it
+was given and voxelised into V_O once. The estimate starts from MediaPipe's 3D world landmarks when there are
+some (``refu.inputs.landmark_init``), from the checkpoint's estimator otherwise (:class:`BodyStageSettings`).
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 from refu.body.model import BodyMesh, BodyModel, BodyParams
 from refu.body.voxelize import voxelize
@@ -19,7 +24,7 @@ from refu.pipeline.stages import encode_initial
 
 if TYPE_CHECKING:
     from refu.inputs.body_estimator import BodyEstimator
-    from refu.inputs.body_fit import KeypointTargets
+    from refu.inputs.body_fit import BodyFitWeights, KeypointTargets
 
 
 def posed_body(mesh: BodyMesh, resolution: int, *, params: BodyParams | None = None, **record: Any) -> PosedBody:
@@ -63,30 +68,180 @@ def keypoints_for(inputs: FramedInputs, *, enabled: bool) -> tuple[KeypointTarge
                      f"body fit ({person.note})",)
 
 
-def estimated_body(estimator: BodyEstimator, model: BodyModel, initial: ImplicitField, inputs: FramedInputs, *,
-                   steps: int, resolution: int, keypoints: KeypointTargets | None = None) -> PosedBody:
-    """The estimator's two most likely facing directions, each refined by ``steps`` of body reference
-    optimisation against the initial field conditioned on that body and against the mask; the fit with the
-    lower energy wins (front/back confusion is the estimator's usual failure)."""
-    from refu.inputs.body_fit import optimise_body
+@dataclass(frozen=True)
+class BodyStageSettings:
+    """How :func:`estimated_body` starts and fits the body (defaults: measured by ``benchmarks/bench_body_init.py``)."""
 
-    dev = next(estimator.parameters()).device
-    candidates = estimator.predict_sectors(inputs.image.to(dev), inputs.mask.to(dev), body=model, k=2)[0]
+    start: Literal["landmarks", "estimator"] = "landmarks"
+    """``landmarks``: start from MediaPipe's 3D world landmarks when the keypoints carry them
+    (``refu.inputs.landmark_init``), the estimator's sectors otherwise; ``estimator``: always the estimator."""
+    sectors: int = 2
+    """The estimator's most likely facing directions fitted when it starts the body (lowest energy wins)."""
+    estimator_after_landmarks: int = 0
+    """Estimator sectors fitted too after a landmark start (0: the landmark start alone; on held-out renders the
+    landmark start always had the lower energy, so extra sectors only cost time)."""
+    away: Literal["landmarks", "estimator"] = "estimator"
+    """A person whose face is not turned towards the camera (seen from behind or the side) starts from
+    ``landmarks``, or from the ``estimator``'s sectors that face within 90 degrees of the landmarks' facing
+    (the landmarks when none does). On held-out renders MediaPipe's facing stayed reliable from behind, its limbs
+    did not (15-50 degrees off): on 18 side and back views the estimator's agreeing sectors fitted to 13.8 cm,
+    the landmark start to 17.5 cm."""
+    landmark_steps: int = 20
+    """At most this many fit steps after a landmark start (it starts close: 50 steps fitted no better than 20)."""
+    occupancy_vertices: int = 500
+    """Skin vertices the fit's occupancy terms query per step (``BodyFitSettings.occupancy_vertices``; 2000 before:
+    the field's forward and backward pass over them was a third of a step)."""
+    coverage_pixels: int = 300
+    """Mask pixels of the fit's coverage term (``BodyFitSettings.coverage_pixels``)."""
+    lr: float = 0.01
+    """The fit's learning rate (``BodyFitSettings.lr``)."""
+    weights: BodyFitWeights | None = None
+    """The fit's energy weights (None: ``BodyFitWeights()``)."""
+    threads: int | None = 1
+    """Torch threads while the body is fitted, restored after (None: as the caller set them). The fit's kernels
+    are small (a body of 13,718 vertices, 500 field queries a step): on the shared 2-core machine two threads
+    took 8-17 s for the stage that one thread ran in 1.4 s minutes later (OpenMP's waiting threads spin), and
+    on a quiet moment two threads saved ~10% of a fit. Torch's thread count is process-wide, so other torch work
+    of the process runs on one thread meanwhile."""
+
+    def __post_init__(self) -> None:
+        for name in ("start", "away"):
+            if getattr(self, name) not in ("landmarks", "estimator"):
+                raise ValueError(f"{name} must be 'landmarks' or 'estimator', got {getattr(self, name)!r}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be None or >= 1, got {self.threads!r}")
+        if not 1 <= self.sectors or self.estimator_after_landmarks < 0 or self.landmark_steps < 0:
+            raise ValueError("sectors must be >= 1, estimator_after_landmarks and landmark_steps >= 0")
+
+
+LEGACY_BODY_STAGE = BodyStageSettings(start="estimator", sectors=2, occupancy_vertices=2000, coverage_pixels=500,
+                                      threads=None)
+"""The body stage before landmark starts (issue 15): two estimator sectors, 2000 occupancy vertices, the caller's
+torch threads."""
+
+
+def estimated_body(estimator: BodyEstimator | None, model: BodyModel, initial: ImplicitField, inputs: FramedInputs, *,
+                   steps: int, resolution: int, keypoints: KeypointTargets | None = None,
+                   settings: BodyStageSettings = BodyStageSettings()) -> PosedBody:
+    """The body from MediaPipe's 3D landmarks when ``keypoints`` carry them (``refu.inputs.landmark_init``, with
+    the estimator's shape when there is an estimator; a person whose face is not towards the camera from the
+    estimator's sectors that agree with the landmarks' facing, ``settings.away``) or, without them, from the
+    estimator's ``settings.sectors`` most likely facing directions; each start is refined by ``steps`` (at most
+    ``settings.landmark_steps`` when there are landmarks) of body reference optimisation against the initial field
+    conditioned on that body, the mask and ``keypoints``; the fit with the lower energy wins. A face turned towards
+    the camera (``refu.inputs.landmark_init.face_towards_camera``) never ends with a body facing more than 90
+    degrees away: such a fit is turned back to 90 degrees about the vertical. Runs on ``settings.threads`` torch
+    threads."""
+    with _torch_threads(settings.threads):
+        return _estimated_body(estimator, model, initial, inputs, steps=steps, resolution=resolution,
+                               keypoints=keypoints, settings=settings)
+
+
+def _estimated_body(estimator: BodyEstimator | None, model: BodyModel, initial: ImplicitField, inputs: FramedInputs,
+                    *, steps: int, resolution: int, keypoints: KeypointTargets | None,
+                    settings: BodyStageSettings) -> PosedBody:
+    """:func:`estimated_body` on the threads it set."""
+    from refu.inputs.body_fit import BodyFitSettings, BodyFitWeights, optimise_body
+    from refu.inputs.landmark_init import facing_camera
+
+    candidates, landmark = _starts(estimator, model, inputs, keypoints, settings)
+    dev = inputs.image.device if estimator is None else next(estimator.parameters()).device
+    front = landmark is not None and landmark.face_visible
+    if landmark is not None:
+        keypoints = landmark.targets  # sides swapped back when the face said so
+        steps = min(steps, settings.landmark_steps)
     if steps <= 0:
-        return posed_body(model.pose(candidates[0]), resolution, params=candidates[0], estimated=candidates[0],
-                          notes=("body: estimated, no body reference optimisation (body_fit_steps = 0)",))
+        source, rank, params = candidates[0]
+        return posed_body(model.pose(params), resolution, params=params, estimated=params,
+                          notes=(f"body: {_said(source, rank, landmark)}, no body reference optimisation "
+                                 "(body_fit_steps = 0)",))
+    fit_settings = BodyFitSettings(lr=settings.lr, occupancy_vertices=settings.occupancy_vertices,
+                                   coverage_pixels=settings.coverage_pixels)
     best = None
-    for rank, candidate in enumerate(candidates):
+    for source, rank, candidate in candidates:
         start = posed_body(model.pose(candidate), resolution, params=candidate)
         occupancy = encode_initial(initial, inputs, start)
         with torch.enable_grad():
             fit = optimise_body(model, candidate, occupancy=occupancy, mask=inputs.mask[0].to(dev),
-                                camera=inputs.camera, steps=steps, keypoints=keypoints)
+                                camera=inputs.camera, steps=steps, keypoints=keypoints, settings=fit_settings,
+                                weights=settings.weights or BodyFitWeights())
         energy = float(fit.losses[fit.best_step]["total"])
         if best is None or energy < best[0]:
-            best = (energy, fit, rank)
-    energy, fit, rank = best
-    note = (f"body: estimated ({'most likely' if rank == 0 else 'second most likely'} facing direction), "
-            f"{steps} steps of body reference optimisation (energy {energy:.4g})")
-    return posed_body(model.pose(fit.after), resolution, params=fit.after, estimated=fit.before,
-                      keypoints=keypoints, notes=(note,))
+            best = (energy, fit, rank, source)
+    energy, fit, rank, source = best
+    after, turned = fit.after, ""
+    if front:
+        R = Rotation.from_rotvec(after.global_rotation).as_matrix()
+        R_front = facing_camera(R, inputs.camera)
+        if not np.allclose(R, R_front):
+            after = replace(after, global_rotation=tuple(float(a) for a in Rotation.from_matrix(R_front).as_rotvec()))
+            turned = "; the fit faced away from a face seen from the front and was turned back to 90 degrees"
+    note = (f"body: {_said(source, rank, landmark)}, {steps} steps of body reference optimisation "
+            f"(energy {energy:.4g}){turned}")
+    return posed_body(model.pose(after), resolution, params=after, estimated=fit.before, keypoints=keypoints,
+                      notes=(note,))
+
+
+def _starts(estimator: BodyEstimator | None, model: BodyModel, inputs: FramedInputs,
+            keypoints: KeypointTargets | None, settings: BodyStageSettings) -> tuple[list[tuple[str, int, BodyParams]],
+                                                                                      Any]:
+    """The starts of the body fit, ``(source, estimator rank, params)`` each, and the landmarks'
+    ``LandmarkPose`` (None without 3D landmarks); see :func:`estimated_body`."""
+    from refu.inputs.landmark_init import landmark_body
+
+    guess = None
+    if estimator is not None:
+        dev = next(estimator.parameters()).device
+        guess = estimator.predict_sectors(inputs.image.to(dev), inputs.mask.to(dev), body=model,
+                                          k=max(settings.sectors, settings.estimator_after_landmarks))[0]
+    landmark = None
+    if settings.start == "landmarks" and keypoints is not None and keypoints.world is not None:
+        landmark = landmark_body(model, keypoints, inputs.camera, shape=None if guess is None else guess[0].shape)
+    if landmark is None:
+        if guess is None:
+            raise ReconstructionError("no body parameters: this checkpoint has no body estimator and MediaPipe gave "
+                                      "no 3D landmarks to start a body from")
+        return [("estimator", r, g) for r, g in enumerate(guess[:settings.sectors])], None
+    params, found = landmark
+    if not found.face_visible and settings.away == "estimator" and guess is not None:
+        agree = [("estimator", r, g) for r, g in enumerate(guess[:settings.sectors])
+                 if _angle(_facing(g.global_rotation), found.facing_deg) <= 90.0]
+        if agree:
+            return agree, found
+    return [("landmarks", 0, params)] + [("estimator", r, g) for r, g in enumerate(
+        (guess or [])[:settings.estimator_after_landmarks])], found
+
+
+@contextmanager
+def _torch_threads(threads: int | None) -> Iterator[None]:
+    """Run the block with ``threads`` torch threads (None: unchanged), then restore the caller's count."""
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _facing(rotvec) -> float:
+    """Yaw (degrees) of the forward axis of a body with global rotation ``rotvec``."""
+    R = Rotation.from_rotvec(rotvec).as_matrix()
+    return float(np.degrees(np.arctan2(R[0, 2], R[2, 2])))
+
+
+def _angle(a: float, b: float) -> float:
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
+def _said(source: str, rank: int, landmark) -> str:
+    """How the winning start was found, for the body note."""
+    if source == "landmarks":
+        lp = landmark
+        return (f"estimated from MediaPipe's 3D landmarks (facing {lp.facing_deg:.0f} degrees"
+                f"{', face towards the camera' if lp.face_visible else ''}"
+                f"{', its left and right swapped back' if lp.swapped else ''})")
+    which = {0: "most likely", 1: "second most likely"}.get(rank, f"{rank + 1}th most likely")
+    agreed = (f", agreeing with MediaPipe's facing of {landmark.facing_deg:.0f} degrees, face not towards the camera"
+              if landmark is not None else "")
+    return f"estimated ({which} facing direction of the estimator{agreed})"

@@ -243,11 +243,12 @@ class Reconstructor:
         if body is not None:
             params = checked_params(body, self.body_model())
             return posed_body(self.body_model().pose(params), resolution, params=params)
-        if self.estimator is None:
+        # MediaPipe's landmarks start the body (and join its fit) even without fit steps or an estimator.
+        keypoints, said = keypoints_for(inputs, enabled=options.keypoints != "off")
+        if self.estimator is None and (keypoints is None or keypoints.world is None):
             raise ReconstructionError("no body parameters: pass body= (a refu.body/1 JSON file); this checkpoint "
-                                      "has no body estimator (train one with refu-train body)")
-        keypoints, said = (keypoints_for(inputs, enabled=options.keypoints != "off") if options.body_fit_steps > 0
-                           else (None, ()))
+                                      "has no body estimator (train one with refu-train body) and MediaPipe gave no "
+                                      "3D landmarks to start a body from")
         posed = estimated_body(self.estimator, self.body_model(), self.initial, inputs, steps=options.body_fit_steps,
                                resolution=resolution, keypoints=keypoints)
         return replace(posed, notes=said + posed.notes)

@@ -78,8 +78,9 @@ def test_bad_inputs_are_clear_errors_and_cancel_stops(checkpoints):
         rec.reconstruct(torch.full_like(s.image, float("nan")), s.mask, checkpoints["body"], options=OPTIONS)
     with pytest.raises(ReconstructionError, match=r"\(3, 64, 64\)"):
         rec.reconstruct(s.image[:, :32], s.mask, checkpoints["body"], options=OPTIONS)
+    # No body, no estimator and no landmarks (keypoints off; with them MediaPipe's 3D landmarks start a body).
     with pytest.raises(ReconstructionError, match="body"):
-        rec.reconstruct(s.image, s.mask, None, options=OPTIONS)
+        rec.reconstruct(s.image, s.mask, None, options=dataclasses.replace(OPTIONS, keypoints="off"))
     with pytest.raises(Cancelled):
         rec.reconstruct(s.image, s.mask, checkpoints["body"], options=OPTIONS, cancel=lambda: True)
 
@@ -164,3 +165,36 @@ def test_a_partial_body_is_reconstructed_with_a_note(checkpoints, monkeypatch):
     partial = [n for n in out.notes if n.startswith("partial body:")]
     assert len(partial) == 1 and "knees or feet" in partial[0] and "initial" in out.meshes
     assert out.inputs.person is not None
+
+
+def test_mediapipe_landmarks_start_a_body_without_an_estimator_or_fit_steps(checkpoints, monkeypatch):
+    """The body stage asks for MediaPipe's keypoints whatever the fit steps; a checkpoint without a body
+    estimator then still reconstructs from the 3D landmarks, and says what to do when there are none."""
+    import types
+
+    import refu.pipeline.reconstructor as module
+    from refu.pipeline.body import posed_body
+
+    rec = Reconstructor.from_checkpoint(checkpoints["full"])
+    assert rec.estimator is None
+    s = checkpoints["sample"]
+    asked, used = [], []
+    landmarks = types.SimpleNamespace(world=np.zeros((12, 3)))
+
+    def fake_keypoints(inputs, *, enabled):
+        asked.append(enabled)
+        return (landmarks if asked[-1] else None), ()
+
+    def fake_estimated(estimator, model, initial, inputs, *, steps, resolution, keypoints):
+        used.append((estimator, steps, keypoints))
+        return posed_body(model.pose(checkpoints["body"]), resolution, params=checkpoints["body"])
+
+    monkeypatch.setattr(module, "keypoints_for", fake_keypoints)
+    monkeypatch.setattr(module, "estimated_body", fake_estimated)
+    for steps in (0, 3):
+        rec.pose(None, module.frame_inputs(s.image, s.mask, camera=rec.camera.with_resolution(rec.preset.image_size),
+                                           background=(1.0, 1.0, 1.0)), ReconstructOptions(body_fit_steps=steps))
+    assert asked == [True, True] and [(e, n, k) for e, n, k in used] == [(None, 0, landmarks), (None, 3, landmarks)]
+    with pytest.raises(ReconstructionError, match="no 3D landmarks"):
+        rec.pose(None, module.frame_inputs(s.image, s.mask, camera=rec.camera.with_resolution(rec.preset.image_size),
+                                           background=(1.0, 1.0, 1.0)), ReconstructOptions(keypoints="off"))

@@ -50,12 +50,20 @@ class OccupancyGuide:
     bounds: torch.Tensor | None
     """``(2, 3)`` world (x, y, z) min and max corners of the occupied cells; None when none is occupied."""
     alpha: torch.Tensor | None = None
-    """``(R' + 1,)^3`` the grid's alpha at its own (finer) vertices, or None: samples where its trilinear
-    interpolation is at or below ``eps`` are not queried (taken as empty)."""
+    """``(D, H, W)`` the grid's alpha at its own (finer) vertices over the box of vertices that starts at
+    ``alpha_start``, or None: samples where its trilinear interpolation is at or below ``eps`` are not
+    queried (taken as empty); outside the box it reads 0."""
+    alpha_start: tuple[int, int, int] = (0, 0, 0)
+    """First vertex (z, y, x) of ``alpha``'s box on the grid's lattice."""
+    alpha_resolution: int = 0
+    """Cells per axis of the grid's lattice (``alpha``'s vertex spacing is ``2 bound / alpha_resolution``)."""
     bound: float = 1.0
     """Half-size of the box the lattice spans (world units)."""
     eps: float = 0.01
     """The grid alpha above which a cell counts as occupied (and a sample is queried)."""
+    coarse: OccupancyGuide | None = None
+    """The same occupancy max-pooled to a lattice :data:`COARSE_FACTOR` times coarser (its own distance map):
+    rays far from the subject cross the box in a few long jumps there before the fine search."""
 
     def __post_init__(self) -> None:
         d = self.distance
@@ -63,15 +71,20 @@ class OccupancyGuide:
             raise ValueError(f"distance must be an (R, R, R) uint8 cell distance, got {d.dtype} {tuple(d.shape)}")
         if self.bounds is not None and tuple(self.bounds.shape) != (2, 3):
             raise ValueError(f"bounds must be (2, 3) or None, got {tuple(self.bounds.shape)}")
-        if self.alpha is not None and (self.alpha.ndim != 3 or len(set(self.alpha.shape)) != 1):
-            raise ValueError(f"alpha must be a cubic vertex volume (R'+1)^3, got {tuple(self.alpha.shape)}")
+        if self.alpha is not None and (self.alpha.ndim != 3 or min(self.alpha.shape) < 2 or self.alpha_resolution < 1):
+            raise ValueError(f"alpha must be a (D, H, W) vertex box (each side >= 2) with alpha_resolution >= 1, "
+                             f"got {tuple(self.alpha.shape)} and {self.alpha_resolution}")
 
     def grid_alpha(self, points: torch.Tensor) -> torch.Tensor:
         """The grid's trilinear alpha at world ``points (..., 3)`` -> ``(...)`` (zeros outside the box; ones
         everywhere when the guide holds no alpha, so every sample is queried)."""
         if self.alpha is None:
             return points.new_ones(points.shape[:-1])
-        grid = (points / self.bound).reshape(1, 1, 1, -1, 3).to(self.alpha.dtype)
+        # World -> the box's vertex coordinates (x, y, z) -> [-1, 1] across the box (align_corners=True).
+        index = (points.to(self.alpha.dtype) + self.bound) * (self.alpha_resolution / (2.0 * self.bound))
+        start = index.new_tensor(self.alpha_start[::-1])
+        size = index.new_tensor(self.alpha.shape[::-1]) - 1.0
+        grid = ((index - start) * (2.0 / size) - 1.0).reshape(1, 1, 1, -1, 3)
         out = F.grid_sample(self.alpha[None, None], grid, mode="bilinear", padding_mode="zeros", align_corners=True)
         return out.reshape(points.shape[:-1]).to(points.dtype)
 
@@ -108,7 +121,7 @@ def distance_and_bounds(cells: torch.Tensor, bound: float) -> tuple[torch.Tensor
 
 
 def guide_from_grid(grid, *, resolution: int = 128, eps: float = 0.01, dilate: int = 1) -> OccupancyGuide:
-    """The guide of an ``OccupancyGrid`` (only ``alpha``, ``resolution`` and ``bound`` are read): a cell of the
+    """The guide of an ``OccupancyGrid`` (``band_box``, ``volume``, ``resolution`` and ``bound`` are read): a cell of the
     ``resolution``^3 lattice is occupied when any grid vertex in or on it has alpha above ``eps``, then the
     occupied set is dilated by ``dilate`` cells (the grid interpolates alpha away from its band, so the
     faint outer shell of a surface may read slightly low there). The grid's resolution must be a multiple
@@ -119,14 +132,37 @@ def guide_from_grid(grid, *, resolution: int = 128, eps: float = 0.01, dilate: i
     if not 0 <= eps < 1 or int(dilate) != dilate or dilate < 0:
         raise ValueError(f"need eps in [0, 1) and an integer dilate >= 0, got {eps}, {dilate!r}")
     f = R // int(resolution)
-    alpha = grid.alpha.float()  # (R+1, R+1, R+1)
-    cells = F.max_pool3d(alpha[None, None], kernel_size=f + 1, stride=f)[0, 0] > eps  # (resolution,)^3
+    box = grid.band_box()
+    cells = torch.zeros((int(resolution),) * 3, dtype=torch.bool, device=grid.base.device)
+    if box is None:  # nothing reaches the band: an empty guide
+        distance, bounds = distance_and_bounds(cells, float(grid.bound))
+        return OccupancyGuide(distance=distance, bounds=bounds, bound=float(grid.bound), eps=float(eps))
+    # The box of the band's cells, grown by PAD_CELLS guide cells (a surface's faint outer shell lies just
+    # outside its band; beyond the box every grid value is below the band and, here, taken as empty), on guide
+    # cell boundaries so that each guide cell is pooled from whole.
+    lo = [max(0, (b // f - PAD_CELLS) * f) for b in box[0]]
+    hi = [min(R, -(-(b - 1) // f) * f + PAD_CELLS * f) + 1 for b in box[1]]
+    alpha = grid.volume(tuple(lo), tuple(hi))[0].float()  # (D, H, W) vertices lo .. hi - 1
+    part = F.max_pool3d(alpha[None, None], kernel_size=f + 1, stride=f)[0, 0] > eps
+    c0 = [a // f for a in lo]
+    cells[c0[0]:c0[0] + part.shape[0], c0[1]:c0[1] + part.shape[1], c0[2]:c0[2] + part.shape[2]] = part
     if dilate:
         cells = F.max_pool3d(cells[None, None].float(), kernel_size=2 * int(dilate) + 1, stride=1,
                              padding=int(dilate))[0, 0] > 0.5
     distance, bounds = distance_and_bounds(cells, float(grid.bound))
-    return OccupancyGuide(distance=distance, bounds=bounds, alpha=alpha.contiguous(), bound=float(grid.bound),
-                          eps=float(eps))
+    coarse = None
+    if resolution % COARSE_FACTOR == 0 and resolution // COARSE_FACTOR >= 2:
+        pooled = F.max_pool3d(cells[None, None].float(), kernel_size=COARSE_FACTOR)[0, 0] > 0.5
+        coarse = OccupancyGuide(*distance_and_bounds(pooled, float(grid.bound)), bound=float(grid.bound),
+                                eps=float(eps))
+    return OccupancyGuide(distance=distance, bounds=bounds, alpha=alpha.contiguous(), alpha_start=tuple(lo),
+                          alpha_resolution=R, bound=float(grid.bound), eps=float(eps), coarse=coarse)
+
+
+COARSE_FACTOR = 8
+"""Fine guide cells per coarse guide cell along each axis (128^3 -> 16^3)."""
+PAD_CELLS = 2
+"""Guide cells the band's box is grown by before the grid's values are read (see :func:`guide_from_grid`)."""
 
 
 def aabb_interval(o: torch.Tensor, d: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor
@@ -285,8 +321,12 @@ def render_rays_guided(query: PointQuery, guide: OccupancyGuide, origins: torch.
             near, far = aabb_interval(origins, directions, guide.bounds[0].to(origins), guide.bounds[1].to(origins))
             k, last = torch.ceil(near / step - 0.5), torch.floor(far / step - 0.5)
             active = ((far > near) & (last >= k)).nonzero()[:, 0]
-            rays = (active, origins[active], directions[active], k[active], last[active],
-                    origins.new_ones(active.numel()))
+            o, d, k, last = origins[active], directions[active], k[active], last[active]
+            if guide.coarse is not None:  # long jumps first: most rays of a view miss the subject
+                k = first_occupied(guide.coarse, o, d, k, last, step)
+                go = (k <= last).nonzero()[:, 0]
+                active, o, d, k, last = active[go], o[go], d[go], k[go], last[go]
+            rays = (active, o, d, k, last, origins.new_ones(active.numel()))
             while rays[0].numel():
                 rays = _march_segment(query, guide, rays, step, keys, sums)
                 keep = ((rays[5] >= early_stop) & (rays[3] <= rays[4])).nonzero()[:, 0]

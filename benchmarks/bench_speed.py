@@ -4,10 +4,11 @@
     python benchmarks/bench_speed.py --paper         # + the paper preset's networks (see below)
     python benchmarks/bench_speed.py --data DATA --split test   # + back-view PSNR against the true back view
 
-**Old** = ``ReconstructOptions(back_view="exact")``: the exact volume renderer over every footprint ray's box
-interval (the path before issue 20; its grids now use the same 8192-point query chunks). **New** = the
-default, ``back_view="guided"``: the initial field's grid first, then the back view queries the field only
-where the grid does not call the space empty (``refu.rendering.guided``). Each path runs twice, alternating;
+**Old** = ``ReconstructOptions(back_view="exact", mesh_colours="query")``: the exact volume renderer over
+every footprint ray's box interval and mesh colours queried at every vertex (the path before issue 20, but
+with its 8192-point query chunks, which cannot be switched off). **New** = the defaults: the initial field's
+grid first, then the back view queries the field only where the grid does not call the space empty
+(``refu.rendering.guided``), and the grids record the meshes' colours (``refu.extraction.recorded``). Each path runs twice, alternating;
 the second run of each is reported (the first warms allocations and the body model up).
 
 **Paper preset.** The paper-size networks have no trained weights here, and an untrained field has no
@@ -70,8 +71,9 @@ def bench_demo(resolution: int, data: Path | None, split: str) -> None:
     for _ in range(2):
         for mode in ("exact", "guided"):
             t0 = time.perf_counter()
-            out[mode] = rec.reconstruct(image, mask, body, options=ReconstructOptions(resolution=resolution,
-                                                                                       back_view=mode))
+            options = ReconstructOptions(resolution=resolution, back_view=mode,
+                                         mesh_colours="query" if mode == "exact" else "grid")
+            out[mode] = rec.reconstruct(image, mask, body, options=options)
             runs["old" if mode == "exact" else "new"] = dict(out[mode].timings)
             runs["old" if mode == "exact" else "new"]["(other)"] = (time.perf_counter() - t0
                                                                     - sum(out[mode].timings.values()))
@@ -146,7 +148,8 @@ def bench_paper(resolution: int, *, new_only: bool = False) -> None:
         mask=(F.interpolate(d.inputs.mask[None], size=(S, S), mode="bilinear", align_corners=False)[0] > 0.5).float(),
         camera=d.inputs.camera.with_resolution(S))
     posed = posed_body(d.posed.mesh, p.body_resolution, params=d.posed.params)
-    settings = GridSettings(resolution=resolution, record=MESH_KEYS)
+    settings = {"exact": GridSettings(resolution=resolution), "guided": GridSettings(resolution=resolution,
+                                                                                      record=MESH_KEYS)}
 
     def run(mode: str) -> dict[str, float]:
         times, donors = {}, []
@@ -160,7 +163,7 @@ def bench_paper(resolution: int, *, new_only: bool = False) -> None:
         cond = stage("initial", lambda: initial_net.encode(inputs.image[None], posed.volume[None], [inputs.camera]))
         initial = Donor(initial_net.query_fn(cond), d.initial_field)
         donors.append(initial)
-        grid = stage("grid init.", lambda: initial_grid(initial, settings)) if mode == "guided" else None
+        grid = stage("grid init.", lambda: initial_grid(initial, settings[mode])) if mode == "guided" else None
         back = stage("back view", lambda: render_back(initial, inputs.camera, p.renderer, grid=grid))
         refined = stage("refine", lambda: refine_back(generator, inputs, back))
         fcond = stage("fusion", lambda: fusion_net.encode(inputs.image[None], posed.volume[None], [inputs.camera],
@@ -169,8 +172,8 @@ def bench_paper(resolution: int, *, new_only: bool = False) -> None:
         fusion = Donor(fusion_net.query_fn(fcond), d.fusion_field)
         donors.append(fusion)
         grids = {} if grid is None else {"initial": grid}
-        surfaces = stage("grids", lambda: build_surfaces(initial, fusion, inputs, back, refined, grid=settings,
-                                                         grids=grids))
+        surfaces = stage("grids", lambda: build_surfaces(initial, fusion, inputs, back, refined,
+                                                         grid=settings[mode], grids=grids))
         stage("meshes", lambda: reconstruction_meshes(surfaces, 0.5))
         times["(donor)"] = -sum(x.donor_seconds for x in donors)
         print(f"  {mode}: {sum(x.points for x in donors):,} field queries")

@@ -90,11 +90,15 @@ class GuidedRenderer:
     """The field's own answers composited near its surface only (``refu.rendering.guided``): the still
     frame's renderer once the reconstruction has the field's occupancy grid. Its guide is built from the
     grid on the first frame (~0.3-0.7 s, once per field; a lock makes concurrent first frames build it once)
-    and kept; the sample spacing is one voxel of a 256^3 grid, finer than the exact renderer's."""
+    and kept; the sample spacing is two voxels of a 256^3 grid, about the exact renderer's near the surface
+    (one voxel cost 1.5-3x the time for no visible change)."""
 
     name = "guided"
+    chunk_rays = 16384
+    """Rays per call: its per-call cost (the guide's jumps) wants large chunks; ~0.2-0.4 s each here, so a newer
+    camera still interrupts a frame quickly."""
 
-    def __init__(self, query: Any, grid: Any, config: VolumeRendererConfig, *, n_samples: int = 256) -> None:
+    def __init__(self, query: Any, grid: Any, config: VolumeRendererConfig, *, n_samples: int = 128) -> None:
         """``query``: the field (``FieldQuery``); ``grid``: its ``OccupancyGrid``; ``config``: background and
         background keys as the exact renderer's."""
         self.query, self.grid, self.config, self.n_samples = query, grid, config, int(n_samples)
@@ -142,17 +146,19 @@ class Frame:
 
 
 @torch.no_grad()
-def render_frame(renderer: RayRenderer, rays: ViewRays, *, mode: RenderMode, chunk_rays: int = 2048,
+def render_frame(renderer: RayRenderer, rays: ViewRays, *, mode: RenderMode, chunk_rays: int | None = None,
                  background: Sequence[float] = (1.0, 1.0, 1.0), should_stop: Callable[[], bool] | None = None,
                  depth_range: tuple[float, float] | None = None) -> Frame:
     """Render ``rays`` in ``mode``; raises :class:`Interrupted` when ``should_stop()`` turns True between
-    chunks. Rays that miss the box [-1, 1]^3 are not rendered (they show ``background``).
+    chunks of ``chunk_rays`` rays (default: the renderer's ``chunk_rays``, else 2048). Rays that miss the box
+    [-1, 1]^3 are not rendered (they show ``background``).
 
     ``depth_range``: camera-frame z mapped to the ends of the depth colour map (default: where the rays
     meet the box)."""
     if mode not in _KEYS:
         raise ValueError(f"mode must be one of {sorted(_KEYS)}, got {mode!r}")
     t0 = time.perf_counter()
+    chunk_rays = int(chunk_rays or getattr(renderer, "chunk_rays", 2048))
     H, W = rays.shape
     o = torch.as_tensor(rays.origins.reshape(-1, 3), dtype=torch.float32)
     d = torch.as_tensor(rays.directions.reshape(-1, 3), dtype=torch.float32)

@@ -179,7 +179,7 @@ def _estimated_body(estimator: BodyEstimator | None, model: BodyModel, initial: 
     note = (f"body: {_said(source, rank, landmark)}, {steps} steps of body reference optimisation "
             f"(energy {energy:.4g}){turned}")
     return posed_body(model.pose(after), resolution, params=after, estimated=fit.before, keypoints=keypoints,
-                      notes=(note,))
+                      notes=(note,), fit_energy=fit.losses[fit.best_step])
 
 
 def _starts(estimator: BodyEstimator | None, model: BodyModel, inputs: FramedInputs,

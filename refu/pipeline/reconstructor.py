@@ -50,6 +50,9 @@ class ReconstructOptions:
     """Thresholds the kept grids re-extract without new queries (widened to hold ``threshold``)."""
     body_fit_steps: int = 50
     """Steps of body reference optimisation after the estimator (0 = none)."""
+    refit_body: bool = False
+    """Also run ``body_fit_steps`` of body reference optimisation from a given refu body (``BodyParams`` or
+    ``refu.body/1`` JSON), as from an estimate: the viewer's hand-corrected body as the fit's start."""
     remove_floaters: bool = False
     """Drop small disconnected components of the meshes (off: artefacts stay visible)."""
     segmentation: Literal["auto", "mediapipe", "colour"] = "auto"
@@ -242,6 +245,8 @@ class Reconstructor:
             return posed_body(model.pose(params), resolution, params=params, notes=tuple(said))
         if body is not None:
             params = checked_params(body, self.body_model())
+            if options.refit_body and options.body_fit_steps > 0:
+                return self._refit(params, inputs, options)
             return posed_body(self.body_model().pose(params), resolution, params=params)
         # MediaPipe's landmarks start the body (and join its fit) even without fit steps or an estimator.
         keypoints, said = keypoints_for(inputs, enabled=options.keypoints != "off")
@@ -252,6 +257,22 @@ class Reconstructor:
         posed = estimated_body(self.estimator, self.body_model(), self.initial, inputs, steps=options.body_fit_steps,
                                resolution=resolution, keypoints=keypoints)
         return replace(posed, notes=said + posed.notes)
+
+    def _refit(self, params: BodyParams, inputs: FramedInputs, options: ReconstructOptions) -> PosedBody:
+        """``params`` refined by body reference optimisation against the initial field conditioned on it and
+        the mask (and MediaPipe's keypoints, as for an estimate); ``estimated`` keeps ``params``."""
+        from refu.inputs.body_fit import optimise_body
+
+        model, resolution, steps = self.body_model(), self.preset.body_resolution, options.body_fit_steps
+        keypoints, said = keypoints_for(inputs, enabled=options.keypoints != "off")
+        occupancy = encode_initial(self.initial, inputs, posed_body(model.pose(params), resolution, params=params))
+        with torch.enable_grad():
+            fit = optimise_body(model, params, occupancy=occupancy, mask=inputs.mask[0].to(self.device),
+                                camera=inputs.camera, steps=steps, keypoints=keypoints)
+        energy = fit.losses[fit.best_step]
+        note = f"body: given, then {steps} steps of body reference optimisation from it (energy {energy['total']:.4g})"
+        return posed_body(model.pose(fit.after), resolution, params=fit.after, estimated=params, keypoints=keypoints,
+                          notes=(*said, note), fit_energy=energy)
 
 
 def _stage_config(cls, checkpoint: Checkpoint, stage: str, default):

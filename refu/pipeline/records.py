@@ -75,11 +75,20 @@ class PosedBody:
     volume: torch.Tensor
     """(1, D, D, D) V_O of ``mesh``."""
     estimated: BodyParams | None = None
-    """The estimator's body before optimisation (None when the body was given)."""
+    """The body before optimisation: the estimator's, or the given one when ``ReconstructOptions.refit_body``
+    fitted from it (None when no fit started from an estimate or a refit)."""
     keypoints: KeypointTargets | None = None
     """MediaPipe's keypoints (framed source view) the body fit used, or None."""
     notes: tuple[str, ...] = ()
     """What the body stage did that a user should know (estimate, fit, SMPL model)."""
+    fit_energy: Mapping[str, float] | None = None
+    """The body fit's energy terms (unweighted, named as in ``refu.inputs.body_fit``) and their weighted
+    ``total`` at the step it kept; None when no fit ran."""
+
+    def __post_init__(self) -> None:
+        if self.fit_energy is not None:  # read-only: the record is shared by threads (the viewer)
+            object.__setattr__(self, "fit_energy", MappingProxyType({str(k): float(v)
+                                                                      for k, v in self.fit_energy.items()}))
 
 
 @dataclass(frozen=True, eq=False)

@@ -42,6 +42,7 @@ class BodyPanel:
 
         self.app, self.history, self.overlay_size = app, EditHistory(keep=keep), overlay_size
         self.base_name = ""
+        self.landmarks = None  # MediaPipe's keypoints of the image on screen: they stay while its body is edited
         self._edited_handle = None
         gui = app.server.gui
         with gui.add_folder("Body fit", expand_by_default=False):
@@ -144,14 +145,16 @@ class BodyPanel:
         """A reconstruction is on screen (``current``, made by ``job``): record it in the history (a fresh one
         starts it again, a re-run goes on top, an undo's keeps its reconstruction) and show its fit."""
         request, rec = job.sample.image, current.rec
-        if isinstance(request, BodyRerun) and request.kind == "edit" and rec.posed.params is not None:
-            self.history.push(rec.posed.params, rec, request.label)
-        elif isinstance(request, BodyRerun):
-            self.history.restored(job.sample.body, rec)
-        else:
-            self.base_name = current.name
+        if not isinstance(request, BodyRerun):
+            self.base_name, self.landmarks = current.name, None
             fitted = rec.posed.estimated is not None
             self.history.start(rec.posed.params, rec, "estimated and fitted" if fitted else "given")
+        elif request.kind == "edit" and rec.posed.params is not None:
+            self.history.push(rec.posed.params, rec, request.label)
+        else:
+            self.history.restored(job.sample.body, rec)
+        if rec.posed.keypoints is not None:  # a re-run without a fit detects none: the image's stay on screen
+            self.landmarks = rec.posed.keypoints
         editable = self.history.draft is not None
         for control in (self.yaw, self.joint, *self.angles, *self.shape.values(), self.rerun, self.discard,
                         self.save):
@@ -190,7 +193,7 @@ class BodyPanel:
             edited = self.app.reconstructor.body_model().pose(draft)
         rec = cur.rec
         picture = fit_overlay(image_hwc(rec.inputs.image), rec.inputs.camera, used=rec.posed.mesh,
-                              estimated=cur.body_estimated, edited=edited, landmarks=rec.posed.keypoints,
+                              estimated=cur.body_estimated, edited=edited, landmarks=self.landmarks,
                               size=self.overlay_size)
         scene = self.app.server.scene
         with self.app.server.atomic():

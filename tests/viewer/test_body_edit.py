@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 import trimesh
 
 from refu.body.model import BodyMesh, BodyParams
@@ -282,4 +281,12 @@ def test_a_re_fit_starts_from_the_edited_body(app, body):
     assert rec.posed.fit_energy is not None and rec.posed.fit_energy["total"] >= 0
     assert "| inside |" in p.energy.content and "**total**" in p.energy.content
     assert p.history.top.params == rec.posed.params and p.history.draft == rec.posed.params
-    assert torch.equal(rec.inputs.image, p.history.steps[0].rec.inputs.image)
+    assert "inputs" not in rec.timings  # from the kept inputs
+
+    # The image's landmarks stay on the overlay after a re-run without a fit (which detects none).
+    if rec.posed.keypoints is not None:  # MediaPipe (the photo extra) found some
+        assert p.landmarks is rec.posed.keypoints
+        p.shape["age"].value = 0.3
+        job = p.submit_rerun()
+        assert app.jobs.wait(job, 300)
+        assert app.current.rec.posed.keypoints is None and p.landmarks is rec.posed.keypoints

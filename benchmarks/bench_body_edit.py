@@ -4,11 +4,12 @@ same run, and what one kept reconstruction (an undo step) holds in memory.
     python benchmarks/bench_body_edit.py [--ckpt assets/demo.safetensors] [--resolution 128] [--repeats 2]
 
 Reconstructs a bundled sample (image, mask, its body) once to warm up, then alternates ``repeats`` times: a
-full ``reconstruct`` from the files, and ``rerun(rec.inputs, edited body)`` (facing yaw +30 degrees, weight
-+0.2: what ``refu-view``'s "Re-run from body" runs). Prints each run's per-stage times, the medians, their
-ratio against the target (<= 5 s for the re-run at 128^3), the machine's load average (a shared machine's
-figures move with it), and the tensor and array bytes one reconstruction keeps (what an undo step that keeps
-its reconstruction costs).
+full ``reconstruct`` from the files with the body estimated and fitted (what a fit one wants to fix comes
+from), the same with the sample's body given, and ``rerun(rec.inputs, edited body)`` (facing yaw +30 degrees,
+weight +0.2: what ``refu-view``'s "Re-run from body" runs). Prints each run's per-stage times, the medians and
+the fastest runs, the re-run's ratio to each full reconstruction and the target (<= 5 s for the re-run at 128^3), the
+machine's load average (a shared machine's figures move with it), and the tensor and array bytes one
+reconstruction keeps (what an undo step that keeps its reconstruction costs).
 """
 
 from __future__ import annotations
@@ -69,8 +70,11 @@ def main() -> None:
                             min(1.0, body.shape.get("weight", 0.5) + 0.2))
     options = ReconstructOptions(resolution=args.resolution)
     first = rec.reconstruct(image, mask, body, options=options)  # warm-up: body model, allocations
-    full, rerun = [], []
+    estimated, full, rerun = [], [], []
     for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        out = rec.reconstruct(image, mask, None, options=options)
+        estimated.append((time.perf_counter() - t0, out.timings))
         t0 = time.perf_counter()
         out = rec.reconstruct(image, mask, body, options=options)
         full.append((time.perf_counter() - t0, out.timings))
@@ -80,14 +84,17 @@ def main() -> None:
     assert again.inputs is first.inputs and "inputs" not in again.timings
     print(f"checkpoint {args.ckpt.name} ({rec.preset.name} preset), {args.sample.name}, {args.resolution}^3 grids, "
           f"torch threads {torch.get_num_threads()}, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    for name, runs in (("full reconstruction", full), ("re-run from the edited body", rerun)):
-        for seconds, timings in runs:
+    runs = {"full, body estimated + fitted": estimated, "full, body given": full, "re-run from the edited body": rerun}
+    for name, timed in runs.items():
+        for seconds, timings in timed:
             stages = ", ".join(f"{k} {v:.2f}" for k, v in timings.items())
-            print(f"  {name:28s} {seconds:6.2f} s  ({stages})")
-    t_full = statistics.median(s for s, _ in full)
-    t_rerun = statistics.median(s for s, _ in rerun)
-    print(f"median: full {t_full:.2f} s, re-run {t_rerun:.2f} s, ratio {t_rerun / t_full:.2f} "
-          f"(target for the re-run: <= 5 s at 128^3)")
+            print(f"  {name:30s} {seconds:6.2f} s  ({stages})")
+    # The fastest run is the least disturbed by other work on a shared machine; the median is what one meets.
+    for what, pick in (("median", statistics.median), ("fastest", min)):
+        t_est, t_full, t_rerun = (pick(s for s, _ in timed) for timed in runs.values())
+        print(f"{what}: full (estimated) {t_est:.2f} s, full (given) {t_full:.2f} s, re-run {t_rerun:.2f} s; "
+              f"ratio re-run / full {t_rerun / t_est:.2f} (estimated), {t_rerun / t_full:.2f} (given); "
+              "target for the re-run: <= 5 s at 128^3")
     bare = kept_bytes(again)
     for name in again.surfaces.grids:  # what the viewer adds for its previews (ViewerConfig.cache_resolution)
         again.surfaces.build_cache(name, resolution=128)

@@ -219,11 +219,13 @@ class EditHistory:
             below = self._steps[-1].params if self._steps else params
             return f"edit {self._edits + 1}: {describe_change(below, params)}"
 
-    def push(self, params: BodyParams, rec: object, label: str) -> None:
-        """A re-run from an edited body landed: it goes on top and becomes the draft."""
+    def push(self, params: BodyParams, rec: object, label: str, *, submitted: BodyParams | None = None) -> None:
+        """A re-run from an edited body landed: it goes on top and becomes the draft, unless the draft was
+        edited again after the re-run was asked for (from ``submitted``): those edits stay."""
         with self._lock:
             self._steps.append(Step(params, rec, label))
-            self._draft = params
+            if submitted is None or self._draft == submitted:
+                self._draft = params
             self._edits += 1
             self._drop_old()
 

@@ -150,7 +150,7 @@ class BodyPanel:
             fitted = rec.posed.estimated is not None
             self.history.start(rec.posed.params, rec, "estimated and fitted" if fitted else "given")
         elif request.kind == "edit" and rec.posed.params is not None:
-            self.history.push(rec.posed.params, rec, request.label)
+            self.history.push(rec.posed.params, rec, request.label, submitted=job.sample.body)
         else:
             self.history.restored(job.sample.body, rec)
         if rec.posed.keypoints is not None:  # a re-run without a fit detects none: the image's stay on screen

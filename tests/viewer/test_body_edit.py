@@ -116,6 +116,14 @@ def test_the_history_pushes_undoes_and_drops_old_reconstructions(body):
     assert not h.restored(with_phenotype(body, "age", 0.9), "other")  # not the body on top: not recorded
     h.edit(lambda p: with_phenotype(p, "muscle", 0.1))
     assert h.reset_draft() == body and not h.dirty
+    # Edits made while a re-run computes stay in the draft when it lands; without them the draft follows it.
+    asked = h.edit(lambda p: with_phenotype(p, "muscle", 0.2))
+    later = h.edit(lambda p: with_phenotype(p, "age", 0.7))
+    fitted = with_phenotype(asked, "height", 0.4)  # what a re-fit made of it
+    h.push(fitted, "rec3", "edit 3: muscle", submitted=asked)
+    assert h.top.params == fitted and h.draft == later and h.dirty
+    h.push(with_phenotype(later, "height", 0.3), "rec4", "edit 4: age", submitted=later)
+    assert h.draft == h.top.params and not h.dirty
     h.start(None, "mesh rec", "given")
     assert h.draft is None and h.top is None
     with pytest.raises(ValueError):

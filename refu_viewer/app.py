@@ -8,7 +8,10 @@ a new one cancels the running one), threshold changes (``thresholds``: only the 
 extracted, from the kept grids), and each browser's live background (its
 :class:`refu_viewer.render_loop.RenderWorker`: a low-resolution preview while the camera moves, the exact
 full-resolution frame once it is still; a disconnected browser's worker is closed). A cache thread builds
-the cached volumes once per reconstruction.
+the cached volumes once per reconstruction. The B side of a comparison (``compare``, its ``--ckpt-b``
+reconstructions), the ground-truth metrics (``truth``), turntable exports (``turntable``) and the body fit's
+preview (``body``: posing an edited body, drawing the fit overlay) each run on their own LatestWorker too; B
+is a frozen ``Current`` record held by ``compare`` and swapped whole.
 
 The threading rule: the reconstruction on screen is one frozen :class:`refu_viewer.state.Current` record
 owned by ``state`` (:class:`refu_viewer.state.ViewerState`). No thread changes a record; a change makes a
@@ -38,15 +41,18 @@ from refu_viewer import access
 from refu_viewer.body_edit import reconstruct_or_rerun
 from refu_viewer.body_panel import BodyPanel
 from refu_viewer.camera import ViewCamera, named_view, view_rays
-from refu_viewer.frames import ExactRenderer, Frame, render_cached_frame, render_frame
+from refu_viewer.compare import CompareView, back_split_image, build_compare_panel, split_frame
+from refu_viewer.frames import Frame, render_cached_frame, render_frame, still_renderer
 from refu_viewer.memory import release_memory
 from refu_viewer.jobs import Job, ReconstructionJobs, describe_error
 from refu_viewer.panels import (Panels, build_panels, checkpoint_markdown, histogram_counts, occupancy_histogram,
                                 show_reconstruction)
 from refu_viewer.render_loop import Quality, RenderWorker
 from refu_viewer.samples import Sample, uploaded_sample
-from refu_viewer.scene import SceneView, Visibility, export_meshes, export_view
+from refu_viewer.scene import SceneView, Visibility, export_meshes, export_view, mesh_colours
 from refu_viewer.state import Current, ViewerState
+from refu_viewer.truth import DISTANCE_MODE, TruthView, build_truth_panel
+from refu_viewer.turntable import TurntableExporter, TurntableRequest, build_turntable_panel
 from refu_viewer.viser_patches import route_upload_acks
 from refu_viewer.worker import LatestWorker
 
@@ -95,9 +101,11 @@ class ViewerApp:
 
     def __init__(self, reconstructor: Reconstructor, *, samples: list[Sample] = (), host: str = "127.0.0.1",
                  port: int = 8080, config: ViewerConfig = ViewerConfig(), verbose: bool = False,
-                 require_token: bool | None = None, allowed_hosts: tuple[str, ...] = ()) -> None:
+                 require_token: bool | None = None, allowed_hosts: tuple[str, ...] = (),
+                 reconstructor_b: Reconstructor | None = None) -> None:
         """``require_token``: None asks for the access token only when ``host`` is not loopback;
-        ``allowed_hosts``: more names the browser may use for this machine (see :mod:`refu_viewer.access`)."""
+        ``allowed_hosts``: more names the browser may use for this machine (see :mod:`refu_viewer.access`);
+        ``reconstructor_b``: a second checkpoint's (``--ckpt-b``), which reconstructs each input again as B."""
         self.reconstructor = reconstructor
         self.config = config
         self.samples = {s.name: s for s in samples}
@@ -118,6 +126,16 @@ class ViewerApp:
                                            checkpoint_text=checkpoint_markdown(ckpt.describe(),
                                                                                reconstructor.missing_stages),
                                            resolutions=config.grid_resolutions, resolution=config.grid_resolution)
+        # Ground truth, A/B comparison and turntables (refu_viewer.truth, .compare, .turntable): own folders.
+        gui = self.server.gui
+        self.truth = TruthView(build_truth_panel(gui), on_error=lambda e: self.notify_error("Metrics failed",
+                                                                                              describe_error(e)))
+        self.compare = CompareView(build_compare_panel(gui, has_b_checkpoint=reconstructor_b is not None),
+                                   on_change=self._compare_changed, reconstructor_b=reconstructor_b,
+                                   attach_truth=self.truth.attach,
+                                   on_error=lambda e: self.notify_error("B failed", describe_error(e)))
+        self.turntable = TurntableExporter(build_turntable_panel(gui, mesh_names=MESH_NAMES),
+                                           cache_resolution=config.cache_resolution)
         self._lock = threading.RLock()  # the per-browser tables below
         self.state = ViewerState()
         self._showing = threading.RLock()  # a record swapped in and sent to the scene as one step (re-entrant:
@@ -213,8 +231,9 @@ class ViewerApp:
     def close(self) -> None:
         """Stop the jobs, the render workers and the server."""
         self.jobs.close()
+        for extra in (self.truth, self.compare, self.turntable, self.body):
+            extra.close()
         self.thresholds.close()
-        self.body.close()
         with self._lock:
             workers, self._workers = list(self._workers.values()), {}
         for w in workers:
@@ -238,11 +257,22 @@ class ViewerApp:
         for control in (p.live, p.live_field, p.live_mode):
             control.on_update(lambda _: self.refresh_views())
         p.warp_density.on_update(lambda _: self._redraw_warp_lines())
-        p.export_glb.on_click(lambda event: export_meshes(event.client, self.current, self._visibility(),
-                                                          p.colour_mode.value, "glb"))
+        p.export_glb.on_click(lambda event: export_meshes(event.client, *self._coloured(self.current),
+                                                          "glb"))
         p.export_ply.on_click(lambda event: export_meshes(event.client, self.current, self._visibility(),
                                                           p.colour_mode.value, "ply"))
         p.export_view.on_click(lambda event: export_view(event.client))
+        self._wire_compare_truth_turntable()
+
+    def _wire_compare_truth_turntable(self) -> None:
+        c, t = self.compare.panel, self.truth.panel
+        self.panels.back_split.on_update(lambda _: self._show_back_split())
+        c.pin.on_click(lambda _: self.pin_b())
+        c.clear.on_click(lambda _: self.compare.set_b(None))
+        c.mode.on_update(lambda _: self._compare_changed())
+        c.split.on_update(lambda _: self.refresh_views())
+        t.scale.on_update(lambda _: (self.truth.update_scale_bar(), self._recolour()))
+        self.turntable.panel.export.on_click(lambda event: self.export_turntable(event.client))
 
     def _submit_selected(self) -> None:
         name = self.panels.samples.value
@@ -300,23 +330,27 @@ class ViewerApp:
         if rec.posed.estimated is not None:
             body_estimated = self.reconstructor.body_model().pose(rec.posed.estimated)
         renderer = dataclasses.replace(self.reconstructor.preset.renderer, background=(1.0, 1.0, 1.0))
-        exact = {"initial": ExactRenderer(rec.initial_field, renderer)}
+        exact = {"initial": still_renderer(rec.initial_field, rec.surfaces.grids.get("initial"), renderer)}
         if rec.fusion_field is not None:
-            exact["fusion"] = ExactRenderer(rec.fusion_field, renderer)
+            exact["fusion"] = still_renderer(rec.fusion_field, rec.surfaces.grids.get("fusion"), renderer)
         grids = rec.surfaces.grids
         grid = grids.get("fusion", grids.get("initial"))
         counts = None if grid is None else histogram_counts(grid.alpha[grid.exact].cpu().numpy())
         current = Current(number=job.number, rec=rec, name=job.sample.name, meshes=rec.meshes, exact=exact,
                           histogram=counts, body_estimated=body_estimated)
+        self.truth.attach(rec.inputs, job.sample.truth)
         with self._showing:
             if not self.state.publish(current):
                 return  # a newer reconstruction is on screen already
             with self.server.atomic():
                 show_reconstruction(self.panels, rec, histogram=counts, has_estimated_body=body_estimated is not None,
                                     has_fusion="fusion" in exact)
-            self.scene.show_reconstruction(rec, body_estimated=body_estimated, mode=self.panels.colour_mode.value,
-                                           visibility=self._visibility(),
+            meshes, mode = self._scene_colours(rec.meshes, rec)
+            self.scene.show_reconstruction(dataclasses.replace(rec, meshes=meshes), body_estimated=body_estimated,
+                                           mode=mode, visibility=self._visibility(),
                                            warp_count=int(self.panels.warp_density.value))
+        self.compare.reconstruct_like(*self.body.plain_request(job, rec), number=job.number)
+        self._compare_changed(views=False)
         self.body.landed(job, current)
         if abs(float(self.panels.threshold.value) - rec.threshold) > 1e-6:
             self.thresholds.submit(float(self.panels.threshold.value))
@@ -354,6 +388,7 @@ class ViewerApp:
 
     def _visibility_changed(self) -> None:
         self.scene.set_visibility(self._visibility())
+        self._show_b_meshes()
         cur = self.current
         if cur is not None and any(m.threshold != float(self.panels.threshold.value) for m in cur.meshes.values()):
             self.thresholds.submit(float(self.panels.threshold.value))
@@ -362,7 +397,8 @@ class ViewerApp:
         with self._showing:  # the meshes of the record on screen, not of one the threshold thread replaces
             cur = self.current
             if cur is not None:
-                self.scene.show_meshes(cur.meshes, self.panels.colour_mode.value, self._visibility())
+                self.scene.show_meshes(*self._scene_colours(cur.meshes, cur.rec), self._visibility())
+        self._show_b_meshes()
 
     def _apply_threshold(self, threshold: float) -> None:
         """Re-extract the shown meshes at ``threshold`` from the kept grids (hidden ones when shown later)."""
@@ -383,7 +419,8 @@ class ViewerApp:
             with self._showing:
                 if not self.state.swap(cur, cur.with_meshes(changed)):
                     return  # a newer reconstruction landed meanwhile: these meshes are of the old one
-                self.scene.show_meshes(changed, self.panels.colour_mode.value, vis)
+                self.scene.show_meshes(*self._scene_colours(changed, cur.rec), vis)
+                self._score_truth()
                 if "initial" in changed and vis.warp_lines:
                     self._redraw_warp_lines()
         seconds = time.perf_counter() - t0
@@ -464,6 +501,14 @@ class ViewerApp:
         cur = self.current
         if cur is None or not request.live or cur.number != request.reconstruction:
             return None
+        frame = self._render_one(cur, request, quality, should_stop)
+        b = self.compare.split_b()
+        if b is None or frame is None:
+            return frame
+        other = self._render_one(b, request, quality, should_stop)  # B through the same camera
+        return frame if other is None else split_frame(frame, other, self.compare.split)
+
+    def _render_one(self, cur: Current, request: RenderRequest, quality: Quality, should_stop) -> Frame | None:
         name = request.field if request.field in cur.exact else "initial"
         if quality == "preview":
             volume = cur.rec.surfaces.cached(name)
@@ -489,3 +534,63 @@ class ViewerApp:
         self.panels.frame_status.content = (f"{quality}: {W}x{H} {frame.mode} ({frame.renderer}) in "
                                              f"{1000 * frame.seconds:.0f} ms")
 
+    # ------------------------------------------------------------------------------ truth, compare, turntable
+    def _scene_colours(self, meshes: Any, rec: Reconstruction) -> tuple[Any, str]:
+        """``meshes`` of ``rec`` and the scene's colour mode for them: in the distance mode, recoloured by
+        their distance to the truth and shown in vertex colour."""
+        mode = str(self.panels.colour_mode.value)
+        if mode != DISTANCE_MODE:
+            return meshes, mode
+        return self.truth.recolour(meshes, rec), "colour"
+
+    def _coloured(self, cur: Current | None) -> tuple[Current | None, Visibility, str]:
+        """Export arguments: the record with its meshes as the scene colours them, visibility, mode."""
+        if cur is None:
+            return None, self._visibility(), "colour"
+        meshes, mode = self._scene_colours(cur.meshes, cur.rec)
+        return cur.with_meshes(meshes), self._visibility(), mode
+
+    def _show_back_split(self) -> None:
+        cur = self.current
+        if cur is not None:
+            self.panels.back_compare.image = back_split_image(cur.rec, float(self.panels.back_split.value))
+
+    def pin_b(self) -> None:
+        """Pin the reconstruction on screen as B."""
+        cur = self.current
+        if cur is not None:
+            self.compare.set_b(cur, label=f"pinned {cur.name} (job {cur.number})")
+
+    def _show_b_meshes(self) -> None:
+        cur = self.current
+        self.compare.show_b_meshes(self.server, {} if cur is None else cur.meshes, self._visibility().meshes,
+                                   self._scene_colours)
+
+    def _score_truth(self) -> int:
+        """Metrics of A (and B) against their ground truth, in the background."""
+        cur, b = self.current, self.compare.b
+        records = {} if cur is None else {"A": cur.shown_reconstruction()}
+        if b is not None:
+            records["B"] = b.shown_reconstruction()
+        return self.truth.score(records)
+
+    def _compare_changed(self, *, views: bool = True) -> None:
+        """B or the comparison mode changed: redraw B's meshes, rescore, re-render the split views."""
+        self._show_b_meshes()
+        self._score_truth()
+        if views:
+            self.refresh_views()
+
+    def export_turntable(self, client: Any) -> int | None:
+        """Film the reconstruction on screen as the turntable panel says and send it to ``client``."""
+        cur = self.current
+        if cur is None:
+            return None
+        options = self.turntable.options_from_panel()
+
+        def colours(mesh):
+            shown, mode = self._scene_colours({options.mesh: mesh}, cur.rec)
+            return mesh_colours(shown[options.mesh], options.mesh, mode)
+
+        return self.turntable.submit(TurntableRequest(current=cur, options=options, colours=colours,
+                                                      live_mode=str(self.panels.live_mode.value), client=client))

@@ -17,6 +17,7 @@ the last ``keep`` steps; older steps re-run from their body.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -42,6 +43,7 @@ class BodyPanel:
 
         self.app, self.history, self.overlay_size = app, EditHistory(keep=keep), overlay_size
         self.base_name = ""
+        self.sample: Sample | None = None  # the sample the history started from (its truth, aliases, files)
         self.landmarks = None  # MediaPipe's keypoints of the image on screen: they stay while its body is edited
         self._edited_handle = None
         gui = app.server.gui
@@ -105,8 +107,7 @@ class BodyPanel:
             return None
         request = BodyRerun(inputs=cur.rec.inputs, kind="edit", label=self.history.next_label(draft))
         self.status.content = f"Re-running from **{request.label}**..."
-        return self.app.submit(Sample(name=self.base_name or cur.name, image=request, body=draft),
-                               refit_body=bool(self.refit.value))
+        return self.app.submit(self._job_sample(cur, request, draft), refit_body=bool(self.refit.value))
 
     def submit_undo(self):
         """Back to the body below the one on screen and its reconstruction (kept: shown again as it is; dropped:
@@ -119,8 +120,21 @@ class BodyPanel:
         request = BodyRerun(inputs=cur.rec.inputs, kind="undo", label=step.label, kept=step.rec)
         how = "kept, no computation" if step.rec is not None else "re-running from its body"
         self.status.content = f"Undo to **{step.label}** ({how})..."
-        return self.app.submit(Sample(name=self.base_name or cur.name, image=request, body=step.params),
-                               refit_body=False)
+        return self.app.submit(self._job_sample(cur, request, step.params), refit_body=False)
+
+    def _job_sample(self, cur: Any, request: BodyRerun, body: Any) -> Sample:
+        """The job's sample: the one the history started from (name, ground truth, aliases) with ``request`` as
+        its image and ``body``."""
+        base = self.sample or Sample(name=cur.name, image=None)
+        return dataclasses.replace(base, name=self.base_name or cur.name, image=request, body=body)
+
+    def plain_request(self, job: Any, rec: Any) -> tuple[Sample, Any]:
+        """``job``'s sample and options as another checkpoint can reconstruct them (the compare view's
+        ``--ckpt-b``): a body edit's is the original sample with the body ``rec`` used, not re-fitted."""
+        if not isinstance(job.sample.image, BodyRerun) or self.sample is None or rec.posed.params is None:
+            return job.sample, job.options
+        return (dataclasses.replace(self.sample, body=rec.posed.params),
+                dataclasses.replace(job.options, refit_body=False))
 
     def discard_edits(self) -> None:
         """The draft back to the body on screen."""
@@ -146,7 +160,7 @@ class BodyPanel:
         starts it again, a re-run goes on top, an undo's keeps its reconstruction) and show its fit."""
         request, rec = job.sample.image, current.rec
         if not isinstance(request, BodyRerun):
-            self.base_name, self.landmarks = current.name, None
+            self.base_name, self.sample, self.landmarks = current.name, job.sample, None
             fitted = rec.posed.estimated is not None
             self.history.start(rec.posed.params, rec, "estimated and fitted" if fitted else "given")
         elif request.kind == "edit" and rec.posed.params is not None:

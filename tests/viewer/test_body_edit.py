@@ -290,6 +290,12 @@ def test_a_re_fit_starts_from_the_edited_body(app, body):
     assert "| inside |" in p.energy.content and "**total**" in p.energy.content
     assert p.history.top.params == rec.posed.params and p.history.draft == rec.posed.params
     assert "inputs" not in rec.timings  # from the kept inputs
+    # What a second checkpoint (the compare view's --ckpt-b) reconstructs for this edit: the sample's own files
+    # with the body A used, not fitted again.
+    plain, options = p.plain_request(job, rec)
+    assert plain.image == SAMPLE / "image.png" and plain.mask == SAMPLE / "mask.png" and plain.body == rec.posed.params
+    assert not options.refit_body and job.options.refit_body and options.resolution == job.options.resolution
+    assert job.sample.name == "bundled" and job.sample.body == start
 
     # The image's landmarks stay on the overlay after a re-run without a fit (which detects none).
     if rec.posed.keypoints is not None:  # MediaPipe (the photo extra) found some

@@ -24,7 +24,7 @@ from refu.checkpoint import Checkpoint, CheckpointError, build_checked, config_f
 from refu.configs import Preset
 from refu.extraction.grid import DEFAULT_BAND
 from refu.fields import FieldConfig, ImplicitField
-from refu.pipeline.body import checked_params, estimated_body, keypoints_for, posed_body
+from refu.pipeline.body import BodyStageSettings, checked_params, estimated_body, keypoints_for, posed_body
 from refu.pipeline.records import FramedInputs, PosedBody, Reconstruction, ReconstructionError
 from refu.pipeline.stages import (MESH_KEYS, GridSettings, build_surfaces, encode_fusion, encode_initial, frame_inputs,
                                   initial_grid, reconstruction_meshes, refine_back, render_back)
@@ -260,15 +260,20 @@ class Reconstructor:
 
     def _refit(self, params: BodyParams, inputs: FramedInputs, options: ReconstructOptions) -> PosedBody:
         """``params`` refined by body reference optimisation against the initial field conditioned on it and
-        the mask (and MediaPipe's keypoints, as for an estimate); ``estimated`` keeps ``params``."""
-        from refu.inputs.body_fit import optimise_body
+        the mask (and MediaPipe's keypoints), with the settings an estimate's fit uses; ``estimated`` keeps
+        ``params``."""
+        from refu.inputs.body_fit import BodyFitSettings, BodyFitWeights, optimise_body
 
         model, resolution, steps = self.body_model(), self.preset.body_resolution, options.body_fit_steps
         keypoints, said = keypoints_for(inputs, enabled=options.keypoints != "off")
         occupancy = encode_initial(self.initial, inputs, posed_body(model.pose(params), resolution, params=params))
+        stage = BodyStageSettings()
+        fit_settings = BodyFitSettings(lr=stage.lr, occupancy_vertices=stage.occupancy_vertices,
+                                       coverage_pixels=stage.coverage_pixels)
         with torch.enable_grad():
             fit = optimise_body(model, params, occupancy=occupancy, mask=inputs.mask[0].to(self.device),
-                                camera=inputs.camera, steps=steps, keypoints=keypoints)
+                                camera=inputs.camera, steps=steps, keypoints=keypoints, settings=fit_settings,
+                                weights=stage.weights or BodyFitWeights())
         energy = fit.losses[fit.best_step]
         note = f"body: given, then {steps} steps of body reference optimisation from it (energy {energy['total']:.4g})"
         return posed_body(model.pose(fit.after), resolution, params=fit.after, estimated=params, keypoints=keypoints,

@@ -351,7 +351,6 @@ class ViewerApp:
                                            warp_count=int(self.panels.warp_density.value))
         self.compare.reconstruct_like(*self.body.plain_request(job, rec), number=job.number)
         self._compare_changed(views=False)
-        self.body.landed(job, current)
         if abs(float(self.panels.threshold.value) - rec.threshold) > 1e-6:
             self.thresholds.submit(float(self.panels.threshold.value))
         self._clear_loading()
@@ -363,6 +362,7 @@ class ViewerApp:
         release_memory()  # the replaced reconstruction's tensors
         if self.config.use_cache:
             threading.Thread(target=self._build_caches, args=(current,), daemon=True, name="cache").start()
+        self.body.landed(job, current)  # last: the panel and live views of the reconstruction go first
 
     def _build_caches(self, current: Current) -> None:
         """Cache the fields for previews and the threshold's cached route (``rec.surfaces`` keeps them; the

@@ -39,8 +39,6 @@ class BodyPanel:
 
     def __init__(self, app: Any, *, keep: int = 3, overlay_size: int = 384) -> None:
         """``keep``: steps of the undo stack that keep their reconstruction in memory."""
-        from refu_viewer.panels import PLACEHOLDER
-
         self.app, self.history, self.overlay_size = app, EditHistory(keep=keep), overlay_size
         self.base_name = ""
         self.sample: Sample | None = None  # the sample the history started from (its truth, aliases, files)
@@ -48,7 +46,8 @@ class BodyPanel:
         self._edited_handle = None
         gui = app.server.gui
         with gui.add_folder("Body fit", expand_by_default=False):
-            self.overlay = gui.add_image(PLACEHOLDER, label="blue: body used, orange: before the fit, magenta: edited, "
+            # A placeholder of the overlay's own size: the panel's layout does not move when the first one lands.
+            self.overlay = gui.add_image(np.full((overlay_size, overlay_size, 3), 235, np.uint8), label="blue: body used, orange: before the fit, magenta: edited, "
                                          "red rings: MediaPipe landmarks", format="jpeg")
             self.energy = gui.add_markdown(energy_markdown(None))
             self.yaw = gui.add_slider("Facing (yaw)", min=-180.0, max=180.0, step=1.0, initial_value=0.0,
@@ -209,16 +208,17 @@ class BodyPanel:
         picture = fit_overlay(image_hwc(rec.inputs.image), rec.inputs.camera, used=rec.posed.mesh,
                               estimated=cur.body_estimated, edited=edited, landmarks=self.landmarks,
                               size=self.overlay_size)
-        scene = self.app.server.scene
-        with self.app.server.atomic():
-            if self._edited_handle is not None:
-                self._edited_handle.remove()
-                self._edited_handle = None
-            if edited is not None:
-                self._edited_handle = scene.add_mesh_simple(
-                    EDITED_NODE, np.asarray(edited.vertices, np.float32), np.asarray(edited.faces, np.int64),
-                    color=OVERLAY_COLOURS["edited"], opacity=0.45)
-            self.overlay.image = picture
+        if self._edited_handle is not None or edited is not None:
+            with self.app.server.atomic():  # the old edited mesh goes as the new one comes
+                if self._edited_handle is not None:
+                    self._edited_handle.remove()
+                    self._edited_handle = None
+                if edited is not None:
+                    self._edited_handle = self.app.server.scene.add_mesh_simple(
+                        EDITED_NODE, np.asarray(edited.vertices, np.float32), np.asarray(edited.faces, np.int64),
+                        color=OVERLAY_COLOURS["edited"], opacity=0.45)
+        # Outside atomic(): encoding the picture must not hold back other threads' messages (live frames).
+        self.overlay.image = picture
         self.status.content = self.describe()
         return picture
 

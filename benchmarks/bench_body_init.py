@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
 
-    from refu.data.dataset import RefuDataset
+    from refu.data.dataset import RefuDataset, sample_config
     from refu.inputs.body_estimator import canonical_params
     from refu.inputs.photo import mediapipe_available
     from refu.pipeline import Reconstructor
@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         ("new", new_settings, args.steps_new)]
     if args.estimator_path:
         paths.append(("est", replace(new_settings, start="estimator"), args.steps_old))
-    base = preset.sample_config("refine")
+    base = sample_config(preset)
     first = RefuDataset(args.data, split=args.split, config=base, seed=0, views_per_subject=1)
     n = len(first.subjects) if args.subjects is None else min(args.subjects, len(first.subjects))
     print(f"{n} subject(s) of {args.data} x yaws {yaws}; MediaPipe {'installed' if mediapipe_available() else 'ABSENT'}"

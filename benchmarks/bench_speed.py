@@ -57,9 +57,9 @@ def bench_demo(resolution: int, data: Path | None, split: str) -> None:
 
     rec = Reconstructor.from_checkpoint(ROOT / "assets" / "demo.safetensors")
     if data is not None:
-        from refu.data.dataset import RefuDataset
+        from refu.data.dataset import RefuDataset, sample_config
 
-        cfg = dataclasses.replace(rec.preset.sample_config("refine"), source_yaws=(0.0,))
+        cfg = dataclasses.replace(sample_config(rec.preset), source_yaws=(0.0,))
         ds = RefuDataset(data, split=split, config=cfg, seed=0)
         s = ds.assemble(0)
         image, mask, body, truth = s.image, s.mask, BodyParams.load(ds.subjects[0].body_path), s.back_image

@@ -111,7 +111,7 @@ class GuidedRenderer:
 
         with self._lock:
             if self._guide is None:
-                self._guide = guide_from_grid(self.grid, resolution=min(128, int(self.grid.resolution)))
+                self._guide = guide_from_grid(self.grid)
             return self._guide
 
     def __call__(self, origins, directions, near, far, keys) -> RayPass:

@@ -33,10 +33,6 @@ from refu.refine.warp import BackView, estimate_footprint, render_back_view
 from refu.rendering.guided import guide_from_grid
 from refu.rendering.volume import VolumeRendererConfig
 
-GUIDE_RESOLUTION = 128
-"""Cells per side of the guide's distance map (its Chebyshev transform costs ~0.25 s at 128^3, ~1.7 s at
-256^3); the guide still filters samples with the grid's own alpha at the grid's resolution."""
-
 
 def frame_inputs(image: Any, mask: Any, *, camera: Camera, background: tuple[float, float, float],
                  segmentation: Literal["auto", "mediapipe", "colour"] = "auto") -> FramedInputs:
@@ -133,7 +129,7 @@ def render_back(initial: FieldQuery, camera: Camera, renderer: VolumeRendererCon
     on the footprint of a quarter-resolution render (the reference twin)."""
     config = renderer.deterministic()
     if grid is not None:
-        guide = guide_from_grid(grid, resolution=min(GUIDE_RESOLUTION, grid.resolution))
+        guide = guide_from_grid(grid)
         return render_back_view(initial, camera, config=config, guide=guide)
     footprint = estimate_footprint(initial, camera, resolution=camera.resolution, config=config)
     return render_back_view(initial, camera, config=config, footprint=footprint)

@@ -44,15 +44,13 @@ from refu.cameras import Camera
 from refu.fields import QUERY_CHUNK, PointQuery, query_like, read_output
 from refu.rendering.compositing import (TRANSMITTANCE_EPS, composite, composite_background, expected_depth,
                                         transmittance)
+from refu.rendering.guided import MAX_JUMPS, aabb_interval, distance_and_bounds, first_occupied
 from refu.rendering.volume import RenderedImage
 
 DEFAULT_KEYS = ("rgb_composited", "rgb", "gamma", "uv_source")
 """Per-point values :func:`cache_field` stores by default (``FieldOutputs`` attribute names)."""
 COLOUR_KEYS = ("rgb", "rgb_composited")
 """Value keys that are colours and get the background (as ``VolumeRendererConfig.background_keys``)."""
-MAX_JUMPS = 12
-"""Distance-map jumps per ray before it is marched sample by sample (each round costs ~0.5 ms at 128^2;
-the rays still searching after 12 mostly graze the subject)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -130,24 +128,8 @@ def _vertex_points(flat: torch.Tensor, R: int, bound: float, like: torch.Tensor)
 
 def _occupancy(alpha: torch.Tensor, eps: float, bound: float) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Cell distance map and world bounds of the cells with a corner alpha above ``eps``; ``alpha (R+1)^3``."""
-    from scipy import ndimage
-
-    R = alpha.shape[-1] - 1
     cells = F.max_pool3d(alpha[None, None].float(), kernel_size=2, stride=1)[0, 0] > eps  # (R, R, R)
-    if not bool(cells.any()):
-        return torch.full((R, R, R), 255, dtype=torch.uint8, device=alpha.device), None
-    # Exact chessboard distance in cells (~0.25 s at 128^3, ~1.7 s at 256^3 here).
-    dist = ndimage.distance_transform_cdt(~cells.cpu().numpy(), metric="chessboard")
-    distance = torch.from_numpy(dist.clip(0, 255).astype("uint8")).to(alpha.device)
-    lo, hi = [], []
-    for dim in (2, 1, 0):  # x (W), y (H), z (D)
-        other = tuple(d for d in range(3) if d != dim)
-        idx = cells.any(dim=other[1]).any(dim=other[0]).nonzero()[:, 0]
-        lo.append(int(idx.min()))
-        hi.append(int(idx.max()) + 1)
-    h = 2.0 * bound / R
-    bounds = torch.tensor([lo, hi], dtype=torch.float32, device=alpha.device) * h - bound
-    return distance, bounds
+    return distance_and_bounds(cells, bound)
 
 
 def cache_field(query: PointQuery, *, resolution: int = 128,
@@ -242,50 +224,6 @@ def cached_values(volume: CachedVolume, key: str, points: torch.Tensor) -> torch
 
 
 # ------------------------------------------------------------------------------------------ render
-def _aabb_interval(o: torch.Tensor, d: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor
-                   ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Slab-method ``(near, far)`` of rays ``(N, 3)`` in the box ``[lo, hi]``; misses get ``far = near``."""
-    inv = 1.0 / torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)
-    t0, t1 = (lo - o) * inv, (hi - o) * inv
-    near = torch.minimum(t0, t1).amax(-1).clamp_min(0.0)
-    far = torch.maximum(t0, t1).amin(-1)
-    return near, torch.maximum(far, near)
-
-
-def _first_occupied(volume: CachedVolume, o: torch.Tensor, d: torch.Tensor, k: torch.Tensor, last: torch.Tensor,
-                    step: float, *, max_iterations: int) -> torch.Tensor:
-    """Index ``k`` of each ray's first sample ``(k + 1/2) step`` in an occupied cell, searched from ``k`` up to
-    ``last`` (``> last`` where there is none); after ``max_iterations`` jumps a ray keeps the sample it reached.
-
-    A point in a cell ``m`` cells (Chebyshev) from the nearest occupied cell may move ``m - 1`` cell widths
-    along every axis and stay in empty cells, whose 8 corners are 0; along a unit direction ``d`` that is
-    ``(m - 1) h / max_i |d_i|`` of ray length. Every sample jumped over would have had alpha and values
-    exactly 0 (a ray that stops searching early only costs the march more samples)."""
-    R = volume.resolution
-    scale = R / (2.0 * volume.bound)
-    flat = volume.distance.view(-1)
-    wide = torch.float64 if R ** 3 > 2 ** 24 else o.dtype  # flat (z, y, x) indices exact in float32 up to 256^3
-    strides = torch.tensor([1.0, R, R * R], dtype=wide, device=o.device)
-    out = k.clone()
-    todo = (k <= last).nonzero()[:, 0]
-    # Per ray: cell coordinates q + (k + 1/2) dq, samples per cell width, k, last.
-    state = torch.cat([(o + volume.bound) * scale, d * (scale * step),
-                       (volume.spacing / step) / d.abs().amax(-1, keepdim=True), k[:, None], last[:, None]],
-                      dim=-1)[todo]
-    for _ in range(max_iterations):
-        if not todo.numel():
-            break
-        kk = state[:, 7:8]
-        cell = torch.addcmul(state[:, 0:3], kk + 0.5, state[:, 3:6]).floor_().clamp_(0, R - 1)
-        m = flat[(cell.to(wide) @ strides).long()].to(o.dtype)
-        jump = torch.floor((m - 1.0) * state[:, 6]).clamp_min_(1.0).mul_(m > 0)
-        state[:, 7] += jump
-        out[todo] = state[:, 7]
-        go = ((m > 0) & (state[:, 7] <= state[:, 8])).nonzero()[:, 0]
-        todo, state = todo[go], state[go]
-    return out
-
-
 def _sample(vol: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     """Trilinear lookup of the vertex lattice ``vol (C, D, H, W)`` at ``grid (..., 3)`` (world / bound,
     x y z) -> ``(C, ...)``; outside the box the lattice is padded with zeros."""
@@ -404,14 +342,14 @@ def render_cached(volume: CachedVolume, camera: Camera, *, resolution: int | Non
         o, d = _rays(volume, cam)
         composites = o.new_zeros(o.shape[0], 2 + sum(volume.channels(k) for k in values))
         if volume.bounds is not None:
-            near, far = _aabb_interval(o, d, volume.bounds[0].to(o), volume.bounds[1].to(o))
+            near, far = aabb_interval(o, d, volume.bounds[0].to(o), volume.bounds[1].to(o))
             # Samples outside the occupied cells' box lie in empty cells: start and end inside it.
             k0, last = torch.ceil(near / step - 0.5), torch.floor(far / step - 0.5)
             hit = ((far > near) & (last >= k0)).nonzero()[:, 0]
             for s in range(0, hit.numel(), int(chunk_rays)):
                 rays = hit[s:s + int(chunk_rays)]
                 ro, rd = o[rays], d[rays]
-                start = _first_occupied(volume, ro, rd, k0[rays], last[rays], step, max_iterations=MAX_JUMPS)
+                start = first_occupied(volume, ro, rd, k0[rays], last[rays], step, max_iterations=MAX_JUMPS)
                 composites[rays] = _march(volume, ro, rd, start, last[rays], step=step, keys=values,
                                           segment=int(segment), early_stop=float(early_stop))
         acc, depth_sum = composites[:, 0], composites[:, 1]

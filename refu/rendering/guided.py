@@ -36,7 +36,9 @@ from refu.fields import QUERY_CHUNK, PointQuery, read_output
 from refu.rendering.compositing import TRANSMITTANCE_EPS, composite_background, transmittance
 
 MAX_JUMPS = 12
-"""Distance-map jumps per search (as :data:`refu.rendering.cached.MAX_JUMPS`)."""
+"""Distance-map jumps per ray before it is marched sample by sample (each round costs ~0.5 ms at 128^2;
+the rays still searching after 12 mostly graze the subject). Shared with :mod:`refu.rendering.cached`,
+which skips empty space with the same functions."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -120,13 +122,14 @@ def distance_and_bounds(cells: torch.Tensor, bound: float) -> tuple[torch.Tensor
     return distance, torch.tensor([lo, hi], dtype=torch.float32, device=cells.device) * h - bound
 
 
-def guide_from_grid(grid, *, resolution: int = 128, eps: float = 0.01, dilate: int = 1) -> OccupancyGuide:
-    """The guide of an ``OccupancyGrid`` (``band_box``, ``volume``, ``resolution`` and ``bound`` are read): a cell of the
-    ``resolution``^3 lattice is occupied when any grid vertex in or on it has alpha above ``eps``, then the
-    occupied set is dilated by ``dilate`` cells (the grid interpolates alpha away from its band, so the
-    faint outer shell of a surface may read slightly low there). The grid's resolution must be a multiple
-    of ``resolution``."""
+def guide_from_grid(grid, *, resolution: int | None = None, eps: float = 0.01, dilate: int = 1) -> OccupancyGuide:
+    """The guide of an ``OccupancyGrid`` (``band_box``, ``volume``, ``resolution`` and ``bound`` are read): a
+    cell of the ``resolution``^3 lattice (default :data:`GUIDE_RESOLUTION`, at most the grid's) is occupied
+    when any grid vertex in or on it has alpha above ``eps``, then the occupied set is dilated by ``dilate``
+    cells (the grid interpolates alpha away from its band, so the faint outer shell of a surface may read
+    slightly low there). The grid's resolution must be a multiple of ``resolution``."""
     R = int(grid.resolution)
+    resolution = min(GUIDE_RESOLUTION, R) if resolution is None else resolution
     if int(resolution) != resolution or resolution < 1 or R % int(resolution):
         raise ValueError(f"resolution must be a positive divisor of the grid's {R}, got {resolution!r}")
     if not 0 <= eps < 1 or int(dilate) != dilate or dilate < 0:
@@ -159,6 +162,9 @@ def guide_from_grid(grid, *, resolution: int = 128, eps: float = 0.01, dilate: i
                           alpha_resolution=R, bound=float(grid.bound), eps=float(eps), coarse=coarse)
 
 
+GUIDE_RESOLUTION = 128
+"""Default cells per side of a guide (at most the grid's): its Chebyshev transform costs ~0.25 s at 128^3,
+~1.7 s at 256^3; the guide still filters samples with the grid's own alpha at the grid's resolution."""
 COARSE_FACTOR = 8
 """Fine guide cells per coarse guide cell along each axis (128^3 -> 16^3)."""
 PAD_CELLS = 2

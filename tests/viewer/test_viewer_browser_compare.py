@@ -95,13 +95,15 @@ def test_compare_truth_and_turntable_in_the_page(viewer_checkpoint, sample_facto
             _type_into_slider(page, "Split", 0.25)
             wait_for(lambda: app.compare.split == 0.25, 10, "the split typed in the page")
 
+            # A frame rendered before the typed split landed can still arrive with the line at 0.5, so wait
+            # for a full A | B frame with the line where the page put it (CI once caught the earlier one).
             def split_frame_arrived():
                 frames = list(app.last_frames.values())
-                return frames and " | " in frames[0].renderer and frames[0].rgb.shape[0] == 48
-            wait_for(split_frame_arrived, 60, "a full A | B frame")
-            frame = list(app.last_frames.values())[0]
-            x = int(round(0.25 * frame.rgb.shape[1]))
-            assert (frame.rgb[:, x - 1] == SPLIT_LINE).all()
+                if not (frames and " | " in frames[0].renderer and frames[0].rgb.shape[0] == 48):
+                    return False
+                x = int(round(0.25 * frames[0].rgb.shape[1]))
+                return bool((frames[0].rgb[:, x - 1] == SPLIT_LINE).all())
+            wait_for(split_frame_arrived, 60, "a full A | B frame split at 0.25")
 
             # The coarse | refined slider of the warp folder.
             page.get_by_text("Warp", exact=True).click()

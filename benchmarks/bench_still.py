@@ -11,7 +11,12 @@ Reconstructs the bundled sample with the bundled demo checkpoint at ``--resoluti
    (``still_renderer``: guided by the field's occupancy grid). It prints each frame's time, the ratio and the
    PSNR of the new frame against the old one (8-bit images);
 2. re-extracts the meshes at five thresholds in the band through the reconstruction's ``Surfaces`` (the
-   cached route the threshold slider takes, cached volumes built first), per mesh and for all three.
+   cached route the threshold slider takes, cached volumes built first), per mesh and for all three; and
+   the refined mesh's colouring from the source and back views both ways: **old** = Embree ray casts
+   (``colours_from_views(method="raycast")``, a scene built per mesh), **new** = the splatted z-buffer the
+   viewer uses (``method="zbuffer"``), with the ratio and how much the colours differ.
+
+``--skip-stills`` runs part 2 alone.
 
 Frames of the fused field use the fusion renderer, as the viewer does for the fused mesh's modes.
 """
@@ -45,6 +50,7 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=256)
     ap.add_argument("--aspect", type=float, default=1.28, help="width / height of the browser view (328 x 256)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--skip-stills", action="store_true", help="only the threshold re-extraction")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -63,7 +69,7 @@ def main() -> None:
           f"{args.resolution}^3 grids, {torch.get_num_threads()} threads, load average {os.getloadavg()[0]:.1f}")
     print(f"  {'mode':6s} {'field':8s} {'old (s)':>8s} {'new (s)':>8s} {'ratio':>7s} {'PSNR new vs old':>16s}")
     for field_name, query in (("initial", out.initial_field), ("fusion", out.fusion_field)):
-        if query is None:
+        if query is None or args.skip_stills:
             continue
         old = ExactRenderer(query, config)
         new = still_renderer(query, out.surfaces.grids[field_name], config)
@@ -98,6 +104,32 @@ def main() -> None:
         total = time.perf_counter() - t
         print(f"  tau {tau:.2f}: " + ", ".join(f"{k} {v * 1000:.0f} ms" for k, v in per.items())
               + f"; all three {total * 1000:.0f} ms")
+    if "refined" in surfaces.names:
+        refined_colouring(surfaces)
+
+
+def refined_colouring(surfaces) -> None:
+    """The refined mesh's colouring at five thresholds, ray-cast (old) against z-buffer (new), in one run."""
+    from refu.extraction.views import colours_from_views
+
+    views = list(surfaces.rule("refined").views)
+    print("refined mesh colouring (source + back view), old = ray-cast visibility, new = z-buffer:")
+    for tau in (0.45, 0.55, 0.4, 0.6, 0.5):
+        mesh = surfaces.mesh("initial", tau)
+        times = {}
+        for method in ("raycast", "zbuffer"):
+            t = time.perf_counter()
+            times[method] = (colours_from_views(mesh.vertices, mesh.faces, views, mesh.vertex_colors,
+                                                method=method).colors, time.perf_counter() - t)
+        t = time.perf_counter()
+        surfaces.mesh("refined", tau)
+        t_refined = time.perf_counter() - t
+        (old, t_old), (new, t_new) = times["raycast"], times["zbuffer"]
+        diff = np.abs(old - new).max(1) * 255
+        print(f"  tau {tau:.2f}: {len(mesh.vertices)} vertices, colouring old {t_old * 1000:.0f} ms new "
+              f"{t_new * 1000:.0f} ms ({t_old / t_new:.1f}x); colours differ by {diff.mean():.2f}/255 on "
+              f"average, {(diff > 8).mean() * 100:.1f}% of vertices by > 8/255; refined mesh now "
+              f"{t_refined * 1000:.0f} ms")
 
 
 if __name__ == "__main__":

@@ -108,7 +108,7 @@ def evaluate_view(rec, sample, gt_vertices: np.ndarray, gt_faces: np.ndarray, co
     colours = {"initial": initial_c}
     if rec.refined is not None:
         views = [(rec.inputs.image, rec.inputs.camera), (rec.refined.image, back_cam)]
-        colours["refined"] = colours_from_views(gt_vertices, gt_faces, views, initial_c).colors
+        colours["refined"] = colours_from_views(gt_vertices, gt_faces, views, initial_c, method="raycast").colors
     if rec.fusion_field is not None:
         colours["fused"] = field_colours(rec.fusion_field, gt_vertices)
     rows, renders = [], []

@@ -40,7 +40,7 @@ def _type_into_slider(page, label: str, value: float) -> None:
 def _view_pixels(page, path: Path) -> np.ndarray:
     import cv2
 
-    page.screenshot(path=str(path))
+    page.screenshot(path=str(path), timeout=120_000)  # software WebGL on a loaded 2-core machine: >30 s seen
     return cv2.imread(str(path))[100:600, 100:700].astype(np.int16)  # the 3D view, left of the panel
 
 
@@ -67,15 +67,15 @@ def test_compare_truth_and_turntable_in_the_page(viewer_checkpoint, sample_facto
             # Distance colouring of the data subject: the meshes are resent and the page changes.
             before = _view_pixels(page, tmp_path / "colour.png")
             app.panels.colour_mode.value = DISTANCE_MODE
-            # Poll: the distances are computed on a worker and the GLB reloads (1.5 s was not always enough
-            # on the loaded 2-core machine).
-            for _ in range(40):
-                page.wait_for_timeout(500)
+            # The distances are computed on a worker, then the GLB reloads: wait for the worker, then poll the
+            # page (1.5 s was not always enough on the loaded 2-core machine, nor 20 s at load average 8).
+            assert app.truth.wait_idle(120)
+            for _ in range(60):
+                page.wait_for_timeout(1000)
                 after = _view_pixels(page, tmp_path / "distance.png")
                 if np.abs(after - before).mean() > 1.0:
                     break
             assert np.abs(after - before).mean() > 1.0, "the distance colouring did not reach the page"
-            assert app.truth.wait_idle(120)
             assert "P2S" in app.truth.panel.metrics.content and "**A**" in app.truth.panel.metrics.content
             page.get_by_text("Ground truth", exact=True).click()
             page.get_by_text("distance to the true surface", exact=True).wait_for(timeout=10_000)

@@ -18,7 +18,8 @@ frames agree (projections onto the source mask, renders of the rotated mesh, the
 
 Determinism: sample ``index`` of epoch ``e`` draws all its randomness from
 ``np.random.default_rng([seed, e, index])``, so it does not depend on the worker that builds it, the
-order of access or the cache. Call :meth:`RefuDataset.set_epoch` before iterating a DataLoader each
+order of access or the cache (the source image's photo-like appearance, ``SampleConfig.appearance``, draws from
+its own generator, :meth:`RefuDataset.appearance_rng`, so it never moves the other draws). Call :meth:`RefuDataset.set_epoch` before iterating a DataLoader each
 epoch (with ``persistent_workers=False``, the default, so each epoch's workers copy the new epoch).
 Embree scenes and the body model cannot be pickled: they are built lazily inside each process, and
 dropped when the dataset is pickled or forked.
@@ -46,6 +47,7 @@ import torch
 from refu.body.model import BodyModel
 from refu.body.voxelize import voxelize
 from refu.cameras import Camera, rotation_y
+from refu.data.appearance import AppearanceConfig, PhotoBank, apply_appearance, face_normals
 from refu.data.inside import InsideMethod, inside
 from refu.data.points import DEFAULT_POINTS, sample_color_points, sample_occupancy_points
 from refu.data.rays import DEFAULT_RAYS, sample_rays
@@ -108,6 +110,10 @@ class SampleConfig:
     """Side of the body occupancy volume V_O (paper 128)."""
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
     """sRGB colour of empty pixels in the rendered views."""
+    appearance: AppearanceConfig = AppearanceConfig()
+    """Photo-like appearance of the SOURCE image only (``refu.data.appearance``: shading, photo background,
+    jitter, blur, JPEG); the default is flat (the albedo render as it is). Targets (back view, colour points, ray
+    colours) and the mask always stay albedo / exact."""
 
     def __post_init__(self) -> None:
         if self.stage not in _STAGES:
@@ -138,6 +144,9 @@ class SampleConfig:
             raise ValueError(f"inside_method must be 'parity' or 'winding', got {self.inside_method!r}")
         if len(self.background) != 3 or not all(0.0 <= c <= 1.0 for c in self.background):
             raise ValueError(f"background must be 3 sRGB values in [0, 1], got {self.background!r}")
+        if not isinstance(self.appearance, AppearanceConfig):
+            raise TypeError(f"appearance must be a refu.data.appearance.AppearanceConfig, got "
+                            f"{type(self.appearance).__name__}")
         object.__setattr__(self, "camera", self.camera.with_resolution(int(self.image_size)))
 
     @property
@@ -341,6 +350,8 @@ class _CachedSubject:
     body_vertices: np.ndarray | None = None
     """(V, 3) posed body in the world box, filled on first use."""
     body_faces: np.ndarray | None = None
+    face_normals: np.ndarray | None = None
+    """(F, 3) float32 unit face normals of the mesh in the WORLD frame, filled on first use (shading)."""
 
 
 BodyModelFactory = Callable[[], BodyModel]
@@ -404,7 +415,8 @@ class RefuDataset(torch.utils.data.Dataset):
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        state.update(_cache=OrderedDict(), _body_model=None, _pid=None)  # Embree scenes cannot be pickled
+        state.update(_cache=OrderedDict(), _body_model=None, _pid=None,  # Embree scenes cannot be pickled
+                     _photos=None)  # the photographs are read again in each process
         return state
 
     @property
@@ -424,7 +436,7 @@ class RefuDataset(torch.utils.data.Dataset):
     # ------------------------------------------------------------------------------ sampling
     def assemble(self, index: int, *, timings: dict[str, float] | None = None) -> TrainingSample:
         """Item ``index``; when ``timings`` is given, seconds spent per part are added to it (keys: load,
-        renders, occupancy, color, rays, body, tensors)."""
+        renders, appearance, occupancy, color, rays, body, tensors)."""
         if int(index) != index or not 0 <= index < len(self):
             raise IndexError(f"index {index} out of range for a dataset of {len(self)} items")
         index = int(index)
@@ -446,6 +458,8 @@ class RefuDataset(torch.utils.data.Dataset):
         ray_world = replace(cfg.camera, yaw=theta + phi, pitch=ray_pitch)
         ray_view = renderer.render(ray_world, background=bg) if cfg.has_points else None
         clock.lap("renders")
+        source_rgb = self._source_image(entry, source, theta, pitch, index)
+        clock.lap("appearance")
         fields: dict = {}
         if cfg.has_points:
             n_uniform = int(round(cfg.n_occupancy * cfg.uniform_fraction))
@@ -478,7 +492,7 @@ class RefuDataset(torch.utils.data.Dataset):
             subject_index=torch.tensor(subject_index, dtype=torch.int64), subject_id=entry.scan.id,
             cm_per_unit=torch.tensor(entry.scan.cm_per_unit, dtype=torch.float32),
             source_yaw=torch.tensor(theta, dtype=torch.float32), pitch=torch.tensor(pitch, dtype=torch.float32),
-            source_camera=cfg.source_camera(pitch), image=_image(source.rgb), mask=_tensor(source.mask[None]),
+            source_camera=cfg.source_camera(pitch), image=_image(source_rgb), mask=_tensor(source.mask[None]),
             body_volume=_tensor(volume[None]), **extra)
         clock.lap("tensors")
         return sample
@@ -492,9 +506,33 @@ class RefuDataset(torch.utils.data.Dataset):
         return entry.renderer.render(replace(self.config.camera, pitch=pitch).with_yaw(yaw),
                                      background=self.config.background)
 
+    def appearance_rng(self, index: int) -> np.random.Generator:
+        """The generator of item ``index``'s source-image appearance in the current epoch:
+        ``default_rng([seed, epoch, index, 1])``, apart from :meth:`rng` so that a photo-like appearance never
+        moves the item's other draws (yaws, points, rays are the flat ones)."""
+        return np.random.default_rng([self.seed, self._epoch, int(index), 1])
+
+    def _source_image(self, entry: _CachedSubject, source, yaw: float, pitch: float, index: int) -> np.ndarray:
+        """(H, W, 3) float32 source image: ``source.rgb`` under a flat appearance, else the photo-like image
+        (:func:`refu.data.appearance.apply_appearance`; light in the world-yaw source camera's frame, which is
+        the canonical source camera's: camera and subject turn together)."""
+        appearance = self.config.appearance
+        if appearance.is_flat:
+            return source.rgb
+        camera = replace(self.config.camera, pitch=pitch).with_yaw(yaw)
+        if source.face_ids is None and appearance.shading_probability > 0:  # a cached PNG view: render for its faces
+            source = entry.renderer.render(camera, background=self.config.background)
+        if entry.face_normals is None:
+            entry.face_normals = face_normals(entry.scan.mesh.vertices, entry.scan.mesh.faces)
+        if appearance.background_probability > 0 and self._photos is None:
+            self._photos = PhotoBank(appearance.backgrounds)
+        normals_cam = entry.face_normals @ camera.R_world_cam.astype(np.float32)  # rows: R_cam_world @ n
+        return apply_appearance(source, normals_cam, appearance, self.appearance_rng(index), photos=self._photos)
+
     # ------------------------------------------------------------------------ per-process state
     def _reset_process_state(self) -> None:
         self._cache: OrderedDict[int, _CachedSubject] = OrderedDict()
+        self._photos: PhotoBank | None = None
         self._body_model: BodyModel | None = None
         self._pid: int | None = os.getpid()
 

@@ -34,7 +34,7 @@ FIELD_OPTIONS = ("data", "out", "steps", "init_from", "force_resume", "seed", "w
 REFINE_OPTIONS = ("data", "out", "steps", "init_from", "force_resume", "seed", "device", "checkpoint_every",
                   "log_every", "vgg_weights", "views_per_subject", "extra_data", "footprint_dilation", "preview_every")
 BODY_OPTIONS = ("data", "out", "preset", "steps", "lr", "batch", "init_from", "force_resume", "seed", "device",
-                "checkpoint_every", "log_every", "cache_views", "workers", "threads", "cache_subjects")
+                "checkpoint_every", "log_every", "cache_views", "workers", "threads", "cache_subjects", "appearance")
 RECIPE_OPTIONS = ("out", "data", "preset", "seed", "train_subjects", "test_subjects", "refine_subjects",
                   "synth_workers", "voxel_size", "eval_views", "eval_resolution", "eval_estimated", "assets", "samples",
                   "device", "workers", "force_resume")

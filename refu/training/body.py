@@ -6,7 +6,9 @@ points or rays) give the image, the mask, the subject and the source yaw theta. 
 from each subject's ``body.json``: the posed, normalised body in the world box, turned into the
 canonical frame by ``R_y(-theta)`` (exactly what the dataset does before voxelising V_O), plus its
 global rotation turned the same way, its joint rotations (local, so frame-free) and its phenotypes.
-Rendering costs ~0.1 s a view, more than a demo training step, so by default ``cache_views`` views per
+The views look like photographs when the recipe's ``appearance`` says so (the demo's:
+:meth:`~refu.data.appearance.AppearanceConfig.photo`, shaded and over viser's packaged HDRI photographs,
+``SampleConfig.appearance``); the ground truth never depends on it. Rendering costs ~0.1 s a view, more than a demo training step, so by default ``cache_views`` views per
 subject (the dataset's own epoch-0 draws) are rendered once into ``OUT/cache/`` (uint8 safetensors per
 subject, atomic, reused by a resumed run) and held in memory; ``cache_views=0`` renders fresh views
 every step through a DataLoader instead (GPU-scale runs with many subjects).
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -37,6 +40,7 @@ from refu.body.anny_backend import PHENOTYPES, AnnyBody
 from refu.body.model import BodyParams
 from refu.checkpoint import StageState, load_into
 from refu.configs import Preset, PresetName, preset
+from refu.data.appearance import AppearanceConfig
 from refu.data.dataset import RefuDataset, sample_config
 from refu.data.scans import load_scan, read_body_params
 from refu.inputs.body_estimator import STAGE_NAME, BodyEstimator, BodyPrediction, rotation_y, yaw_bin
@@ -45,7 +49,7 @@ from refu.training.body_config import BodyTrainingConfig
 from refu.training.loop import Intervals, run_training
 from refu.training.scaffold import RunParts, load_init_from, resume_run, run_meta, save_run
 from refu.training.recipes import recipe
-from refu.training.state import require_finite_weights
+from refu.training.state import plain_settings, require_finite_weights
 
 CHECKPOINT_NAME = "body.safetensors"
 LOG_FIELDS = ("step", "seconds", "lr", "total", "vertex", "vertex_cm", "yaw", "yaw_accuracy", "rotation", "joints",
@@ -92,12 +96,17 @@ class BodyRunConfig:
     """Subjects the dataset keeps loaded while rendering."""
     force_resume: bool = False
     """Resume even when the saved run's settings (:meth:`BodyTrainer.settings`) differ from these."""
+    appearance: Literal["flat", "photo"] | None = None
+    """Training views: flat albedo over white, or photo-like (shaded, over packaged photographs, jittered,
+    blurred, JPEG'd; refu.data.appearance) (None: the preset's; demo: photo)."""
 
     def training(self) -> BodyTrainingConfig:
         """The preset's training numbers with this run's overrides."""
         base = recipe(self.preset).body
         overrides = {k: v for k, v in (("iterations", self.steps), ("lr", self.lr), ("batch_size", self.batch),
                                        ("cache_views", self.cache_views)) if v is not None}
+        if self.appearance is not None:
+            overrides["appearance"] = AppearanceConfig.photo() if self.appearance == "photo" else AppearanceConfig()
         return replace(base, **overrides)
 
 
@@ -233,6 +242,8 @@ def cached_views(dataset: RefuDataset, views: int, folder: Path, *, progress: bo
     size = dataset.config.image_size
     tag = {"version": _CACHE_VERSION, "views": views, "seed": dataset.seed, "image_size": size,
            "camera": repr(dataset.config.camera), "background": list(dataset.config.background)}
+    if not dataset.config.appearance.is_flat:  # flat views keep the tag (and the caches) they always had
+        tag["appearance"] = repr(dataset.config.appearance)
     parts = []
     for i in tqdm(range(len(dataset.subjects)), desc="body views", unit="subject", disable=not progress):
         path = folder / f"{dataset.subjects[i].id}.safetensors"
@@ -306,7 +317,8 @@ class BodyTrainer:
         self.carried = self._carried_stages()
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.train_config.lr)
         views = self.train_config.cache_views
-        self.dataset = RefuDataset(run.data, split="train", config=sample_config(self.preset, "refine"), seed=run.seed,
+        config = replace(sample_config(self.preset, "refine"), appearance=self.train_config.appearance)
+        self.dataset = RefuDataset(run.data, split="train", config=config, seed=run.seed,
                                    views_per_subject=views or 360, cache_size=run.cache_subjects)
         self.truths = body_truths(self.dataset, self.body, self.model.config.joints).to(self.device)
         self.body.model.to(self.device)  # after the truths: AnnyBody.pose builds its inputs on the CPU
@@ -403,13 +415,13 @@ class BodyTrainer:
         meta = run_meta(self.preset, data=self.run.data, metrics=metrics, steps=self.step_index, seed=self.run.seed)
         save_run(self.checkpoint_path, stages={**self.carried, STAGE_NAME: StageState.from_module(
                      self.model, config=self.model.config, info=info)}, meta=meta, step=self.step_index,
-                 parts=self._parts(), settings=self.settings())
+                 parts=self._parts(), settings=self._saved_settings())
 
     def _parts(self) -> RunParts:
         return RunParts(models={STAGE_NAME: self.model}, optimizers={STAGE_NAME: self.optimizer})
 
     def _resume(self) -> None:
-        self.step_index = resume_run(self.checkpoint_path, parts=self._parts(), settings=self.settings(),
+        self.step_index = resume_run(self.checkpoint_path, parts=self._parts(), settings=self._saved_settings(),
                                      force=self.run.force_resume, legacy_recipe="training").step
 
     def settings(self) -> BodySettings:
@@ -417,6 +429,14 @@ class BodyTrainer:
         # The recipe's own step count, not this run's: a longer --steps extends a run, it does not change it.
         numbers = replace(self.train_config, iterations=recipe(self.run.preset).body.iterations)
         return BodySettings(preset=self.run.preset, seed=self.run.seed, preset_config=self.preset, recipe=numbers)
+
+    def _saved_settings(self) -> dict:
+        """:meth:`settings` as the training state saves and compares them; a flat appearance is left out, so runs
+        on flat views save (and resume from) exactly the settings they did before the appearance existed."""
+        plain = plain_settings(self.settings())
+        if self.train_config.appearance.is_flat:
+            del plain["recipe"]["appearance"]
+        return plain
 
 
 def train_body(run: BodyRunConfig, *, resume: bool = False, progress: bool = True) -> Path:

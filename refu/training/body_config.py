@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from refu.configs import PRESET_NAMES, PresetName
+from refu.data.appearance import AppearanceConfig
 from refu.training.schedule import cosine_lr
 
 
@@ -36,6 +37,10 @@ class BodyTrainingConfig:
     """Mean squared Frobenius distance of the joint rotations to rest."""
     colour_jitter: float = 0.15
     """Per-channel gain in [1 - j, 1 + j] on the subject's pixels (textures vary more than 39 subjects show)."""
+    appearance: AppearanceConfig = AppearanceConfig()
+    """Appearance of the training views (``refu.data.appearance``): flat albedo over white (the default), or
+    photo-like (shaded, over viser's packaged HDRI photographs, jittered, blurred, JPEG'd), since the estimator
+    meets photographs: over photo backgrounds its error was 33.8 cm against 21.7 cm over white (issue 15)."""
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "iterations"):
@@ -49,6 +54,8 @@ class BodyTrainingConfig:
             raise ValueError("loss weights must be non-negative")
         if not 0 <= self.colour_jitter < 1:
             raise ValueError(f"colour_jitter must be in [0, 1), got {self.colour_jitter}")
+        if not isinstance(self.appearance, AppearanceConfig):
+            raise TypeError(f"appearance must be an AppearanceConfig, got {type(self.appearance).__name__}")
 
     def lr_at(self, step: int, total: int) -> float:
         """Cosine from ``lr`` to ``lr * lr_final`` over ``total`` steps."""
@@ -59,11 +66,13 @@ def body_training(name: PresetName) -> BodyTrainingConfig:
     """The body estimator's training numbers in preset ``name`` (its architecture is the preset's ``body``,
     ``refu.configs``). paper: GPU, fresh views, batch 32; demo: 2500 steps of 8 on 16 cached views per
     subject (measured on 39 subjects of a busy 2-core machine, one thread: ~10 min of rendering, 22 min of
-    training, 19 cm mean / 16 cm median held-out error); test: a few steps."""
+    training, 19 cm mean / 16 cm median held-out error, on flat views), now on photo-like views
+    (:meth:`AppearanceConfig.photo`, issue 15); test: a few steps on flat views."""
     if name == "paper":
         return BodyTrainingConfig()
     if name == "demo":
-        return BodyTrainingConfig(batch_size=8, lr=1e-3, iterations=2500, cache_views=16)
+        return BodyTrainingConfig(batch_size=8, lr=1e-3, iterations=2500, cache_views=16,
+                                  appearance=AppearanceConfig.photo())
     if name == "test":
         return BodyTrainingConfig(batch_size=2, lr=1e-3, iterations=4, cache_views=2)
     raise ValueError(f"preset name must be one of {PRESET_NAMES}, got {name!r}")

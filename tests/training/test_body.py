@@ -103,3 +103,28 @@ def test_resume_cuts_the_log_back_and_refuses_changed_settings(data, tmp_path):
         BodyTrainer(_run(data, out, steps=4, lr=2e-3), resume=True)
     train_body(_run(data, out, steps=4), resume=True, progress=False)
     assert [r["step"] for r in csv.DictReader(open(out / "log.csv"))] == ["1", "2", "3", "4"]
+
+
+def test_demo_recipe_trains_on_photo_like_views_and_records_it(data, tmp_path):
+    from refu.checkpoint import CheckpointError, load_training_state, training_state_path
+    from refu.data.appearance import AppearanceConfig
+    from refu.training.body_config import body_training
+
+    assert body_training("demo").appearance == AppearanceConfig.photo()
+    assert body_training("test").appearance.is_flat and body_training("paper").appearance.is_flat
+    flat_out, photo_out = tmp_path / "flat", tmp_path / "photo"
+    train_body(_run(data, flat_out, steps=2), progress=False)
+    train_body(_run(data, photo_out, steps=2, appearance="photo"), progress=False)
+    flat_settings, photo_settings = (load_training_state(training_state_path(p / "body.safetensors")).extra["settings"]
+                                     for p in (flat_out, photo_out))
+    assert "appearance" not in flat_settings["recipe"]  # flat runs save the settings they always did
+    assert photo_settings["recipe"]["appearance"]["background_probability"] == 0.8
+    assert load_checkpoint(photo_out / "body.safetensors").stages["body"].info["recipe"]["appearance"][
+        "backgrounds"] == "train"
+    flat, photo = (BodyTrainer(_run(data, p, steps=2, appearance=a)) for p, a in ((flat_out, None),
+                                                                                   (photo_out, "photo")))
+    assert torch.equal(flat.views.masks, photo.views.masks) and torch.equal(flat.views.source_yaw,
+                                                                            photo.views.source_yaw)
+    assert not torch.equal(flat.views.images, photo.views.images)  # the cache holds the photo-like views
+    with pytest.raises(CheckpointError, match=r"recipe.appearance"):
+        BodyTrainer(_run(data, photo_out, steps=4), resume=True)

@@ -64,16 +64,19 @@ class AppearanceConfig:
     """Chance a view is shaded (else flat albedo)."""
     sh_probability: float = 0.6
     """Of the shaded views, the share lit by random SH (the rest: directional + ambient)."""
-    irradiance_range: tuple[float, float] = (0.25, 1.15)
-    """SH light: its darkest direction maps to a value drawn in [lo, (lo + hi) / 2], its brightest to one in
-    [(lo + hi) / 2, hi] (linear units times the albedo)."""
-    ambient_range: tuple[float, float] = (0.25, 0.6)
-    """Directional light: the ambient share (linear units)."""
-    peak_range: tuple[float, float] = (0.9, 1.25)
+    shadow_range: tuple[float, float] = (0.08, 0.45)
+    """SH light: the irradiance (linear units, times the albedo) of its darkest direction. Real shadow sides are
+    several times darker than lit ones in linear light (a 1:2 ratio hardly shows once in sRGB)."""
+    highlight_range: tuple[float, float] = (0.85, 1.3)
+    """SH light: the irradiance of its brightest direction (above 1 clips the brightest albedos, as an
+    over-exposed photo does)."""
+    ambient_range: tuple[float, float] = (0.1, 0.45)
+    """Directional light: the ambient irradiance (linear units), the light of the shadowed side."""
+    peak_range: tuple[float, float] = (0.85, 1.3)
     """Directional light: ambient + direct on a surface facing the light."""
     light_cone_deg: float = 75.0
     """Directional light: largest angle between the light and the direction towards the camera."""
-    front_bias: float = 0.35
+    front_bias: float = 0.25
     """SH light: a band-1 term towards the camera and up, as most photos are lit from the photographer's side."""
     tint: float = 0.08
     """Largest relative deviation of the light's per-channel gain from grey (0: colourless light)."""
@@ -106,15 +109,16 @@ class AppearanceConfig:
         for f in fields(self):
             if f.name.endswith("probability") and not 0.0 <= getattr(self, f.name) <= 1.0:
                 raise ValueError(f"{f.name} must lie in [0, 1], got {getattr(self, f.name)!r}")
-        for name in ("irradiance_range", "ambient_range", "peak_range", "crop_scale_range", "blur_sigma_range"):
+        for name in ("shadow_range", "highlight_range", "ambient_range", "peak_range", "crop_scale_range", "blur_sigma_range"):
             lo, hi = (float(v) for v in getattr(self, name))
             if not 0.0 <= lo <= hi:
                 raise ValueError(f"{name} must be (lo, hi) with 0 <= lo <= hi, got {getattr(self, name)!r}")
             object.__setattr__(self, name, (lo, hi))
         if not (0.0 < self.crop_scale_range[0] and self.crop_scale_range[1] <= 1.0):
             raise ValueError(f"crop_scale_range must lie in (0, 1], got {self.crop_scale_range!r}")
-        if self.ambient_range[1] > self.peak_range[0]:
-            raise ValueError(f"ambient_range {self.ambient_range} must lie below peak_range {self.peak_range}")
+        if self.ambient_range[1] > self.peak_range[0] or self.shadow_range[1] > self.highlight_range[0]:
+            raise ValueError(f"ambient_range {self.ambient_range} must lie below peak_range {self.peak_range}, "
+                             f"shadow_range {self.shadow_range} below highlight_range {self.highlight_range}")
         lo, hi = self.jpeg_quality_range
         if int(lo) != lo or int(hi) != hi or not 1 <= lo <= hi <= 100:
             raise ValueError(f"jpeg_quality_range must be integers 1 <= lo <= hi <= 100, got {self.jpeg_quality_range!r}")
@@ -207,7 +211,6 @@ def _sphere_directions(n: int = 256) -> np.ndarray:
 
 def draw_light(config: AppearanceConfig, rng: np.random.Generator) -> Light:
     """A random light (camera frame) of ``config``: SH with probability ``sh_probability``, else directional."""
-    lo, hi = config.irradiance_range
     tint = 1.0 + rng.uniform(-config.tint, config.tint, size=3)
     color = tuple(float(c) for c in tint / tint.mean())
     if rng.random() < config.sh_probability:
@@ -217,7 +220,7 @@ def draw_light(config: AppearanceConfig, rng: np.random.Generator) -> Light:
         towards = np.array([-0.45, -0.9, 0.0]) * config.front_bias
         c[1:4] += towards
         values = sh_basis(_sphere_directions()) @ c
-        darkest, brightest = rng.uniform(lo, (lo + hi) / 2), rng.uniform((lo + hi) / 2, hi)
+        darkest, brightest = rng.uniform(*config.shadow_range), rng.uniform(*config.highlight_range)
         # An affine map of the irradiance is still SH (it moves c0 and scales all): kept positive everywhere.
         scale = (brightest - darkest) / max(float(values.max() - values.min()), 1e-6)
         c = c * scale
@@ -418,9 +421,9 @@ def apply_appearance(view: RenderOutput, face_normals_cam: np.ndarray | None, co
             photos = PhotoBank(config.backgrounds)
         elif photos.source != config.backgrounds:
             raise ValueError(f"photos are the {photos.source!r} bank, the config asks for {config.backgrounds!r}")
-        off = view.mask <= 0.5
-        out[off] = photos.crop(out.shape[0] if out.shape[0] == out.shape[1] else max(out.shape[:2]), rng,
-                               config.crop_scale_range)[:out.shape[0], :out.shape[1]][off]
+        h, w = out.shape[:2]
+        photo = photos.crop(max(h, w), rng, config.crop_scale_range)[:h, :w]
+        out = np.where((view.mask <= 0.5)[..., None], photo, out)
     if do_jitter:
         out = jitter_colour(out, rng, config)
     if do_blur:

@@ -104,8 +104,8 @@ def test_random_lights_stay_positive_and_in_range():
         light = ap.draw_light(cfg, np.random.default_rng(seed))
         kinds.add(light.kind)
         e = ap.irradiance(light, directions)
-        assert e.min() >= cfg.irradiance_range[0] * 0.95 and e.max() <= max(cfg.irradiance_range[1],
-                                                                             cfg.peak_range[1]) * 1.05
+        assert e.min() >= min(cfg.shadow_range[0], cfg.ambient_range[0]) * 0.95
+        assert e.max() <= max(cfg.highlight_range[1], cfg.peak_range[1]) * 1.05
         assert abs(np.mean(light.color) - 1) < 1e-6 and max(abs(c - 1) for c in light.color) < 2 * cfg.tint
     assert kinds == {"sh", "directional"}
 

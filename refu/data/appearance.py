@@ -109,7 +109,8 @@ class AppearanceConfig:
         for f in fields(self):
             if f.name.endswith("probability") and not 0.0 <= getattr(self, f.name) <= 1.0:
                 raise ValueError(f"{f.name} must lie in [0, 1], got {getattr(self, f.name)!r}")
-        for name in ("shadow_range", "highlight_range", "ambient_range", "peak_range", "crop_scale_range", "blur_sigma_range"):
+        for name in ("shadow_range", "highlight_range", "ambient_range", "peak_range", "crop_scale_range",
+                     "blur_sigma_range"):
             lo, hi = (float(v) for v in getattr(self, name))
             if not 0.0 <= lo <= hi:
                 raise ValueError(f"{name} must be (lo, hi) with 0 <= lo <= hi, got {getattr(self, name)!r}")
@@ -121,7 +122,8 @@ class AppearanceConfig:
                              f"shadow_range {self.shadow_range} below highlight_range {self.highlight_range}")
         lo, hi = self.jpeg_quality_range
         if int(lo) != lo or int(hi) != hi or not 1 <= lo <= hi <= 100:
-            raise ValueError(f"jpeg_quality_range must be integers 1 <= lo <= hi <= 100, got {self.jpeg_quality_range!r}")
+            raise ValueError(f"jpeg_quality_range must be integers 1 <= lo <= hi <= 100, got "
+                             f"{self.jpeg_quality_range!r}")
         object.__setattr__(self, "jpeg_quality_range", (int(lo), int(hi)))
         if self.backgrounds not in ("train", "heldout"):
             raise ValueError(f"backgrounds must be 'train' or 'heldout', got {self.backgrounds!r}")
@@ -242,7 +244,8 @@ def shade(rgb: np.ndarray, mask: np.ndarray, pixel_normals: np.ndarray, light: L
     on = mask > 0.5
     out = rgb.astype(np.float32, copy=True)
     if pixel_normals.shape != (int(on.sum()), 3):
-        raise ValueError(f"pixel_normals must be ({int(on.sum())}, 3), one per on-mask pixel, got {pixel_normals.shape}")
+        raise ValueError(f"pixel_normals must be ({int(on.sum())}, 3), one per on-mask pixel, got "
+                         f"{pixel_normals.shape}")
     e = irradiance(light, pixel_normals)[:, None] * np.asarray(light.color, np.float32)
     out[on] = linear_to_srgb(srgb_to_linear(out[on]) * e)
     return out

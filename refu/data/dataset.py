@@ -18,9 +18,10 @@ frames agree (projections onto the source mask, renders of the rotated mesh, the
 
 Determinism: sample ``index`` of epoch ``e`` draws all its randomness from
 ``np.random.default_rng([seed, e, index])``, so it does not depend on the worker that builds it, the
-order of access or the cache (the source image's photo-like appearance, ``SampleConfig.appearance``, draws from
-its own generator, :meth:`RefuDataset.appearance_rng`, so it never moves the other draws). Call :meth:`RefuDataset.set_epoch` before iterating a DataLoader each
-epoch (with ``persistent_workers=False``, the default, so each epoch's workers copy the new epoch).
+order of access or the cache (the source image's photo-like appearance, ``SampleConfig.appearance``,
+draws from its own generator, :meth:`RefuDataset.appearance_rng`, so it never moves the other draws).
+Call :meth:`RefuDataset.set_epoch` before iterating a DataLoader each epoch (with
+``persistent_workers=False``, the default, so each epoch's workers copy the new epoch).
 Embree scenes and the body model cannot be pickled: they are built lazily inside each process, and
 dropped when the dataset is pickled or forked.
 

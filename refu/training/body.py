@@ -8,8 +8,9 @@ canonical frame by ``R_y(-theta)`` (exactly what the dataset does before voxelis
 global rotation turned the same way, its joint rotations (local, so frame-free) and its phenotypes.
 The views look like photographs when the recipe's ``appearance`` says so (the demo's:
 :meth:`~refu.data.appearance.AppearanceConfig.photo`, shaded and over viser's packaged HDRI photographs,
-``SampleConfig.appearance``); the ground truth never depends on it. Rendering costs ~0.1 s a view, more than a demo training step, so by default ``cache_views`` views per
-subject (the dataset's own epoch-0 draws) are rendered once into ``OUT/cache/`` (uint8 safetensors per
+``SampleConfig.appearance``); the ground truth never depends on it. Rendering costs ~0.1 s a view,
+more than a demo training step, so by default ``cache_views`` views per subject (the dataset's own
+epoch-0 draws) are rendered once into ``OUT/cache/`` (uint8 safetensors per
 subject, atomic, reused by a resumed run) and held in memory; ``cache_views=0`` renders fresh views
 every step through a DataLoader instead (GPU-scale runs with many subjects).
 

@@ -198,7 +198,8 @@ def _folder(root):
     colors = np.clip(np.stack([0.5 + 0.6 * person.vertices[:, 0], person.vertices[:, 1] / 1.8,
                                0.5 + 1.5 * person.vertices[:, 2]], 1), 0, 1).astype(np.float32)
     (root / "a").mkdir(parents=True)
-    TexturedMesh(norm.apply(person.vertices), np.asarray(person.faces), vertex_colors=colors).save_ply(root / "a" / "mesh.ply")
+    mesh = TexturedMesh(norm.apply(person.vertices), np.asarray(person.faces), vertex_colors=colors)
+    mesh.save_ply(root / "a" / "mesh.ply")
     (root / "a" / "meta.json").write_text(json.dumps({"id": "a", "height_cm": 170.0, "cm_per_unit": norm.cm_per_unit,
                                                       "normalisation": norm.to_dict()}))
     (root / "a" / "body.json").write_text(json.dumps({"format": "refu.body/1", "backend": "anny", "shape": {},

@@ -17,6 +17,9 @@ reason: a network that only ever saw flat albedo over white meets a different di
 3. **Colour jitter** (brightness, contrast, saturation, a small hue turn) of the whole picture, as a
    camera's white balance and exposure would.
 4. **Gaussian blur** (sometimes none), 5. **JPEG** re-encoding at a random quality (OpenCV).
+6. Optionally, **the pipeline's cut-out** (:func:`recomposite`): ``refu-recon`` composites a photo's person
+   over white through the mask it found before any network sees it, so a photo's backdrop reaches a network
+   only where that mask errs; this step imitates it with the true mask grown or shrunk by a few pixels.
 
 The photographs ship inside installed packages and are never downloaded (:class:`PhotoBank`):
 
@@ -104,6 +107,13 @@ class AppearanceConfig:
     """Chance of JPEG re-encoding."""
     jpeg_quality_range: tuple[int, int] = (35, 95)
     """JPEG quality, drawn as an integer in [lo, hi]."""
+    recomposite_probability: float = 0.0
+    """Chance of the pipeline's own last step (:func:`recomposite`): ``refu.pipeline.stages.frame_inputs``
+    cuts a photo's person out through the mask it FOUND and composites it over white, so a network of the
+    pipeline sees a photo's backdrop only where that mask errs; this step shows it the same."""
+    mask_error_px: tuple[int, int] = (-2, 3)
+    """Recomposite: the found mask is the true one grown (> 0) or shrunk (< 0) by an integer number of pixels
+    drawn in [lo, hi] at a 256-pixel image (scaled with the side); segmentation masks tend to be loose."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -125,6 +135,10 @@ class AppearanceConfig:
             raise ValueError(f"jpeg_quality_range must be integers 1 <= lo <= hi <= 100, got "
                              f"{self.jpeg_quality_range!r}")
         object.__setattr__(self, "jpeg_quality_range", (int(lo), int(hi)))
+        lo, hi = self.mask_error_px
+        if int(lo) != lo or int(hi) != hi or not lo <= hi:
+            raise ValueError(f"mask_error_px must be integers lo <= hi, got {self.mask_error_px!r}")
+        object.__setattr__(self, "mask_error_px", (int(lo), int(hi)))
         if self.backgrounds not in ("train", "heldout"):
             raise ValueError(f"backgrounds must be 'train' or 'heldout', got {self.backgrounds!r}")
         for name in ("front_bias", "tint", "brightness", "contrast", "saturation", "hue_deg", "light_cone_deg"):
@@ -143,13 +157,15 @@ class AppearanceConfig:
         return cls()
 
     @classmethod
-    def photo(cls, backgrounds: BackgroundSource = "train") -> AppearanceConfig:
+    def photo(cls, backgrounds: BackgroundSource = "train", *, recomposite: float = 0.0) -> AppearanceConfig:
         """Photo-like views. Shading on 90 % (a few flat views keep the albedo the ground truth shows, and
         the pipeline's own composites over white); photographs behind 80 % (inputs with an alpha or a
         ``--mask`` still arrive over white); jitter on 80 %; blur on half (a sharp render is one kind of
-        photo, a slightly soft one another); JPEG on 70 % (most photos a user has are JPEGs)."""
+        photo, a slightly soft one another); JPEG on 70 % (most photos a user has are JPEGs). ``recomposite``:
+        the chance of the pipeline's cut-out over white through an imperfect mask (:func:`recomposite`)."""
         return cls(shading_probability=0.9, background_probability=0.8, backgrounds=backgrounds,
-                   jitter_probability=0.8, blur_probability=0.5, jpeg_probability=0.7)
+                   jitter_probability=0.8, blur_probability=0.5, jpeg_probability=0.7,
+                   recomposite_probability=recomposite)
 
 
 # ------------------------------------------------------------------------------------ shading
@@ -397,9 +413,11 @@ def jpeg(rgb: np.ndarray, quality: int) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------ all of it
 def apply_appearance(view: RenderOutput, face_normals_cam: np.ndarray | None, config: AppearanceConfig,
-                     rng: np.random.Generator, *, photos: PhotoBank | None = None) -> np.ndarray:
+                     rng: np.random.Generator, *, photos: PhotoBank | None = None,
+                     background: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> np.ndarray:
     """(H, W, 3) float32 sRGB in [0, 1]: ``view``'s albedo made photo-like by ``config`` (shading,
-    background, jitter, blur, JPEG, in that order, each with its probability), drawing from ``rng``.
+    background, jitter, blur, JPEG and the pipeline's re-composite over ``background``, in that order, each
+    with its probability), drawing from ``rng``.
 
     ``face_normals_cam (F, 3)``: unit normals of the rendered mesh's faces in the view's CAMERA frame (see
     :func:`face_normals`; rotate world normals ``n_world @ camera.R_world_cam``); needed only when shading
@@ -433,4 +451,22 @@ def apply_appearance(view: RenderOutput, face_normals_cam: np.ndarray | None, co
         out = blur(out, rng.uniform(*config.blur_sigma_range) * max(out.shape[:2]) / 256.0)
     if do_jpeg:
         out = jpeg(out, int(rng.integers(config.jpeg_quality_range[0], config.jpeg_quality_range[1] + 1)))
+    if config.recomposite_probability > 0 and rng.random() < config.recomposite_probability:
+        lo, hi = config.mask_error_px
+        error = int(round(int(rng.integers(lo, hi + 1)) * max(out.shape[:2]) / 256.0))
+        out = recomposite(out, view.mask, background, error)
     return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+def recomposite(rgb: np.ndarray, mask: np.ndarray, background, error_px: int) -> np.ndarray:
+    """``rgb (H, W, 3)`` cut out through ``mask (H, W)`` grown (``error_px`` > 0) or shrunk (< 0) by
+    ``|error_px|`` pixels (an elliptical structuring element), its edge softened (Gaussian, sigma 0.7 px, as
+    the pipeline's resampled soft mask is), and composited over ``background`` (3 sRGB floats)."""
+    import cv2
+
+    m = (mask > 0.5).astype(np.uint8)
+    if error_px:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * abs(error_px) + 1,) * 2)
+        m = cv2.dilate(m, k) if error_px > 0 else cv2.erode(m, k)
+    soft = cv2.GaussianBlur(m.astype(np.float32), (5, 5), 0.7)[..., None]
+    return (rgb * soft + np.asarray(background, np.float32) * (1.0 - soft)).astype(np.float32)

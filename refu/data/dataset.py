@@ -528,7 +528,8 @@ class RefuDataset(torch.utils.data.Dataset):
         if appearance.background_probability > 0 and self._photos is None:
             self._photos = PhotoBank(appearance.backgrounds)
         normals_cam = entry.face_normals @ camera.R_world_cam.astype(np.float32)  # rows: R_cam_world @ n
-        return apply_appearance(source, normals_cam, appearance, self.appearance_rng(index), photos=self._photos)
+        return apply_appearance(source, normals_cam, appearance, self.appearance_rng(index), photos=self._photos,
+                                background=self.config.background)
 
     # ------------------------------------------------------------------------ per-process state
     def _reset_process_state(self) -> None:

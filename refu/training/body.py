@@ -99,7 +99,8 @@ class BodyRunConfig:
     """Resume even when the saved run's settings (:meth:`BodyTrainer.settings`) differ from these."""
     appearance: Literal["flat", "photo"] | None = None
     """Training views: flat albedo over white, or photo-like (shaded, over packaged photographs, jittered,
-    blurred, JPEG'd; refu.data.appearance) (None: the preset's; demo: photo)."""
+    blurred, JPEG'd, half of them cut out over white as refu-recon frames a photo; refu.data.appearance)
+    (None: the preset's; demo: photo)."""
 
     def training(self) -> BodyTrainingConfig:
         """The preset's training numbers with this run's overrides."""
@@ -107,7 +108,8 @@ class BodyRunConfig:
         overrides = {k: v for k, v in (("iterations", self.steps), ("lr", self.lr), ("batch_size", self.batch),
                                        ("cache_views", self.cache_views)) if v is not None}
         if self.appearance is not None:
-            overrides["appearance"] = AppearanceConfig.photo() if self.appearance == "photo" else AppearanceConfig()
+            overrides["appearance"] = (AppearanceConfig.photo(recomposite=0.5) if self.appearance == "photo"
+                                       else AppearanceConfig())
         return replace(base, **overrides)
 
 

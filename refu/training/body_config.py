@@ -67,12 +67,14 @@ def body_training(name: PresetName) -> BodyTrainingConfig:
     ``refu.configs``). paper: GPU, fresh views, batch 32; demo: 2500 steps of 8 on 16 cached views per
     subject (measured on 39 subjects of a busy 2-core machine, one thread: ~10 min of rendering, 22 min of
     training, 19 cm mean / 16 cm median held-out error, on flat views), now on photo-like views
-    (:meth:`AppearanceConfig.photo`, issue 15); test: a few steps on flat views."""
+    (:meth:`AppearanceConfig.photo`, issue 15; half of them cut out over white through an imperfect mask, as
+    ``refu-recon`` frames a photo, the other half with the photograph's backdrop in view, as a framed tensor or
+    an evaluation render arrives); test: a few steps on flat views."""
     if name == "paper":
         return BodyTrainingConfig()
     if name == "demo":
         return BodyTrainingConfig(batch_size=8, lr=1e-3, iterations=2500, cache_views=16,
-                                  appearance=AppearanceConfig.photo())
+                                  appearance=AppearanceConfig.photo(recomposite=0.5))
     if name == "test":
         return BodyTrainingConfig(batch_size=2, lr=1e-3, iterations=4, cache_views=2)
     raise ValueError(f"preset name must be one of {PRESET_NAMES}, got {name!r}")

@@ -231,3 +231,23 @@ def test_a_photo_sample_differs_from_flat_only_in_the_source_image(tmp_path):
     assert not torch.equal(photo[0].image, photo[1].image)
     with pytest.raises(TypeError, match="appearance"):
         SampleConfig(appearance="photo")
+
+
+def test_the_pipeline_cut_out_keeps_the_person_and_whitens_the_far_backdrop():
+    view, normals = _sphere_view()
+    on = view.mask > 0.5
+    photo = apply_appearance(view, normals, _only(background_probability=1.0), np.random.default_rng(5))
+    import cv2
+
+    for error in (-2, 0, 3):
+        out = ap.recomposite(photo, view.mask, (1.0, 1.0, 1.0), error)
+        band = max(error, 0) + 3
+        far = cv2.dilate(on.astype(np.uint8), np.ones((2 * band + 1,) * 2, np.uint8)) == 0
+        deep = cv2.erode(on.astype(np.uint8), np.ones((2 * (-min(error, 0) + 3) + 1,) * 2, np.uint8)) > 0
+        assert np.allclose(out[far], 1.0) and np.allclose(out[deep], photo[deep], atol=1e-6)
+    grown, shrunk = (ap.recomposite(photo, view.mask, (1.0, 1.0, 1.0), e) for e in (3, -2))
+    assert (np.abs(grown - 1).max(-1) > 1e-3)[~on].sum() > 0  # a loose mask lets some backdrop through
+    assert (np.abs(shrunk - photo).max(-1) > 1e-3)[on].sum() > 0  # a tight one whitens the person's rim
+    cfg = _only(background_probability=1.0, recomposite_probability=1.0)
+    out = apply_appearance(view, normals, cfg, np.random.default_rng(5))
+    assert out.shape == view.rgb.shape and (np.abs(out - 1).max(-1) < 1e-6)[~on].mean() > 0.6

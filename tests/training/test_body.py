@@ -110,7 +110,7 @@ def test_demo_recipe_trains_on_photo_like_views_and_records_it(data, tmp_path):
     from refu.data.appearance import AppearanceConfig
     from refu.training.body_config import body_training
 
-    assert body_training("demo").appearance == AppearanceConfig.photo()
+    assert body_training("demo").appearance == AppearanceConfig.photo(recomposite=0.5)
     assert body_training("test").appearance.is_flat and body_training("paper").appearance.is_flat
     flat_out, photo_out = tmp_path / "flat", tmp_path / "photo"
     train_body(_run(data, flat_out, steps=2), progress=False)

@@ -7,7 +7,8 @@ photo-like, and the augmentation's cost per image.
 Each row is one source view of a ``--split`` subject, drawn by the dataset as training draws it (demo preset
 sizes and camera, ``refine`` stage): the flat albedo render over white (what every stage trained on before issue
 15), the training appearance (``AppearanceConfig.photo()``: shaded, over viser's packaged HDRI photographs,
-jittered, blurred, JPEG'd) and the evaluation appearance (``AppearanceConfig.photo("heldout")``: the same over
+jittered, blurred, JPEG'd), the body estimator's demo recipe (the same, half of it cut out over white through
+an imperfect mask as ``refu-recon`` frames a photo) and the evaluation appearance (``AppearanceConfig.photo("heldout")``: the same over
 scikit-image's photographs, which training never sees). The sheet is written to ``--out`` and its path printed.
 
 With ``--ckpt`` (a checkpoint with a body stage, e.g. ``assets/demo.safetensors``) it then measures the body
@@ -72,7 +73,10 @@ def main(argv: list[str] | None = None) -> int:
     from refu.data.dataset import RefuDataset, sample_config
 
     base = replace(sample_config(preset("demo"), "refine"), image_size=args.size)
+    from refu.training.body_config import body_training
+
     looks = {"flat": AppearanceConfig(), "photo (train)": AppearanceConfig.photo(),
+             "body demo recipe": body_training("demo").appearance,
              "photo (held-out)": AppearanceConfig.photo("heldout")}
     t0 = time.perf_counter()
     banks = {"train": PhotoBank("train"), "heldout": PhotoBank("heldout")}
@@ -85,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     costs: dict[str, list[float]] = {}
     forced = {"shading": dict(shading_probability=1.0), "background": dict(background_probability=1.0),
               "jitter": dict(jitter_probability=1.0), "blur": dict(blur_probability=1.0),
-              "jpeg": dict(jpeg_probability=1.0)}
+              "jpeg": dict(jpeg_probability=1.0), "cut-out": dict(recomposite_probability=1.0)}
     timed = {"training mix": AppearanceConfig.photo(),
              **{k: replace(AppearanceConfig(), **v) for k, v in forced.items()}}
     for i in range(n):

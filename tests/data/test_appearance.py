@@ -251,3 +251,20 @@ def test_the_pipeline_cut_out_keeps_the_person_and_whitens_the_far_backdrop():
     cfg = _only(background_probability=1.0, recomposite_probability=1.0)
     out = apply_appearance(view, normals, cfg, np.random.default_rng(5))
     assert out.shape == view.rgb.shape and (np.abs(out - 1).max(-1) < 1e-6)[~on].mean() > 0.6
+
+
+def test_shading_a_view_from_the_view_cache_renders_it_for_its_faces(tmp_path):
+    from refu.data.thuman import ScanOptions
+
+    root = _folder(tmp_path / "data")
+    cfg = replace(SampleConfig.test(stage="fusion"), source_yaws=(17.0,),
+                  appearance=_only(shading_probability=1.0))
+    live = RefuDataset(root, config=cfg, body_model_factory=_BoxBody)
+    cached = RefuDataset(root, config=cfg, body_model_factory=_BoxBody,
+                         scans=ScanOptions(view_cache=tmp_path / "views"))
+    cached.views.render_subject("a", live._subject(0).renderer, yaws=(17, 197))
+    assert cached.views.load("a", 17.0) is not None and cached.views.load("a", 17.0).face_ids is None
+    a, b = live[0], cached[0]
+    assert torch.equal(a.image, b.image)  # the shaded source is the live render's, not the 8-bit PNG's
+    assert (a.back_image - b.back_image).abs().max() <= 0.5 / 255 + 1e-6  # the back view still came from the PNG
+    assert not torch.equal(a.back_image, b.back_image)

@@ -24,6 +24,10 @@ mapped back through the framing's similarity (as ``bench_photo.py`` does).
 
     python benchmarks/bench_appearance.py --data data/demo/test --ckpt assets/demo.safetensors [--fit-steps 20]
 
+``--masks``: on the same ``--yaws`` views, flat and photo-like over either set of photographs, the share in which
+the pipeline's automatic mask (``segmentation="auto"``, MediaPipe when installed) finds a person and its IoU with
+the true mask.
+
 Cost: milliseconds per image of :func:`apply_appearance` alone (the photographs already read, the render and the
 face normals given), over ``--repeats`` draws per view, for the training mix and for each step forced on (every
 probability 1 for that step alone); the render of the view is timed beside it for scale.
@@ -61,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--yaws", default="0,30,330,90,270,180", help="source yaws of the estimator views")
     p.add_argument("--fit-steps", type=int, default=0, help="also run the pipeline's body stage (N steps)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--masks", action="store_true",
+                   help="also: the pipeline's automatic mask (MediaPipe when installed) on the --yaws views")
     args = p.parse_args(argv)
     import torch
 
@@ -123,9 +129,44 @@ def main(argv: list[str] | None = None) -> int:
     for label, ms in costs.items():
         print(f"apply_appearance, {label:>12}: {np.mean(ms):6.2f} ms per image (median {np.median(ms):.2f}, "
               f"max {np.max(ms):.2f}, {len(ms)} draws)")
+    if args.masks:
+        mask_check(args)
     if args.ckpt is not None:
         estimator_gap(args)
     return 0
+
+
+def mask_check(args) -> None:
+    """Share of the ``--yaws`` views in which the pipeline's automatic mask (``segmentation="auto"``: MediaPipe
+    when installed) finds a person, and its IoU with the true mask, per appearance."""
+    from refu.configs import preset
+    from refu.data.appearance import AppearanceConfig
+    from refu.data.dataset import RefuDataset, sample_config
+    from refu.inputs.image import from_array
+    from refu.inputs.mask import NoPersonError, foreground_mask, mask_iou
+
+    base = sample_config(preset("demo"), "refine")
+    yaws = [float(y) for y in args.yaws.split(",") if y.strip()]
+    print(f"automatic masks on {args.data} ({args.split}) x yaws {yaws}:")
+    for name, look in (("flat", AppearanceConfig()), ("photo (train)", AppearanceConfig.photo()),
+                       ("photo (held-out)", AppearanceConfig.photo("heldout"))):
+        ious, missed = [], 0
+        for yaw in yaws:
+            dataset = RefuDataset(args.data, split=args.split, config=replace(base, source_yaws=(yaw,),
+                                                                               appearance=look), seed=args.seed)
+            for i in range(min(args.subjects, len(dataset.subjects)) if args.subjects else len(dataset.subjects)):
+                sample = dataset.assemble(i)
+                picture = np.round(sample.image.permute(1, 2, 0).numpy() * 255).astype(np.uint8)
+                try:
+                    found = foreground_mask(from_array(picture), segmentation="auto")
+                except NoPersonError:
+                    missed += 1
+                    continue
+                ious.append(mask_iou(found.mask, sample.mask[0].numpy()))
+        n = len(ious) + missed
+        print(f"  {name:>16}: person found in {len(ious)} of {n} views ({100 * len(ious) / n:.0f}%), mask IoU median "
+              f"{np.median(ious) if ious else float('nan'):.3f}, mean {np.mean(ious) if ious else float('nan'):.3f}, "
+              f"min {np.min(ious) if ious else float('nan'):.3f}")
 
 
 WAYS = ("flat", "photo", "photo+mask", "photo+auto")

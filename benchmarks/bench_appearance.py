@@ -8,8 +8,9 @@ Each row is one source view of a ``--split`` subject, drawn by the dataset as tr
 sizes and camera, ``refine`` stage): the flat albedo render over white (what every stage trained on before issue
 15), the training appearance (``AppearanceConfig.photo()``: shaded, over viser's packaged HDRI photographs,
 jittered, blurred, JPEG'd), the body estimator's demo recipe (the same, half of it cut out over white through
-an imperfect mask as ``refu-recon`` frames a photo) and the evaluation appearance (``AppearanceConfig.photo("heldout")``: the same over
-scikit-image's photographs, which training never sees). The sheet is written to ``--out`` and its path printed.
+an imperfect mask as ``refu-recon`` frames a photo) and the evaluation appearance
+(``AppearanceConfig.photo("heldout")``: the same over scikit-image's photographs, which training never sees).
+The sheet is written to ``--out`` and its path printed.
 
 With ``--ckpt`` (a checkpoint with a body stage, e.g. ``assets/demo.safetensors``) it then measures the body
 estimator on the held-out views of every subject from ``--yaws``, flat against photo-like over the HELD-OUT
@@ -74,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from refu.cameras import Camera
     from refu.configs import preset
-    from refu.data.appearance import AppearanceConfig, PhotoBank, apply_appearance, face_normals
+    from refu.data.appearance import AppearanceConfig, PhotoBank
     from refu.data.contact_sheet import contact_sheet, save_rgb
     from refu.data.dataset import RefuDataset, sample_config
 
@@ -93,11 +94,6 @@ def main(argv: list[str] | None = None) -> int:
     n = min(args.subjects, len(first.subjects))
     tiles, render_ms = [], []
     costs: dict[str, list[float]] = {}
-    forced = {"shading": dict(shading_probability=1.0), "background": dict(background_probability=1.0),
-              "jitter": dict(jitter_probability=1.0), "blur": dict(blur_probability=1.0),
-              "jpeg": dict(jpeg_probability=1.0), "cut-out": dict(recomposite_probability=1.0)}
-    timed = {"training mix": AppearanceConfig.photo(),
-             **{k: replace(AppearanceConfig(), **v) for k, v in forced.items()}}
     for i in range(n):
         for k in range(args.views):
             item = i * args.views + k
@@ -105,20 +101,9 @@ def main(argv: list[str] | None = None) -> int:
                 sample = dataset.assemble(item)
                 image = (sample.image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
                 tiles.append(_label(image, f"{first.subjects[i].id} yaw {float(sample.source_yaw):.0f}: {name}"))
-            # Timing: the same view rendered once, the augmentation drawn --repeats times.
-            entry = first._subject(i)
             camera = replace(base.camera, pitch=float(sample.pitch)).with_yaw(float(sample.source_yaw))
-            t0 = time.perf_counter()
-            view = entry.renderer.render(camera)
-            render_ms.append((time.perf_counter() - t0) * 1e3)
-            normals = face_normals(entry.scan.mesh.vertices, entry.scan.mesh.faces) @ camera.R_world_cam.astype(
-                np.float32)
-            for label, cfg in timed.items():
-                for r in range(args.repeats):
-                    rng = np.random.default_rng([args.seed, item, r])
-                    t0 = time.perf_counter()
-                    apply_appearance(view, normals, cfg, rng, photos=banks[cfg.backgrounds])
-                    costs.setdefault(label, []).append((time.perf_counter() - t0) * 1e3)
+            render_ms.append(time_view(first._subject(i), camera, banks, costs, seed=[args.seed, item],
+                                       repeats=args.repeats))
     sheet = contact_sheet(tiles, columns=len(looks))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     save_rgb(args.out, sheet)
@@ -167,6 +152,29 @@ def mask_check(args) -> None:
         print(f"  {name:>16}: person found in {len(ious)} of {n} views ({100 * len(ious) / n:.0f}%), mask IoU median "
               f"{np.median(ious) if ious else float('nan'):.3f}, mean {np.mean(ious) if ious else float('nan'):.3f}, "
               f"min {np.min(ious) if ious else float('nan'):.3f}")
+
+
+def time_view(entry, camera, banks, costs: dict[str, list[float]], *, seed: list[int], repeats: int) -> float:
+    """Render one view of the dataset's cached subject ``entry`` (returns its ms) and time ``apply_appearance`` on
+    it ``repeats`` times for the training mix and each step forced on alone (ms appended to ``costs``)."""
+    from refu.data.appearance import AppearanceConfig, apply_appearance, face_normals
+
+    forced = {"shading": dict(shading_probability=1.0), "background": dict(background_probability=1.0),
+              "jitter": dict(jitter_probability=1.0), "blur": dict(blur_probability=1.0),
+              "jpeg": dict(jpeg_probability=1.0), "cut-out": dict(recomposite_probability=1.0)}
+    timed = {"training mix": AppearanceConfig.photo(),
+             **{k: replace(AppearanceConfig(), **v) for k, v in forced.items()}}
+    t0 = time.perf_counter()
+    view = entry.renderer.render(camera)
+    render_ms = (time.perf_counter() - t0) * 1e3
+    normals = face_normals(entry.scan.mesh.vertices, entry.scan.mesh.faces) @ camera.R_world_cam.astype(np.float32)
+    for label, cfg in timed.items():
+        for r in range(repeats):
+            rng = np.random.default_rng([*seed, r])
+            t0 = time.perf_counter()
+            apply_appearance(view, normals, cfg, rng, photos=banks[cfg.backgrounds])
+            costs.setdefault(label, []).append((time.perf_counter() - t0) * 1e3)
+    return render_ms
 
 
 WAYS = ("flat", "photo", "photo+mask", "photo+auto")

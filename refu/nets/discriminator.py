@@ -23,6 +23,10 @@ feature and pixel, averaged over channels and pixels (within ``mbstd_features`` 
 appended as constant channels: with batch 1 the extra channel is sqrt(eps). A score therefore depends on
 the other samples of its group.
 
+:meth:`Discriminator.forward_with_features` also returns every residual block's output (the intermediate
+features of pix2pixHD's feature-matching loss, ``refu.training.refine_losses.feature_matching_loss``);
+it adds no parameter, so checkpoints are unchanged.
+
 Parameter counts: ``paper`` 28,983,041; ``demo`` 1,192,417; ``test`` 74,433. Forward cost at batch 1:
 ``paper`` 123 GFLOP, ``demo`` 0.60 GFLOP.
 """
@@ -129,6 +133,14 @@ class Discriminator(nn.Module):
         self.out = EqualLinear(config.fc_width, 1)
 
     def forward(self, image: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
+        return self.forward_with_features(image, condition)[0]
+
+    def forward_with_features(self, image: torch.Tensor,
+                              condition: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """The logits ``(B, 1)`` of :meth:`forward` and the output of every residual block, in order:
+        ``len(widths) - 1`` maps ``(B, widths[k + 1], R / 2^(k + 1), R / 2^(k + 1))`` (the features
+        pix2pixHD's feature matching compares; the layers after the last block, minibatch stddev onward,
+        are not among them). One pass: the logits are the same as :meth:`forward`'s."""
         cfg = self.config
         r = cfg.resolution
         if image.ndim != 4 or tuple(image.shape[1:]) != (cfg.image_channels, r, r):
@@ -137,8 +149,10 @@ class Discriminator(nn.Module):
             raise ValueError(f"condition must be (B={image.shape[0]}, {cfg.condition_channels}, {r}, {r}), "
                              f"got {tuple(condition.shape)}")
         x = lrelu(self.from_input(torch.cat([image, condition], dim=1) * 2.0 - 1.0))
+        features = []
         for block in self.blocks:
             x = block(x)
+            features.append(x)
         x = minibatch_stddev(x, group_size=cfg.mbstd_group, num_features=cfg.mbstd_features)
         x = lrelu(self.conv(x))
-        return self.out(lrelu(self.fc(x.flatten(1))))
+        return self.out(lrelu(self.fc(x.flatten(1)))), features

@@ -27,7 +27,9 @@ One step: the discriminator on the ground-truth back view (real) and the generat
 ground-truth mask in training and the rendered one at inference) and conditioned on I'_trg, with lazy R1
 every ``r1_every`` steps; then the generator on eq. 11 (non-saturating loss through D, masked L1, and
 the VGG perceptual loss when ``vgg_weights`` is given: without them the term is off, the run says so and
-the checkpoint records it). Adam as the paper: lr 2e-3 * ratio, betas (0, 0.99 ** ratio), ratio 4/5
+the checkpoint records it) plus pix2pixHD's feature matching through the same frozen D at weight
+``feature_match`` (computed and logged as ``fm`` at any weight; the real branch's features without
+autograd). Adam as the paper: lr 2e-3 * ratio, betas (0, 0.99 ** ratio), ratio 4/5
 for G and 16/17 for D.
 
 A run folder holds ``refine.safetensors`` (the generator as stage ``refine`` with the stages carried
@@ -43,6 +45,7 @@ import copy
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -62,11 +65,12 @@ from refu.training.scaffold import DataPosition, RunParts, epoch_order, load_ini
 from refu.training.recipes import recipe
 from refu.training.refine_config import RefineTrainingConfig
 from refu.training.state import require_finite_weights
-from refu.training.refine_losses import (discriminator_adv_loss, generator_adv_loss, generator_total, masked_l1,
-                                         perceptual_loss_from, r1_penalty)
+from refu.training.refine_losses import (discriminator_adv_loss, feature_matching_loss, generator_adv_loss,
+                                         generator_total, masked_l1, perceptual_loss_from, r1_penalty)
 
 CHECKPOINT_NAME = "refine.safetensors"
-LOG_FIELDS = ("step", "seconds", "g_total", "l1", "vgg", "adv", "d_adv", "r1")
+LOG_FIELDS = ("step", "seconds", "g_total", "l1", "vgg", "adv", "d_adv", "r1", "fm")
+"""log.csv's columns (``fm`` last: a run logged before it resumes with its older columns in place)."""
 
 
 @dataclass(frozen=True)
@@ -145,6 +149,10 @@ class RefineSettings:
     """The architecture (the generator's modulation among it)."""
     recipe: RefineTrainingConfig
     """The training numbers."""
+
+    ADDED_SINCE: ClassVar[tuple[tuple[str, object], ...]] = (("recipe.losses.feature_match", 0.0),)
+    """Settings gained after runs were saved, with the value those runs trained with (filled into their
+    saved settings on resume, ``refu.training.state.fill_added_settings``)."""
 
 
 class RefineTrainer:
@@ -276,14 +284,17 @@ class RefineTrainer:
         self.precision.backward(d_loss)
         dist_utils.average_gradients(self.discriminator)
         self.precision.step(self.opt_d)
-        # Generator: eq. 11.
+        # Generator: eq. 11 and feature matching, through the frozen D (its real features without autograd).
         self.discriminator.requires_grad_(False)
         with self.precision.autocast():
             fake = self.refine(batch, mask, generator=self.noise)
-            adv = generator_adv_loss(self.discriminator(self._composite(fake, mask), coarse))
+            fake_logits, fake_features = self.discriminator.forward_with_features(self._composite(fake, mask), coarse)
+            with torch.no_grad():
+                real_features = self.discriminator.forward_with_features(real, coarse)[1]
+            fm = feature_matching_loss(fake_features, real_features)
             vgg = None if self.perceptual is None else self.perceptual(fake, target, mask)
-            terms = generator_total(l1=masked_l1(fake, target, mask), adv=adv, vgg=vgg, weights=self.weights,
-                                    adv_weight=self.weights.adv_at(self.step_index))
+            terms = generator_total(l1=masked_l1(fake, target, mask), adv=generator_adv_loss(fake_logits), vgg=vgg,
+                                    weights=self.weights, adv_weight=self.weights.adv_at(self.step_index), fm=fm)
         self.opt_g.zero_grad(set_to_none=True)
         self.precision.backward(terms["total"])
         self.discriminator.requires_grad_(True)
@@ -292,7 +303,7 @@ class RefineTrainer:
         self.precision.update()
         self.step_index += 1
         self._update_ema()
-        out = {"g_total": terms["total"], "l1": terms["l1"], "adv": terms["adv"], "d_adv": d_adv}
+        out = {"g_total": terms["total"], "l1": terms["l1"], "adv": terms["adv"], "d_adv": d_adv, "fm": fm}
         if vgg is not None:
             out["vgg"] = vgg
         if r1 is not None:
@@ -376,5 +387,5 @@ def train_refine(run: RefineRunConfig, *, resume: bool = False, progress: bool =
         for note in trainer.precision.notes:
             print(f"refu-train refine: {note}", flush=True)
     return run_training(trainer, out=run.out, resume=resume, progress=progress, desc="refine", log_fields=LOG_FIELDS,
-                        postfix=("l1", "adv", "d_adv"),
+                        postfix=("l1", "adv", "fm", "d_adv"),
                         every=Intervals(run.log_every, run.checkpoint_every, run.preview_every))

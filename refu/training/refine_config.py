@@ -28,11 +28,15 @@ class RefineLossWeights:
     adv_warmup: int = 0
     """Generator steps over which the adversarial weight ramps linearly from 0 to ``adv`` (0: from the
     first step, as the paper). The discriminator trains from the first step either way."""
+    feature_match: float = 0.0
+    """Weight of pix2pixHD's discriminator feature matching (``refine_losses.feature_matching_loss``, our
+    addition: a perceptual term without downloaded weights); 0, the paper's recipe, leaves it out of the
+    objective (it is still logged). Runs saved before the field existed trained with 0."""
 
     def __post_init__(self) -> None:
         if not (isinstance(self.adv_warmup, int) and self.adv_warmup >= 0):
             raise ValueError(f"RefineLossWeights.adv_warmup must be an integer >= 0, got {self.adv_warmup!r}")
-        for name in ("l1", "vgg", "adv", "r1_gamma"):
+        for name in ("l1", "vgg", "adv", "r1_gamma", "feature_match"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"RefineLossWeights.{name} must be a finite number >= 0, got {value!r}")
@@ -133,6 +137,14 @@ def demo_refine_training() -> RefineTrainingConfig:
     view came out worse than the coarse one (issue 4); at weight 1 after the L1 change, sharp texture that
     did not line up with the ground truth still cost more L1 than it saved (24 held-out views: L1 0.0924
     against the coarse 0.0875); at 0.1 the refined view is better on both L1 and PSNR (0.0867 / 16.63 dB
-    against 0.0875 / 16.41; README, *Measured*)."""
+    against 0.0875 / 16.41; README, *Measured*), but by 1% only: the refiner stays close to the coarse view
+    (issue 16).
+
+    Since issue 16 the generator also matches the discriminator's features (``feature_match`` 40, our
+    perceptual term without VGG weights). The weight makes the term the size of the weighted L1 at the
+    start: over the first 30 steps of this recipe from the bundled checkpoint (demo preset, 6 cached views of
+    3 synthetic subjects of seed 5) the raw term was 0.019-0.059 (mean 0.033), 0.019-0.034 times (mean 0.026)
+    the weighted L1 (10 x 0.079-0.288), so 40 puts it at 0.8-1.4 times (mean 1.0). In our normalisation (a
+    mean over the layers) pix2pixHD's lambda_FM 10 on a sum over its 4 maps is the same 40."""
     return RefineTrainingConfig(iterations=1500, views_per_subject=4, mirror=True,
-                                losses=RefineLossWeights(l1=10.0, adv=0.1, adv_warmup=500))
+                                losses=RefineLossWeights(l1=10.0, adv=0.1, adv_warmup=500, feature_match=40.0))

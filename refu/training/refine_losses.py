@@ -18,7 +18,10 @@ softplus(-D(real)) + (gamma / 2) ||grad_x D(real)||^2 (:func:`discriminator_adv_
 and the generator minimises the non-saturating softplus(-D(fake)) (:func:`generator_adv_loss`), which is
 the generator's part of eq. 10 with the paper's g (-E[g(D(fake))]). Eq. 11 (:func:`generator_total`) is
 adv * L_adv + vgg * L_vgg + l1 * L_l1 with the weights of
-:class:`refu.training.refine_config.RefineLossWeights` (re-exported here).
+:class:`refu.training.refine_config.RefineLossWeights` (re-exported here), plus our addition,
+``feature_match`` * L_fm: pix2pixHD's discriminator feature matching (:func:`feature_matching_loss`), a
+perceptual term that needs no downloaded weights (its features are the discriminator's own, trained on the
+back views); the paper's recipe has it at 0.
 
 The paper gives no values for lambda_l1, lambda_vgg and the R1 lambda. Our defaults (l1 = 1, vgg = 1, adv = 1,
 R1 gamma = 10 applied lazily every 16 discriminator steps) are those of Pose with Style (AlBahar et al. 2021),
@@ -155,14 +158,49 @@ def r1_penalty(real_logits: torch.Tensor, real_inputs: torch.Tensor | Sequence[t
     return squared.mean()
 
 
+def feature_matching_loss(fake_features: Sequence[torch.Tensor], real_features: Sequence[torch.Tensor], *,
+                          layer_weights: Sequence[float] | None = None) -> torch.Tensor:
+    """pix2pixHD's discriminator feature matching (Wang et al. 2018, eq. 4): ``sum_i w_i *
+    mean|D_i(fake) - D_i(real)|``, a scalar, over the discriminator's intermediate feature maps ``D_i``
+    (:meth:`refu.nets.discriminator.Discriminator.forward_with_features`; each mean over batch, channels and
+    positions). ``layer_weights`` default to ``1 / len(features)`` each, so the term is the mean over the
+    layers; pix2pixHD weighs each of its n_layers + 1 maps by 4 / (n_layers + 1) (1 for its default 4 maps,
+    a sum) and each of its num_D discriminators by 1 / num_D, then the whole by lambda_FM = 10. Its images
+    are in [-1, 1] as our discriminator's inputs are (it maps [0, 1] itself). The real features are detached:
+    gradients reach the fake branch only (and through it the generator; the caller freezes D's parameters
+    as for the adversarial term). 0 for identical features."""
+    fake_features, real_features = list(fake_features), list(real_features)
+    if not fake_features or len(fake_features) != len(real_features):
+        raise ValueError(f"fake_features and real_features must be non-empty lists of the same length, got "
+                         f"{len(fake_features)} and {len(real_features)}")
+    if layer_weights is None:
+        layer_weights = [1.0 / len(fake_features)] * len(fake_features)
+    if len(layer_weights) != len(fake_features):
+        raise ValueError(f"layer_weights must have one entry per feature map ({len(fake_features)}), "
+                         f"got {len(layer_weights)}")
+    total = fake_features[0].new_zeros((), dtype=torch.float32)
+    for k, (weight, fake, real) in enumerate(zip(layer_weights, fake_features, real_features)):
+        if fake.shape != real.shape:
+            raise ValueError(f"feature map {k}: fake {tuple(fake.shape)} and real {tuple(real.shape)} differ")
+        total = total + float(weight) * F.l1_loss(fake.float(), real.detach().float())
+    return total
+
+
 def generator_total(*, l1: torch.Tensor, adv: torch.Tensor, vgg: torch.Tensor | None,
-                    weights: RefineLossWeights, adv_weight: float | None = None) -> dict[str, torch.Tensor]:
-    """Eq. 11: the terms by name plus ``total`` = adv * L_adv + vgg * L_vgg + l1 * L_l1 (all scalars);
-    ``adv_weight`` replaces ``weights.adv`` (the trainer passes :meth:`RefineLossWeights.adv_at` of its step).
-    ``vgg`` is None when the perceptual loss is off; the term is then absent and its weight counts as 0."""
+                    weights: RefineLossWeights, adv_weight: float | None = None,
+                    fm: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Eq. 11 plus feature matching: the terms by name plus ``total`` = adv * L_adv + vgg * L_vgg + l1 * L_l1
+    + feature_match * L_fm (all scalars); ``adv_weight`` replaces ``weights.adv`` (the trainer passes
+    :meth:`RefineLossWeights.adv_at` of its step). ``vgg`` is None when the perceptual loss is off; the term is
+    then absent and its weight counts as 0. ``fm`` (:func:`feature_matching_loss`) is None when not computed;
+    given, it is reported, and it joins the total when ``weights.feature_match`` > 0."""
     terms = {"l1": l1, "adv": adv}
     total = weights.l1 * l1 + (weights.adv if adv_weight is None else adv_weight) * adv
     if vgg is not None:
         terms["vgg"] = vgg
         total = total + weights.vgg * vgg
+    if fm is not None:
+        terms["fm"] = fm
+        if weights.feature_match > 0:
+            total = total + weights.feature_match * fm
     return {**terms, "total": total}

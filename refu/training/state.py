@@ -123,10 +123,27 @@ def upgrade_settings(saved: Mapping[str, Any], now: Any, *, legacy_recipe: str) 
     return upgraded
 
 
+def fill_added_settings(saved: Mapping[str, Any], added: Iterable[tuple[str, Any]]) -> dict[str, Any]:
+    """``saved`` (a plain settings dict) with each dotted key of ``added`` that it lacks set to its value:
+    settings a record gained after older runs were saved, with the value those runs trained with (a
+    settings record lists them as its class attribute ``ADDED_SINCE``). A key whose parent is missing too
+    is left alone (that older layout is :func:`upgrade_settings`' business)."""
+    out = _to_plain(saved)
+    for key, value in added:
+        *parents, leaf = key.split(".")
+        node = out
+        for part in parents:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict) and leaf not in node:
+            node[leaf] = _to_plain(value)
+    return out
+
+
 def check_settings(state: TrainingState, now: Any, *, force: bool, legacy_recipe: str | None = None) -> list[str]:
     """Compare the saved run's settings with ``now`` (a settings record), field by field; settings of an
     older layout are first brought to today's (:func:`upgrade_settings`, when ``legacy_recipe`` says where
-    their training numbers were). A mismatch raises :class:`CheckpointError` (which settings differ, how to
+    their training numbers were), and fields the record gained since take their older value
+    (:func:`fill_added_settings`). A mismatch raises :class:`CheckpointError` (which settings differ, how to
     override) unless ``force``; returns the differences (empty when they agree or the state predates saved
     settings)."""
     saved = state.extra.get(SETTINGS_KEY)
@@ -134,6 +151,7 @@ def check_settings(state: TrainingState, now: Any, *, force: bool, legacy_recipe
         return []
     if legacy_recipe is not None:
         saved = upgrade_settings(saved, now, legacy_recipe=legacy_recipe)
+    saved = fill_added_settings(saved, getattr(now, "ADDED_SINCE", ()))
     differences = settings_differences(saved, now)
     if differences and not force:
         shown = "; ".join(differences[:_SHOWN]) + (f"; and {len(differences) - _SHOWN} more"
@@ -222,6 +240,8 @@ def start_log(path: Path, fields: Sequence[str], *, resume: bool, step: int) -> 
         with open(path, newline="") as f:
             rows = [r for r in csv.reader(f) if r]
         rows = rows[:1] + [r for r in rows[1:] if _step_of(r) is not None and _step_of(r) <= step]
+        if rows and rows[0] != list(fields) and list(fields)[:len(rows[0])] == rows[0]:
+            rows[0] = list(fields)  # a run logged before columns were appended: its rows leave them empty
     if not rows:
         rows = [list(fields)]
     text = io.StringIO()

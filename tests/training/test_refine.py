@@ -198,3 +198,58 @@ def test_resume_refuses_another_modulation_unless_forced(initial, tmp_path):
         RefineTrainer(run, resume=True)
     with pytest.raises(CheckpointError, match="does not match"):  # forced: the weights themselves differ
         RefineTrainer(dataclasses.replace(run, force_resume=True), resume=True)
+
+
+def test_a_step_logs_feature_matching_and_a_positive_weight_trains_with_it(initial, tmp_path):
+    import dataclasses
+
+    data, ckpt = initial
+    out = tmp_path / "fm"
+    train_refine(_run(data, ckpt, out, steps=1), progress=False)
+    rows = list(csv.DictReader(open(out / "log.csv")))
+    assert rows[0]["fm"] not in ("", "nan") and float(rows[0]["fm"]) > 0
+    r = recipe("test").refine
+    weighted = dataclasses.replace(r, losses=dataclasses.replace(r.losses, feature_match=5.0))
+    plain = RefineTrainer(_run(data, ckpt, tmp_path / "p", steps=1))
+    with_fm = RefineTrainer(dataclasses.replace(_run(data, ckpt, tmp_path / "w", steps=1), training=weighted))
+    a, b = plain.step(), with_fm.step()  # same seed, same batch: the totals differ by 5 * fm
+    assert a["fm"] == pytest.approx(b["fm"]) and b["g_total"] == pytest.approx(a["g_total"] + 5.0 * b["fm"], rel=1e-4)
+
+
+def _save_without_feature_match(monkeypatch):
+    """Make the trainer save its settings as a run from before ``feature_match`` existed."""
+    import refu.training.scaffold as scaffold
+
+    today = scaffold.plain_settings
+
+    def older(settings):
+        plain = today(settings)
+        del plain["recipe"]["losses"]["feature_match"]
+        return plain
+
+    monkeypatch.setattr(scaffold, "plain_settings", older)
+
+
+def test_a_run_saved_before_feature_matching_resumes(initial, tmp_path, monkeypatch):
+    import dataclasses
+
+    from refu.checkpoint import load_training_state, training_state_path
+
+    data, ckpt = initial
+    out = tmp_path / "old"
+    with monkeypatch.context() as m:
+        _save_without_feature_match(m)
+        train_refine(_run(data, ckpt, out, steps=2), progress=False)
+    saved = load_training_state(training_state_path(out / "refine.safetensors")).extra["settings"]
+    assert "feature_match" not in saved["recipe"]["losses"]
+    log = out / "log.csv"  # as an older run logged it: no fm column
+    rows = [r[:-1] for r in csv.reader(open(log))]
+    log.write_text("".join(",".join(r) + "\n" for r in rows))
+    train_refine(_run(data, ckpt, out, steps=3), resume=True, progress=False)
+    got = list(csv.DictReader(open(log)))
+    assert [r["step"] for r in got] == ["1", "2", "3"] and got[0]["fm"] is None and float(got[2]["fm"]) > 0
+    # The older run trained without feature matching: a recipe with it is another run.
+    r = recipe("test").refine
+    weighted = dataclasses.replace(r, losses=dataclasses.replace(r.losses, feature_match=1.0))
+    with pytest.raises(CheckpointError, match=r"recipe.losses.feature_match: saved 0.0, now 1.0"):
+        RefineTrainer(dataclasses.replace(_run(data, ckpt, out, steps=4), training=weighted), resume=True)

@@ -1,4 +1,5 @@
-"""Refinement losses (eq. 8-11): masked L1, VGG perceptual loss, non-saturating GAN losses, R1, weights."""
+"""Refinement losses (eq. 8-11): masked L1, VGG perceptual loss, non-saturating GAN losses, R1, weights;
+discriminator feature matching (pix2pixHD)."""
 
 import math
 
@@ -8,7 +9,7 @@ import torch
 from refu.nets.vgg import VGGFeatures, WeightsFileError
 from refu.training.refine_losses import (
     PAPER_VGG_LAYERS, PAPER_VGG_WEIGHTS, PerceptualLoss, RefineLossWeights, discriminator_adv_loss,
-    generator_adv_loss, generator_total, masked_l1, perceptual_loss_from, r1_penalty,
+    feature_matching_loss, generator_adv_loss, generator_total, masked_l1, perceptual_loss_from, r1_penalty,
 )
 
 
@@ -185,3 +186,74 @@ def test_generator_total_with_and_without_the_perceptual_term():
     assert float(on["total"]) == pytest.approx(2.0 * 0.1 + 0.5 * 0.7 + 3.0 * 0.2)
     off = generator_total(l1=l1, adv=adv, vgg=None, weights=weights)
     assert set(off) == {"l1", "adv", "total"} and float(off["total"]) == pytest.approx(2.0 * 0.1 + 0.5 * 0.7)
+
+
+def test_generator_total_adds_feature_matching_only_at_a_positive_weight():
+    l1, adv, fm = torch.tensor(0.1), torch.tensor(0.7), torch.tensor(0.3)
+    off = generator_total(l1=l1, adv=adv, vgg=None, weights=RefineLossWeights(l1=2.0, adv=0.5), fm=fm)
+    assert float(off["fm"]) == pytest.approx(0.3) and float(off["total"]) == pytest.approx(0.2 + 0.35)
+    on = generator_total(l1=l1, adv=adv, vgg=None, weights=RefineLossWeights(l1=2.0, adv=0.5, feature_match=4.0),
+                         fm=fm)
+    assert float(on["total"]) == pytest.approx(0.2 + 0.35 + 4.0 * 0.3)
+    assert "fm" not in generator_total(l1=l1, adv=adv, vgg=None, weights=RefineLossWeights())
+    assert RefineLossWeights().feature_match == 0.0  # the paper's recipe: no feature matching
+    with pytest.raises(ValueError, match="feature_match"):
+        RefineLossWeights(feature_match=-1.0)
+
+
+# ------------------------------------------------------------------------------ feature matching
+@pytest.fixture(scope="module")
+def discriminator():
+    from refu.nets.discriminator import Discriminator, DiscriminatorConfig
+
+    torch.manual_seed(0)
+    return Discriminator(DiscriminatorConfig.test())
+
+
+def test_forward_with_features_gives_the_logits_and_every_block_output(discriminator):
+    cfg = discriminator.config
+    g = torch.Generator().manual_seed(1)
+    image, condition = torch.rand(2, 3, 64, 64, generator=g), torch.rand(2, 3, 64, 64, generator=g)
+    logits, features = discriminator.forward_with_features(image, condition)
+    assert torch.equal(logits, discriminator(image, condition))
+    assert [tuple(f.shape) for f in features] == [(2, cfg.widths[k + 1], 64 >> (k + 1), 64 >> (k + 1))
+                                                  for k in range(len(cfg.widths) - 1)]
+    names = set(discriminator.state_dict())  # no new parameters or buffers: checkpoints are unchanged
+    assert all(n.split(".")[0] in ("from_input", "blocks", "conv", "fc", "out") for n in names)
+
+
+def test_feature_matching_is_zero_for_identical_images_and_positive_otherwise(discriminator):
+    g = torch.Generator().manual_seed(2)
+    real, condition = torch.rand(2, 3, 64, 64, generator=g), torch.rand(2, 3, 64, 64, generator=g)
+    real_features = discriminator.forward_with_features(real, condition)[1]
+    same = feature_matching_loss(discriminator.forward_with_features(real.clone(), condition)[1], real_features)
+    assert float(same.detach()) == 0.0
+    fake = (real + 0.1 * torch.randn(real.shape, generator=g)).clamp(0, 1)
+    fake_features = discriminator.forward_with_features(fake, condition)[1]
+    loss = feature_matching_loss(fake_features, real_features)
+    expected = sum((f - r).abs().mean() for f, r in zip(fake_features, real_features)) / len(fake_features)
+    assert float(loss.detach()) > 0
+    torch.testing.assert_close(loss, expected)
+    weighted = feature_matching_loss(fake_features, real_features, layer_weights=[1.0] + [0.0] * 3)
+    torch.testing.assert_close(weighted, (fake_features[0] - real_features[0]).abs().mean())
+    with pytest.raises(ValueError, match="same length"):
+        feature_matching_loss(fake_features[:2], real_features)
+    with pytest.raises(ValueError, match="layer_weights"):
+        feature_matching_loss(fake_features, real_features, layer_weights=[1.0])
+
+
+def test_feature_matching_gradients_reach_the_fake_not_the_discriminator_or_the_real(discriminator):
+    g = torch.Generator().manual_seed(3)
+    real = torch.rand(1, 3, 64, 64, generator=g).requires_grad_(True)
+    fake = torch.rand(1, 3, 64, 64, generator=g).requires_grad_(True)  # the generator's output
+    condition = torch.rand(1, 3, 64, 64, generator=g)
+    discriminator.requires_grad_(False)  # as the trainer's generator step
+    try:
+        loss = feature_matching_loss(discriminator.forward_with_features(fake, condition)[1],
+                                     discriminator.forward_with_features(real, condition)[1])
+        loss.backward()
+    finally:
+        discriminator.requires_grad_(True)
+    assert fake.grad is not None and float(fake.grad.abs().sum()) > 0
+    assert real.grad is None  # the real branch is detached
+    assert all(p.grad is None for p in discriminator.parameters())

@@ -15,6 +15,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,11 +31,34 @@ def masked_scores(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> t
     return float(diff.abs().mean()), (math.inf if mse == 0 else 10 * math.log10(1.0 / mse))
 
 
+@dataclass(frozen=True)
+class BackViews:
+    """One held-out source view and its back views, as at inference; images ``(3, S, S)`` sRGB in [0, 1],
+    masks ``(1, S, S)`` in [0, 1], all in their own camera's pixels (row 0 at the top)."""
+
+    subject_id: str
+    """The subject's folder name."""
+    yaw: float
+    """World yaw of the source view (degrees)."""
+    source: torch.Tensor
+    """The source image (yaw 0 of the canonical frame)."""
+    source_mask: torch.Tensor
+    """The source silhouette."""
+    coarse: torch.Tensor
+    """The initial field's back view I'_trg (yaw 180), composited over the renderer's background."""
+    refined: torch.Tensor
+    """The generator's refined back view, composited as the pipeline shows it (``composite_refined``)."""
+    truth: torch.Tensor
+    """The ground-truth back render."""
+    truth_mask: torch.Tensor
+    """The ground-truth back silhouette (the scoring mask)."""
+
+
 @torch.no_grad()
-def score_refiner(ckpt: Path, data: Path, *, split: str = "test", views: int = 4):
-    """Per source view of ``split`` (yaws 360 / views apart, subjects inner): ``(subject_id, yaw, (coarse L1,
-    PSNR), (refined L1, PSNR), sheet row)``; the row is source | coarse | refined | ground truth ``(3, S, 4S)``.
-    The initial field and the generator (with the architecture its stage recorded) come from ``ckpt``."""
+def back_views(ckpt: Path, data: Path, *, split: str = "test", views: int = 4) -> Iterator[BackViews]:
+    """Every source view of ``split`` (yaws 360 / views apart, subjects inner) with its coarse and refined
+    back views, rendered as at inference (footprint from a quarter-resolution render, rendered mask). The
+    initial field and the generator (with the architecture its stage recorded) come from ``ckpt``."""
     from refu.checkpoint import config_from_dict, load_checkpoint, load_into
     from refu.configs import Preset
     from refu.data.dataset import RefuDataset, sample_config
@@ -61,9 +86,30 @@ def score_refiner(ckpt: Path, data: Path, *, split: str = "test", views: int = 4
             coarse = view.coarse_back.clamp(0, 1)
             refined = gen(s.image[None], coarse, view.warp, view.mask, noise_mode="const")[0].clamp(0, 1)
             refined = composite_refined(refined, coarse[0], view.mask[0])  # as the pipeline shows it
-            yield (s.subject_id, yaw, masked_scores(coarse[0], s.back_image, s.back_mask),
-                   masked_scores(refined, s.back_image, s.back_mask),
-                   torch.cat([s.image, coarse[0], refined, s.back_image], dim=2))
+            yield BackViews(subject_id=s.subject_id, yaw=yaw, source=s.image, source_mask=s.mask, coarse=coarse[0],
+                            refined=refined, truth=s.back_image, truth_mask=s.back_mask)
+
+
+def sheet_row(v: BackViews) -> torch.Tensor:
+    """source | coarse | refined | ground truth, ``(3, S, 4S)``."""
+    return torch.cat([v.source, v.coarse, v.refined, v.truth], dim=2)
+
+
+def score_refiner(ckpt: Path, data: Path, *, split: str = "test", views: int = 4):
+    """Per source view of :func:`back_views`: ``(subject_id, yaw, (coarse L1, PSNR), (refined L1, PSNR), sheet
+    row)``; the row is source | coarse | refined | ground truth ``(3, S, 4S)``."""
+    for v in back_views(ckpt, data, split=split, views=views):
+        yield (v.subject_id, v.yaw, masked_scores(v.coarse, v.truth, v.truth_mask),
+               masked_scores(v.refined, v.truth, v.truth_mask), sheet_row(v))
+
+
+def save_sheet(rows: list[torch.Tensor], path: Path) -> None:
+    """Stack sheet rows ``(3, S, W)`` top to bottom into an 8-bit PNG at ``path``."""
+    import cv2
+
+    sheet = torch.cat(rows, dim=1).permute(1, 2, 0).clamp(0, 1).numpy()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor((sheet * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR))
 
 
 def main() -> None:
@@ -74,8 +120,6 @@ def main() -> None:
     p.add_argument("--views", type=int, default=4, help="source yaws per subject (evenly spaced from 0)")
     p.add_argument("--sheet", type=Path, default=Path("runs/refine_sheet.png"))
     args = p.parse_args()
-    import cv2
-
     rows, scores = [], []
     for subject, yaw, c, r, row in score_refiner(args.ckpt, args.data, split=args.split, views=args.views):
         scores.append((c, r))
@@ -87,9 +131,7 @@ def main() -> None:
     print(f"mean over {len(scores)} views of split {args.split!r}: coarse L1 {c[:, 0].mean():.4f} PSNR "
           f"{c[:, 1].mean():.2f} dB; refined L1 {r[:, 0].mean():.4f} PSNR {r[:, 1].mean():.2f} dB -> refined "
           f"{'better' if r[:, 0].mean() < c[:, 0].mean() and r[:, 1].mean() > c[:, 1].mean() else 'NOT better'}")
-    sheet = torch.cat(rows, dim=1).permute(1, 2, 0).numpy()
-    args.sheet.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(args.sheet), cv2.cvtColor((sheet * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR))
+    save_sheet(rows, args.sheet)
     print(f"sheet: {args.sheet} (source | coarse | refined | ground truth)")
 
 

@@ -1,0 +1,63 @@
+"""benchmarks/bench_back_view.py: the front-leak measure's range (the true back at -d, the mirrored source
+at +d), its mask, and the face detector from the installed mediapipe wheel."""
+
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))  # the benchmarks are scripts
+from bench_back_view import front_leak  # noqa: E402
+
+
+def _views(seed=0, size=16):
+    g = torch.Generator().manual_seed(seed)
+    source, truth = torch.rand(3, size, size, generator=g), torch.rand(3, size, size, generator=g)
+    source_mask, truth_mask = torch.zeros(1, size, size), torch.zeros(1, size, size)
+    source_mask[..., 2:10, 1:9] = 1  # off centre: its mirror covers columns 7-14
+    truth_mask[..., 2:12, 4:12] = 1
+    return source, source_mask, truth, truth_mask
+
+
+def test_front_leak_runs_from_minus_d_for_the_true_back_to_plus_d_for_the_mirrored_front():
+    source, source_mask, truth, truth_mask = _views()
+    leak_truth, d = front_leak(truth, truth, truth_mask, source, source_mask)
+    leak_front, d2 = front_leak(source.flip(-1), truth, truth_mask, source, source_mask)
+    assert d > 0 and d == d2
+    assert leak_truth == pytest.approx(-d) and leak_front == pytest.approx(d)
+    halfway = 0.5 * (truth + source.flip(-1))
+    assert front_leak(halfway, truth, truth_mask, source, source_mask)[0] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_front_leak_counts_only_pixels_inside_both_the_back_and_the_mirrored_source_mask():
+    source, source_mask, truth, truth_mask = _views(1)
+    inside = (truth_mask > 0.5) & (source_mask.flip(-1) > 0.5)
+    view = truth.clone()
+    view[(~inside).expand_as(view)] = source.flip(-1)[(~inside).expand_as(view)]  # the front, outside M only
+    assert front_leak(view, truth, truth_mask, source, source_mask)[0] == pytest.approx(-front_leak(
+        truth, truth, truth_mask, source, source_mask)[1])
+    not_mirrored = torch.zeros_like(source_mask)
+    not_mirrored[..., 2:10, 13:16] = 1  # mirrored onto columns 0-2, outside the back mask
+    assert all(math.isnan(x) for x in front_leak(truth, truth, truth_mask, source, not_mirrored))
+
+
+def test_the_face_detector_comes_from_the_installed_wheel():
+    pytest.importorskip("mediapipe", reason="the photo extra (mediapipe) is not installed")
+    from bench_back_view import face_detector
+
+    with face_detector() as detect:
+        assert detect(torch.zeros(3, 64, 64)) == 0  # a blank image has no face, and nothing was downloaded
+
+
+def test_head_crop_is_the_top_quarter_of_the_silhouette_centred_on_its_top():
+    from bench_back_view import head_crop
+
+    image, mask = torch.zeros(3, 64, 64), torch.zeros(1, 64, 64)
+    mask[..., 8:56, 20:44] = 1  # a 48-pixel silhouette: a 12-pixel box from row 8 - 1, centred on column 31.5
+    image[0, 7:19, 26:38] = 1.0  # the box in red
+    crop = head_crop(image, mask, size=24)
+    assert crop.shape == (3, 24, 24)
+    assert float(crop[0, 2:-2, 2:-2].min()) == pytest.approx(1.0) and float(crop[1:].abs().max()) == 0.0
+    assert head_crop(image, torch.zeros(1, 64, 64), size=24).shape == (3, 24, 24)  # empty mask: whole image

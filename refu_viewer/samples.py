@@ -68,15 +68,16 @@ def file_sample(image: str | Path, *, mask: str | Path | None = None, body: str 
                   body=None if body is None else Path(body))
 
 
-def dataset_samples(root: str | Path, preset: Any, *, count: int = 4) -> list[Sample]:
-    """The first ``count`` training subjects of a ``refu-synth`` (or scan) folder rendered from yaw 0 at the
-    checkpoint's size, with their ground-truth masks and body parameters (framed tensors) and their ground
-    truth (true mesh and back view: :class:`refu_viewer.truth.GroundTruth`)."""
+def dataset_samples(root: str | Path, preset: Any, *, count: int = 4, split: str | None = "train") -> list[Sample]:
+    """The first ``count`` subjects of ``split`` (an index.json split; None: every subject) of a ``refu-synth``
+    (or scan) folder rendered from yaw 0 at the checkpoint's size, with their ground-truth masks and body
+    parameters (framed tensors) and their ground truth (true mesh and back view:
+    :class:`refu_viewer.truth.GroundTruth`)."""
     from refu.data.dataset import RefuDataset, sample_config
     from refu_viewer.truth import dataset_truth
 
     config = dataclasses.replace(sample_config(preset), source_yaws=(0.0,), pitch_range=(0.0, 0.0))
-    dataset = RefuDataset(root, split="train", config=config, seed=0, views_per_subject=1)
+    dataset = RefuDataset(root, split=split, config=config, seed=0, views_per_subject=1)
     out = []
     for i, subject in enumerate(dataset.subjects[:count]):
         sample = dataset.assemble(i)

@@ -7,6 +7,10 @@ reconstructs the sample, applies the requested view (meshes
 shown, colour mode, render mode, camera, folders toggled) and saves a PNG of the page once the exact
 full-resolution frame has arrived. Chromium renders WebGL in software here (SwiftShader), so the page
 shows a "Software WebGL" notice, which is closed before the picture is taken.
+
+The page helpers (:func:`page_picture`, :func:`wait_for_still_page`, :func:`toggle_folders`,
+:func:`scroll_panel_to`) and :func:`data_split` also drive ``scripts/make_viewer_figures.py``, which remakes
+the README's body-fit, body-edit, split-compare and distance pictures.
 """
 
 from __future__ import annotations
@@ -37,9 +41,9 @@ def wait_for(predicate, timeout: float, what: str, *, interval: float = 0.2) -> 
     raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
-def save_page(page, out: Path) -> None:
-    """Close the page's notifications (the software-WebGL notice among them) and save it as PNG ``out``.
-    A notification may close itself between being listed and being clicked; that one is skipped."""
+def close_notifications(page) -> None:
+    """Close the page's notifications (the software-WebGL notice among them). A notification may close
+    itself between being listed and being clicked; that one is skipped."""
     from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
     for close in page.locator("button.mantine-Notification-closeButton").all():
@@ -48,8 +52,70 @@ def save_page(page, out: Path) -> None:
         except PlaywrightTimeout:
             pass
     page.wait_for_timeout(500)
+
+
+def save_page(page, out: Path) -> None:
+    """Close the page's notifications (:func:`close_notifications`) and save it as PNG ``out``."""
+    close_notifications(page)
     out.parent.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(out))
+
+
+def page_picture(page, *, clip: dict | None = None):
+    """Close the page's notifications as :func:`save_page` does and return the page (or its ``clip``: a
+    Playwright clip dict, CSS pixels ``x, y, width, height``) as a ``(H, W, 3)`` uint8 BGR array."""
+    import cv2
+    import numpy as np
+
+    close_notifications(page)
+    data = page.screenshot(clip=clip) if clip is not None else page.screenshot()
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+
+
+def wait_for_still_page(page, timeout: float, *, interval: float = 1.0, clip: dict | None = None) -> None:
+    """Wait until two screenshots of the page (or its ``clip``) ``interval`` s apart are equal: meshes
+    (GLB) have loaded, images and the panel's layout settled. Raises ``TimeoutError`` after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < deadline:
+        shot = page.screenshot(clip=clip) if clip is not None else page.screenshot()
+        if shot == last:
+            return
+        last = shot
+        page.wait_for_timeout(interval * 1000)
+    raise TimeoutError(f"the page was still changing after {timeout:.0f} s")
+
+
+def toggle_folders(page, *names: str, timeout: float = 120.0) -> None:
+    """Click the panel folders titled ``names`` (open a closed one, close an open one), wherever they sit in
+    the panel's scroll box (a dispatched click needs no scrolling); waits up to ``timeout`` s for each."""
+    for name in names:
+        page.get_by_text(name, exact=True).first.dispatch_event("click", timeout=timeout * 1000)
+    page.wait_for_timeout(800)  # the folders' open/close animation
+
+
+def scroll_panel_to(page, text: str, *, block: str = "start", tag: str | None = None, timeout: float = 120.0) -> None:
+    """Scroll the panel so the first element whose text is exactly ``text`` (with ``tag``: the last ``tag``
+    element containing ``text``, e.g. a table) sits at its top (``block="start"``) or bottom (``"end"``)."""
+    found = page.get_by_text(text, exact=True).first if tag is None else page.locator(tag).filter(has_text=text).last
+    found.evaluate(f"e => e.scrollIntoView({{block: '{block}'}})", timeout=timeout * 1000)
+    page.wait_for_timeout(500)
+
+
+def data_split(root: str | Path, wanted: str = "auto") -> str | None:
+    """The split of the data folder ``root`` to take subjects from: ``wanted`` itself, or for ``"auto"`` the
+    held-out ``"test"`` split when its ``index.json`` lists subjects there, else ``"train"`` when it lists
+    some there, else None (every subject; a folder without splits)."""
+    import json
+
+    if wanted != "auto":
+        return wanted
+    index = Path(root) / "index.json"
+    splits = json.loads(index.read_text()).get("splits", {}) if index.is_file() else {}
+    for name in ("test", "train"):
+        if splits.get(name):
+            return name
+    return None
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -28,8 +28,7 @@ panel handles, with the notifications (the "Software WebGL" notice among them) c
   numbers of the README's caption).
 
 ``--only`` picks pictures (the body ones need no ``--data``); ``--full-shots DIR`` also writes the uncropped
-page shots (to re-aim the crops below). On the 2-core machine, shared, the four took about 3 min (body) and
-6 min (data).
+page shots (to re-aim the crops below). On the shared 2-core machine (load average 7-13) all four took 5.0 min.
 """
 
 from __future__ import annotations

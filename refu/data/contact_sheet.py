@@ -45,6 +45,8 @@ def contact_sheet(tiles: Sequence[np.ndarray], *, columns: int = 4) -> np.ndarra
 def save_rgb(path: str | Path, image: np.ndarray) -> None:
     """Write an RGB uint8 image (PNG/JPEG by extension) atomically."""
     path = Path(path)
+    if path.suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise ValueError(f"{path}: give a .png or .jpg file name (the extension picks the format)")
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
     if not cv2.imwrite(str(tmp), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
         raise OSError(f"could not write {path}")

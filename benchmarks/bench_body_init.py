@@ -42,7 +42,76 @@ def angle_between(a: float, b: float) -> float:
     return abs((a - b + 180.0) % 360.0 - 180.0)
 
 
-def main(argv: list[str] | None = None) -> int:
+def similarity(P: np.ndarray, T: np.ndarray) -> tuple[float, np.ndarray, float]:
+    """Umeyama: the scale ``s``, rotation ``R (3, 3)`` minimising ``|s R (P - mean P) - (T - mean T)|^2`` for
+    corresponding points ``(N, 3)``, and the mean distance left (same units as the points)."""
+    Pc, Tc = P - P.mean(0), T - T.mean(0)
+    U, S, Vt = np.linalg.svd(Tc.T @ Pc)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / (Pc * Pc).sum())
+    return s, R, float(np.linalg.norm(s * Pc @ R.T - Tc, axis=1).mean())
+
+
+BREAKDOWN = ("v2v", "depth", "plane", "no_t", "height_pct", "no_ts", "rot_deg", "pa", "pa_pose", "pa_shape", "phen")
+"""Columns of :func:`error_breakdown`, in print order."""
+
+
+def error_breakdown(body, pred, truth, camera, cm: float) -> dict[str, float]:
+    """Where a fitted body's per-vertex error (cm) comes from, peeled off in this order (each a mean distance between
+    corresponding vertices of the fitted and the true body, world box, times ``cm`` per unit):
+
+    * ``v2v``: as fitted; ``depth`` and ``plane``: the offset of the vertex centroids along the camera's axis and
+      across it (cm); ``no_t``: after moving the centroid onto the truth's (translation removed);
+    * ``height_pct``: the fitted body's vertical extent against the truth's (%, 100 = same); ``no_ts``: after the
+      least-squares scale about the centroid too (scale removed, no rotation);
+    * ``rot_deg``: the angle between the fitted and the true global rotation; ``pa``: after the best similarity
+      (Procrustes: translation, scale, rotation removed), i.e. what articulated pose and shape leave;
+    * ``pa_pose``: the same for the true shape posed with the fitted pose and global rotation (pose alone);
+      ``pa_shape``: the fitted shape in the true pose (shape alone); ``phen``: the largest phenotype difference."""
+    from scipy.spatial.transform import Rotation
+
+    P, T = body.pose(pred).vertices, body.pose(truth).vertices
+    d = P.mean(0) - T.mean(0)
+    axis = np.asarray(camera.R_world_cam)[:, 2]
+    along = float(d @ axis)
+    Pt = P - d
+    Pc, Tc = Pt - T.mean(0), T - T.mean(0)
+    s = float((Pc * Tc).sum() / (Pc * Pc).sum())
+    _, _, pa = similarity(P, T)
+    metric = {"normalisation": None, "translation_m": (0.0, 0.0, 0.0)}
+    T_m = body.pose(replace(truth, **metric)).vertices
+    pose_only = body.pose(replace(truth, pose=pred.pose, global_rotation=pred.global_rotation, **metric)).vertices
+    shape_only = body.pose(replace(truth, shape=pred.shape, **metric)).vertices
+    rel = Rotation.from_rotvec(pred.global_rotation) * Rotation.from_rotvec(truth.global_rotation).inv()
+    return {
+        "v2v": float(np.linalg.norm(P - T, axis=1).mean()) * cm,
+        "depth": abs(along) * cm, "plane": float(np.linalg.norm(d - along * axis)) * cm,
+        "no_t": float(np.linalg.norm(Pt - T, axis=1).mean()) * cm,
+        "height_pct": 100.0 * float(np.ptp(P[:, 1]) / np.ptp(T[:, 1])),
+        "no_ts": float(np.linalg.norm(s * Pc - Tc, axis=1).mean()) * cm,
+        "rot_deg": float(np.degrees(rel.magnitude())),
+        "pa": pa * cm,
+        "pa_pose": similarity(pose_only, T_m)[2] * 100.0,  # metres -> cm
+        "pa_shape": similarity(shape_only, T_m)[2] * 100.0,
+        "phen": max(abs(pred.shape.get(k, 0.5) - truth.shape.get(k, 0.5)) for k in truth.shape),
+    }
+
+
+def overrides(items: list[str], cls, base=None):
+    """``base`` (default ``cls()``) with ``name=value`` items (values read as Python literals) replaced."""
+    import ast
+
+    out = base if base is not None else cls()
+    for item in items:
+        name, _, value = item.partition("=")
+        if not hasattr(out, name):
+            raise SystemExit(f"{cls.__name__} has no field {name!r}")
+        out = replace(out, **{name: ast.literal_eval(value)})
+    return out
+
+
+def parse(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--ckpt", type=Path, default=Path("assets/demo.safetensors"))
     p.add_argument("--data", type=Path, default=Path("data/heldout_s1"))
@@ -50,45 +119,63 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--subjects", type=int, default=None, help="only the first N subjects")
     p.add_argument("--yaws", default="0,30,330,90,270,180", help="source yaws (degrees), comma-separated")
     p.add_argument("--steps-old", type=int, default=50)
-    p.add_argument("--steps-new", type=int, default=20)
-    p.add_argument("--after-landmarks", type=int, default=0,
+    p.add_argument("--steps-new", type=int, default=None, help="default: BodyStageSettings().landmark_steps")
+    p.add_argument("--after-landmarks", type=int, default=None,
                    help="estimator sectors fitted after the landmark start too (new path)")
     p.add_argument("--no-old", action="store_true", help="measure the new path only")
-    p.add_argument("--away", choices=("landmarks", "estimator"), default="estimator",
+    p.add_argument("--away", choices=("landmarks", "estimator"), default=None,
                    help="new path: what starts a person whose face is not towards the camera (BodyStageSettings.away)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="new path: a BodyStageSettings field (repeatable), e.g. --set lr=0.02")
+    p.add_argument("--weight", action="append", default=[], metavar="NAME=VALUE",
+                   help="new path: a BodyFitWeights field (repeatable), e.g. --weight silhouette=2.0")
     p.add_argument("--estimator-path", action="store_true",
                    help="also the path without MediaPipe: the estimator's sectors with the new fit sampling "
                         "(--steps-old steps)")
+    p.add_argument("--save", type=Path, default=None, help="write every view's numbers and fitted body (JSON)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    args = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def new_settings(args: argparse.Namespace):
+    """The new path's BodyStageSettings from the defaults and the command line."""
+    from refu.inputs.body_fit import BodyFitWeights
+    from refu.pipeline.body import BodyStageSettings
+
+    settings = overrides(args.set, BodyStageSettings)
+    for name, value in (("estimator_after_landmarks", args.after_landmarks), ("landmark_steps", args.steps_new),
+                        ("away", args.away)):
+        if value is not None:
+            settings = replace(settings, **{name: value})
+    if args.weight:
+        settings = replace(settings, weights=overrides(args.weight, BodyFitWeights, settings.weights))
+    return settings
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
     torch.set_num_threads(args.threads)
 
     from refu.data.dataset import RefuDataset, sample_config
-    from refu.inputs.body_estimator import canonical_params
     from refu.inputs.photo import mediapipe_available
     from refu.pipeline import Reconstructor
-    from refu.pipeline.body import LEGACY_BODY_STAGE, BodyStageSettings, estimated_body, keypoints_for
-    from refu.pipeline.stages import frame_inputs
-    from refu.training.body import subject_body
+    from refu.pipeline.body import LEGACY_BODY_STAGE
 
     rec = Reconstructor.from_checkpoint(args.ckpt)
     if rec.estimator is None:
-        p.error(f"{args.ckpt} has no body stage")
-    body, preset = rec.body_model(), rec.preset
+        raise SystemExit(f"{args.ckpt} has no body stage")
     yaws = [float(y) for y in args.yaws.split(",") if y.strip()]
-    new_settings = BodyStageSettings(estimator_after_landmarks=args.after_landmarks, landmark_steps=args.steps_new,
-                                     away=args.away)
+    settings = new_settings(args)
     paths = ([] if args.no_old else [("old", LEGACY_BODY_STAGE, args.steps_old)]) + [
-        ("new", new_settings, args.steps_new)]
+        ("new", settings, settings.landmark_steps)]
     if args.estimator_path:
-        paths.append(("est", replace(new_settings, start="estimator"), args.steps_old))
-    base = sample_config(preset)
+        paths.append(("est", replace(settings, start="estimator"), args.steps_old))
+    base = sample_config(rec.preset)
     first = RefuDataset(args.data, split=args.split, config=base, seed=0, views_per_subject=1)
     n = len(first.subjects) if args.subjects is None else min(args.subjects, len(first.subjects))
     print(f"{n} subject(s) of {args.data} x yaws {yaws}; MediaPipe {'installed' if mediapipe_available() else 'ABSENT'}"
           f"; {args.threads} thread(s); old: {args.steps_old} steps x 2 estimator sectors, 2000 occupancy vertices; "
-          f"new: {args.steps_new} steps from the landmarks (+{args.after_landmarks} sectors), "
-          f"{new_settings.occupancy_vertices} vertices")
+          f"new: {settings}")
     print(f"{'subject':>14} {'yaw':>4} {'facing':>6} {'det s':>5} " + " ".join(
         f"{name + ' cm':>7} {name + ' deg':>7} {name + ' s':>6}" for name, _, _ in paths) + "  new path's start")
     rows = []
@@ -96,31 +183,55 @@ def main(argv: list[str] | None = None) -> int:
         dataset = RefuDataset(args.data, split=args.split, config=replace(base, source_yaws=(yaw,)), seed=0,
                               views_per_subject=1)
         for i in range(n):
-            sample = dataset.assemble(i)
-            truth = canonical_params(subject_body(dataset, i), float(sample.source_yaw))
-            true_vertices = body.pose(truth).vertices
-            cm = float(sample.cm_per_unit)
-            true_facing = facing_deg(truth)
-            inputs = frame_inputs(sample.image, sample.mask, camera=sample.source_camera, background=(1.0, 1.0, 1.0))
-            t0 = time.perf_counter()
-            keypoints, _ = keypoints_for(inputs, enabled=True)
-            detect = time.perf_counter() - t0
-            row = {"front": angle_between(true_facing, 0.0) < 90.0, "detect": detect}
-            cells, how = [], ""
-            for name, settings, steps in paths:
-                t0 = time.perf_counter()
-                posed = estimated_body(rec.estimator, body, rec.initial, inputs, steps=steps,
-                                       resolution=preset.body_resolution, keypoints=keypoints, settings=settings)
-                seconds = time.perf_counter() - t0 + detect
-                err = float(np.linalg.norm(body.pose(posed.params).vertices - true_vertices, axis=1).mean()) * cm
-                fe = angle_between(facing_deg(posed.params), true_facing)
-                row[name] = (err, fe, seconds)
-                cells.append(f"{err:7.2f} {fe:7.1f} {seconds:6.2f}")
-                if name == "new":
-                    how = posed.notes[0].split(",")[0].replace("body: ", "")
-            rows.append(row)
-            print(f"{dataset.subjects[i].id:>14} {yaw:4.0f} {true_facing:6.0f} {detect:5.2f} " + " ".join(cells)
-                  + f"  {how}", flush=True)
+            rows.append(run_view(rec, dataset, i, paths))
+    summarise(rows, paths)
+    if args.save is not None:
+        import json
+
+        args.save.write_text(json.dumps({"settings": repr(settings), "rows": rows}, indent=1))
+        print(f"wrote {args.save}")
+    return 0
+
+
+def run_view(rec, dataset, i: int, paths) -> dict:
+    """One view through every path: its row (errors, facing, seconds, breakdown of the new path) and its line."""
+    from refu.inputs.body_estimator import canonical_params
+    from refu.pipeline.body import estimated_body, keypoints_for
+    from refu.pipeline.stages import frame_inputs
+    from refu.training.body import subject_body
+
+    body = rec.body_model()
+    sample = dataset.assemble(i)
+    truth = canonical_params(subject_body(dataset, i), float(sample.source_yaw))
+    cm = float(sample.cm_per_unit)
+    true_facing = facing_deg(truth)
+    inputs = frame_inputs(sample.image, sample.mask, camera=sample.source_camera, background=(1.0, 1.0, 1.0))
+    t0 = time.perf_counter()
+    keypoints, _ = keypoints_for(inputs, enabled=True)
+    detect = time.perf_counter() - t0
+    row = {"subject": dataset.subjects[i].id, "yaw": float(sample.source_yaw),
+           "front": angle_between(true_facing, 0.0) < 90.0, "detect": detect}
+    cells, how = [], ""
+    for name, settings, steps in paths:
+        t0 = time.perf_counter()
+        posed = estimated_body(rec.estimator, body, rec.initial, inputs, steps=steps,
+                               resolution=rec.preset.body_resolution, keypoints=keypoints, settings=settings)
+        seconds = time.perf_counter() - t0 + detect
+        parts = error_breakdown(body, posed.params, truth, inputs.camera, cm)
+        fe = angle_between(facing_deg(posed.params), true_facing)
+        row[name] = (parts["v2v"], fe, seconds)
+        cells.append(f"{parts['v2v']:7.2f} {fe:7.1f} {seconds:6.2f}")
+        if name == "new":
+            how = posed.notes[0].split(",")[0].replace("body: ", "")
+            row["breakdown"], row["params"] = parts, posed.params.to_dict()
+    print(f"{row['subject']:>14} {row['yaw']:4.0f} {true_facing:6.0f} {detect:5.2f} " + " ".join(cells) + f"  {how}")
+    b = row["breakdown"]
+    print("    new: " + " ".join(f"{k} {b[k]:.2f}" for k in BREAKDOWN), flush=True)
+    return row
+
+
+def summarise(rows: list[dict], paths) -> None:
+    """Means over all, front and away views: each path's error, facing and time, and the new path's breakdown."""
     for label, keep in (("all", lambda r: True), ("front", lambda r: r["front"]), ("away", lambda r: not r["front"])):
         chosen = [r for r in rows if keep(r)]
         if not chosen:
@@ -129,9 +240,16 @@ def main(argv: list[str] | None = None) -> int:
         for name, _, _ in paths:
             err, fe, sec = (np.array(c) for c in zip(*(r[name] for r in chosen)))
             parts.append(f"{name}: {err.mean():.2f} cm (median {np.median(err):.2f}), facing {fe.mean():.1f} deg "
-                         f"(max {fe.max():.0f}), {sec.mean():.2f} s (max {sec.max():.2f})")
+                         f"(max {fe.max():.0f}, within 30: {100 * (fe <= 30).mean():.0f}%), {sec.mean():.2f} s "
+                         f"(max {sec.max():.2f})")
         print(f"{label:>5} ({len(chosen)} views): " + " | ".join(parts))
-    return 0
+        mean = {k: float(np.mean([r["breakdown"][k] for r in chosen])) for k in BREAKDOWN}
+        print(f"{'':>5} new path's error, peeled (cm): as fitted {mean['v2v']:.2f} | centroid offset: depth "
+              f"{mean['depth']:.2f}, image plane {mean['plane']:.2f} | translation removed {mean['no_t']:.2f} | "
+              f"height {mean['height_pct']:.1f}% of the truth's; scale removed {mean['no_ts']:.2f} | global rotation "
+              f"{mean['rot_deg']:.1f} deg; rotation removed (PA) {mean['pa']:.2f} | pose alone (true shape) "
+              f"{mean['pa_pose']:.2f}, shape alone (true pose) {mean['pa_shape']:.2f}, largest phenotype error "
+              f"{mean['phen']:.2f}")
 
 
 if __name__ == "__main__":

@@ -132,6 +132,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--estimator-path", action="store_true",
                    help="also the path without MediaPipe: the estimator's sectors with the new fit sampling "
                         "(--steps-old steps)")
+    p.add_argument("--cache", type=Path, default=None,
+                   help="keep each view's framed input, keypoints and truth here and reuse them (see run_view)")
     p.add_argument("--save", type=Path, default=None, help="write every view's numbers and fitted body (JSON)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     return p.parse_args(argv)
@@ -183,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
         dataset = RefuDataset(args.data, split=args.split, config=replace(base, source_yaws=(yaw,)), seed=0,
                               views_per_subject=1)
         for i in range(n):
-            rows.append(run_view(rec, dataset, i, paths))
+            rows.append(run_view(rec, dataset, i, paths, args.cache))
     summarise(rows, paths)
     if args.save is not None:
         import json
@@ -193,23 +195,37 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def run_view(rec, dataset, i: int, paths) -> dict:
-    """One view through every path: its row (errors, facing, seconds, breakdown of the new path) and its line."""
+def run_view(rec, dataset, i: int, paths, cache: Path | None = None) -> dict:
+    """One view through every path: its row (errors, facing, seconds, breakdown of the new path) and its line.
+    ``cache``: a folder keeping each view's framed input, MediaPipe keypoints (and their seconds) and truth, so that
+    runs comparing settings fit the same inputs without rendering and detecting again."""
     from refu.inputs.body_estimator import canonical_params
+    from refu.pipeline.records import FramedInputs
     from refu.pipeline.body import estimated_body, keypoints_for
     from refu.pipeline.stages import frame_inputs
     from refu.training.body import subject_body
 
     body = rec.body_model()
-    sample = dataset.assemble(i)
-    truth = canonical_params(subject_body(dataset, i), float(sample.source_yaw))
-    cm = float(sample.cm_per_unit)
+    yaw = float(dataset.config.source_yaws[0])
+    cached = None if cache is None else cache / f"{dataset.subjects[i].id}_{yaw:.0f}.pt"
+    if cached is not None and cached.exists():
+        view = torch.load(cached, weights_only=False)
+        inputs = FramedInputs(image=view["image"], mask=view["mask"], camera=view["camera"], mask_source="given")
+        truth, cm, keypoints, detect = view["truth"], view["cm"], view["keypoints"], view["detect"]
+    else:
+        sample = dataset.assemble(i)
+        truth = canonical_params(subject_body(dataset, i), float(sample.source_yaw))
+        cm = float(sample.cm_per_unit)
+        inputs = frame_inputs(sample.image, sample.mask, camera=sample.source_camera, background=(1.0, 1.0, 1.0))
+        t0 = time.perf_counter()
+        keypoints, _ = keypoints_for(inputs, enabled=True)
+        detect = time.perf_counter() - t0
+        if cached is not None:
+            cache.mkdir(parents=True, exist_ok=True)
+            torch.save({"image": inputs.image, "mask": inputs.mask, "camera": inputs.camera, "truth": truth, "cm": cm,
+                        "keypoints": keypoints, "detect": detect}, cached)
     true_facing = facing_deg(truth)
-    inputs = frame_inputs(sample.image, sample.mask, camera=sample.source_camera, background=(1.0, 1.0, 1.0))
-    t0 = time.perf_counter()
-    keypoints, _ = keypoints_for(inputs, enabled=True)
-    detect = time.perf_counter() - t0
-    row = {"subject": dataset.subjects[i].id, "yaw": float(sample.source_yaw),
+    row = {"subject": dataset.subjects[i].id, "yaw": yaw,
            "front": angle_between(true_facing, 0.0) < 90.0, "detect": detect}
     cells, how = [], ""
     for name, settings, steps in paths:

@@ -7,6 +7,7 @@ error (degrees) and the stage's seconds.
     python benchmarks/bench_body_init.py --ckpt assets/demo.safetensors --data data/heldout_s1
                                          [--yaws 0,30,330,90,270,180] [--steps-old 50] [--steps-new 20]
                                          [--after-landmarks 0] [--away estimator] [--threads 1] [--subjects N]
+                                         [--no-old] [--set lr=0.02] [--weight bones=0.0] [--cache DIR] [--save F]
 
 Held-out data: ``refu-synth --out data/heldout_s1 --subjects 6 --seed 1 --test-fraction 1`` (seed 1: subjects the
 demo checkpoint never trained on). Every subject is rendered from every ``--yaws`` source yaw (the dataset's own
@@ -16,6 +17,20 @@ view (``keypoints_for``; its time is counted in both paths, as the body stage co
 true body in the source-canonical frame (cm, the subject's ``cm_per_unit``); facing: the difference of the yaws of
 the global rotations (the way the body faces). ``front`` rows are views whose true facing is within 90 degrees of
 the camera. Needs the photo extra (MediaPipe); without it the new path is the estimator's, as in the pipeline.
+
+Under every new-path row, and for the means, the error is peeled apart (:func:`error_breakdown`): the centroid
+offset along the camera axis (depth) and across it, what is left without it, the height ratio and what is left
+without the best scale, the global rotation's error and what the best similarity leaves (PA, articulated pose and
+shape), and that split into pose alone (true shape) and shape alone (true pose). ``--set`` and ``--weight`` change
+the new path's ``BodyStageSettings`` and ``BodyFitWeights``; ``--cache`` keeps each view's framed input, keypoints
+and truth so that such runs fit the very same inputs without rendering again.
+
+Last measured (36 views, 6 held-out subjects x 6 yaws, 1 thread, shared machine): 13.79 cm as fitted; translation
+2.36 of it (centroid 5.96 cm off in depth, 2.14 across), scale 0.25 (height 98.6%), global rotation 1.96 (14.0
+degrees), leaving 9.22 cm after Procrustes: articulated pose 9.14 (true shape), shape 1.40 (true pose). The start
+from MediaPipe's 3D landmarks is 15.55 cm (PA 9.72); the same start from the true keypoints, 2.02 cm PA: the error
+is MediaPipe's 3D limb directions (depth), which no term of the fit (2D keypoints, silhouette, field conditioned on
+the start) corrects (``oracle_pa``). The settings tried and their numbers: ``docs/body_fit_breakdown.md``.
 """
 
 from __future__ import annotations
@@ -53,8 +68,27 @@ def similarity(P: np.ndarray, T: np.ndarray) -> tuple[float, np.ndarray, float]:
     return s, R, float(np.linalg.norm(s * Pc @ R.T - Tc, axis=1).mean())
 
 
-BREAKDOWN = ("v2v", "depth", "plane", "no_t", "height_pct", "no_ts", "rot_deg", "pa", "pa_pose", "pa_shape", "phen")
+BREAKDOWN = ("v2v", "depth", "plane", "no_t", "height_pct", "no_ts", "rot_deg", "pa", "pa_pose", "pa_shape", "phen",
+             "oracle_pa")
 """Columns of :func:`error_breakdown`, in print order."""
+
+
+def oracle_start_pa(body, truth, camera, cm: float) -> float:
+    """Diagnosis, not inference: the PA error (cm) of the landmark start (``landmark_body``, the true shape) built
+    from the true body's own keypoints as if MediaPipe had found them exactly (2D projected by ``camera``, 3D in the
+    yaw-0 camera's axes, every weight 1). What the start's method leaves when the landmarks are right."""
+    from refu.inputs.body_fit import KeypointTargets
+    from refu.inputs.landmark_init import landmark_body
+    from refu.inputs.photo import CORRESPONDENCES
+
+    mesh = body.pose(truth)
+    names = tuple(theirs for _, theirs, _ in CORRESPONDENCES)
+    K = mesh.keypoints[[mesh.keypoint_names.index(n) for n in names]]
+    uv = np.asarray(camera.project(K)[0])
+    # Source-canonical world = our axes of the yaw-0 camera, which is what KeypointTargets.world means.
+    targets = KeypointTargets(names=names, uv=uv, weight=np.ones(len(names)), world=K - K.mean(0), source="truth")
+    found = landmark_body(body, targets, camera, shape=truth.shape)
+    return float("nan") if found is None else similarity(body.pose(found[0]).vertices, mesh.vertices)[2] * cm
 
 
 def error_breakdown(body, pred, truth, camera, cm: float) -> dict[str, float]:
@@ -68,7 +102,8 @@ def error_breakdown(body, pred, truth, camera, cm: float) -> dict[str, float]:
     * ``rot_deg``: the angle between the fitted and the true global rotation; ``pa``: after the best similarity
       (Procrustes: translation, scale, rotation removed), i.e. what articulated pose and shape leave;
     * ``pa_pose``: the same for the true shape posed with the fitted pose and global rotation (pose alone);
-      ``pa_shape``: the fitted shape in the true pose (shape alone); ``phen``: the largest phenotype difference."""
+      ``pa_shape``: the fitted shape in the true pose (shape alone); ``phen``: the largest phenotype difference;
+    * ``oracle_pa``: :func:`oracle_start_pa` (the start's method on exact landmarks)."""
     from scipy.spatial.transform import Rotation
 
     P, T = body.pose(pred).vertices, body.pose(truth).vertices
@@ -95,6 +130,7 @@ def error_breakdown(body, pred, truth, camera, cm: float) -> dict[str, float]:
         "pa_pose": similarity(pose_only, T_m)[2] * 100.0,  # metres -> cm
         "pa_shape": similarity(shape_only, T_m)[2] * 100.0,
         "phen": max(abs(pred.shape.get(k, 0.5) - truth.shape.get(k, 0.5)) for k in truth.shape),
+        "oracle_pa": oracle_start_pa(body, truth, camera, cm),
     }
 
 
@@ -265,7 +301,7 @@ def summarise(rows: list[dict], paths) -> None:
               f"height {mean['height_pct']:.1f}% of the truth's; scale removed {mean['no_ts']:.2f} | global rotation "
               f"{mean['rot_deg']:.1f} deg; rotation removed (PA) {mean['pa']:.2f} | pose alone (true shape) "
               f"{mean['pa_pose']:.2f}, shape alone (true pose) {mean['pa_shape']:.2f}, largest phenotype error "
-              f"{mean['phen']:.2f}")
+              f"{mean['phen']:.2f} | the start's method on exact landmarks (PA) {mean['oracle_pa']:.2f}")
 
 
 if __name__ == "__main__":

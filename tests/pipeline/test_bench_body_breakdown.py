@@ -77,3 +77,12 @@ def test_similarity_recovers_a_known_transform(bench):
     P = (T @ R) / 1.5 + np.array([1.0, 2.0, 3.0])  # T = 1.5 R (P - t)
     s, R_fit, left = bench.similarity(P, T)
     assert s == pytest.approx(1.5) and np.allclose(R_fit, R) and left < 1e-9
+
+
+def test_the_oracle_start_is_close_on_exact_keypoints_and_ignores_the_fit(bench, anny_body, truth):
+    camera = Camera()
+    exact = bench.oracle_start_pa(anny_body, truth, camera, 100.0)
+    assert 0.0 <= exact < 4.0  # cm: the landmark start's method on the truth's own keypoints
+    # It is built from the truth alone, so it is the same whatever body was fitted.
+    moved = bench.error_breakdown(anny_body, _moved(truth, (0.0, 0.0, 0.2)), truth, camera, 100.0)
+    assert moved["oracle_pa"] == pytest.approx(exact)

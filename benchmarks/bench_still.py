@@ -11,7 +11,8 @@ Reconstructs the bundled sample with the bundled demo checkpoint at ``--resoluti
    (``still_renderer``: guided by the field's occupancy grid). It prints each frame's time, the ratio and the
    PSNR of the new frame against the old one (8-bit images);
 2. re-extracts the meshes at five thresholds in the band through the reconstruction's ``Surfaces`` (the
-   cached route the threshold slider takes, cached volumes built first), per mesh and for all three; and
+   cached route the threshold slider takes, cached volumes built first), per mesh (the median of
+   ``--repeats``) and for all three; and
    the refined mesh's colouring from the source and back views both ways: **old** = Embree ray casts
    (``colours_from_views(method="raycast")``, a scene built per mesh), **new** = the splatted z-buffer the
    viewer uses (``method="zbuffer"``), with the ratio and how much the colours differ.
@@ -51,6 +52,7 @@ def main() -> None:
     ap.add_argument("--aspect", type=float, default=1.28, help="width / height of the browser view (328 x 256)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--skip-stills", action="store_true", help="only the threshold re-extraction")
+    ap.add_argument("--repeats", type=int, default=3, help="re-extractions per mesh and threshold (median printed)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -96,9 +98,12 @@ def main() -> None:
     for tau in (0.45, 0.55, 0.4, 0.6, 0.5):
         per = {}
         for name in surfaces.names:
-            t = time.perf_counter()
-            surfaces.mesh(name, tau)
-            per[name] = time.perf_counter() - t
+            times = []
+            for _ in range(args.repeats):
+                t = time.perf_counter()
+                surfaces.mesh(name, tau)
+                times.append(time.perf_counter() - t)
+            per[name] = float(np.median(times))
         t = time.perf_counter()
         surfaces.meshes(tau)
         total = time.perf_counter() - t

@@ -108,7 +108,8 @@ class Camera:
     # ------------------------------------------------------------------------------ projection
     def world_to_camera(self, points):
         """Points ``(..., 3)`` in world -> camera frame (same array type)."""
-        R, t = _as_like(self.T_cam_world[:3, :3], points), _as_like(self.T_cam_world[:3, 3], points)
+        R_cam_world = self.R_world_cam.T  # the inverse of a rotation, without T_cam_world's general inverse
+        R, t = _as_like(R_cam_world, points), _as_like(-R_cam_world @ self.centre, points)
         return points @ R.T + t
 
     def project(self, points):

@@ -144,7 +144,7 @@ class Surfaces:
         """Cache field ``field_name`` on a ``resolution``^3 lattice (its grid's alpha is reused: only occupied
         vertices are queried), keep it for the cached route and return it."""
         volume = cache_field(self._fields[field_name], resolution=resolution, occupancy_grid=self._grids[field_name])
-        self._cached[field_name] = volume
+        self.attach_cache(field_name, volume)
         return volume
 
     def attach_cache(self, field_name: str, volume: CachedVolume) -> None:
@@ -154,6 +154,7 @@ class Surfaces:
         if "rgb_composited" not in volume.keys:
             raise ValueError(f"the cached volume must hold 'rgb_composited', it holds {list(volume.keys)}")
         self._cached[field_name] = volume
+        self._dense_alpha(field_name)  # the cached route's numpy copy of the grid now, not on the first slider move
 
     # ---------------------------------------------------------------------------------------- meshes
     def mesh(self, name: str, threshold: float) -> ExtractedMesh:
@@ -183,11 +184,16 @@ class Surfaces:
             self._alpha.pop(field_name, None)
         return extract_mesh(grid, threshold, query=query, attributes=("gamma",), remove_floaters=self.remove_floaters)
 
+    def _dense_alpha(self, field_name: str) -> np.ndarray:
+        """Field ``field_name``'s grid values as a float32 numpy array (memoised until the grid is widened)."""
+        if field_name not in self._alpha:
+            alpha = self._grids[field_name].alpha.detach().to(device="cpu", dtype=torch.float32)
+            self._alpha[field_name] = alpha.numpy()
+        return self._alpha[field_name]
+
     def _from_cache(self, field_name: str, threshold: float, volume: CachedVolume) -> ExtractedMesh:
         grid = self._grids[field_name]
-        if field_name not in self._alpha:
-            self._alpha[field_name] = grid.alpha.detach().to(device="cpu", dtype=torch.float32).numpy()
-        vertices, faces = extract_region(grid, threshold, alpha=self._alpha[field_name])
+        vertices, faces = extract_region(grid, threshold, alpha=self._dense_alpha(field_name))
         if self.remove_floaters and len(faces):
             vertices, faces, _ = keep_large_components(vertices, faces, min_fraction=0.01)
         if len(faces) == 0:

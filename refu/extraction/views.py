@@ -7,7 +7,7 @@ Visibility is a depth test of each vertex against the mesh itself, and its norma
 twins answer it (``method`` of :func:`colours_from_views`):
 
 - **zbuffer** (default; :func:`zbuffer_visibility`): the mesh is splatted into a depth buffer through the
-  camera (its vertices, edge midpoints and face centroids, so the buffer has no holes at a pixel size
+  camera (its vertices and face centroids, so the buffer has no holes at a pixel size
   chosen from the mesh's edge lengths; ``torch.scatter_reduce`` keeps the nearest depth per pixel), and a
   vertex is seen when its camera depth is within ``tolerance`` plus a slope term of the buffer at its pixel
   (the surface itself spans a depth range of up to ``sqrt(2) * pixel * tan(angle)`` inside one pixel, the
@@ -57,12 +57,14 @@ class ViewColours:
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(V, 3) unit area-weighted vertex normals of an outward mesh."""
-    tri = vertices[faces].astype(np.float64)
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    # Scatter-add per axis with bincount (numpy's add.at is ~10x slower on 100k faces).
-    index = faces.reshape(-1)
-    vn = np.stack([np.bincount(index, weights=np.repeat(fn[:, a], 3), minlength=len(vertices)) for a in range(3)], 1)
-    return (vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+    v = torch.from_numpy(np.ascontiguousarray(vertices, dtype=np.float32))
+    f = torch.from_numpy(np.ascontiguousarray(faces, dtype=np.int64)).reshape(-1, 3)
+    tri = v[f]
+    fn = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # twice the area, outwards
+    vn = torch.zeros_like(v)
+    for corner in range(3):  # a scatter-add per corner (numpy's bincount per axis took twice as long)
+        vn.index_add_(0, f[:, corner], fn)
+    return F.normalize(vn, dim=1, eps=1e-12).numpy()
 
 
 def visibility(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, camera: Camera, *,
@@ -97,7 +99,7 @@ def sample_colours(image: torch.Tensor, camera: Camera, vertices: np.ndarray) ->
 
 @dataclass(frozen=True, eq=False)
 class Splats:
-    """The points a mesh is splatted as (its vertices, face centroids and edge midpoints), shared by the
+    """The points a mesh is splatted as (its vertices and face centroids), shared by the
     views of :func:`zbuffer_visibility`."""
 
     points: torch.Tensor
@@ -109,10 +111,10 @@ class Splats:
     def of(cls, vertices: np.ndarray, faces: np.ndarray) -> Splats:
         v = torch.from_numpy(np.ascontiguousarray(vertices, dtype=np.float32))
         tri = v[torch.from_numpy(np.ascontiguousarray(faces, dtype=np.int64))]  # (F, 3, 3)
-        midpoints = 0.5 * (tri + tri.roll(-1, dims=1))  # (F, 3, 3): edges 01, 12, 20
-        edges = (2.0 * (midpoints - tri)).reshape(-1, 3)[::7]  # every 7th edge: a sort of 1/7 for the quantile
-        spacing = float(torch.quantile(edges.norm(dim=1)[:1_000_000], 0.99)) * 0.5 if len(edges) else 0.0
-        return cls(points=torch.cat([v, tri.mean(1), midpoints.reshape(-1, 3)]), spacing=spacing)
+        edges = (tri[::7] - tri[::7].roll(-1, dims=1)).reshape(-1, 3)  # every 7th face's: enough for the 99th percentile
+        lengths = edges.norm(dim=1)
+        spacing = 0.5 * float(lengths.kthvalue(max(1, int(0.99 * len(lengths)))).values) if len(lengths) else 0.0
+        return cls(points=torch.cat([v, tri.mean(1)]), spacing=spacing)
 
 
 def zbuffer_visibility(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, camera: Camera, *,

@@ -11,9 +11,10 @@ twins answer it (``method`` of :func:`colours_from_views`):
   chosen from the mesh's edge lengths; ``torch.scatter_reduce`` keeps the nearest depth per pixel), and a
   vertex is seen when its camera depth is within ``tolerance`` plus a slope term of the buffer at its pixel
   (the surface itself spans a depth range of up to ``sqrt(2) * pixel * tan(angle)`` inside one pixel, the
-  shadow-map bias). No scene to build: ~25 ms for two views of a 95k-face mesh where the Embree twin
-  spends ~140 ms constructing its scene (embreex copies the buffers element by element), which is what
-  the viewer's threshold slider pays for the refined mesh at every threshold.
+  shadow-map bias). No scene to build: the refined mesh's colouring from two views of a 95k-face mesh
+  takes 45-64 ms in all where the ray-cast twin takes 133-233 ms, ~126 ms of it constructing the Embree
+  scene (embreex copies the buffers in element by element): what the viewer's threshold slider pays for
+  the refined mesh at every threshold (``benchmarks/bench_still.py``).
 - **raycast** (:func:`visibility`, the reference): a ray from the camera to each vertex (Embree,
   ``refu.data.render``); seen when its first hit is within ``tolerance`` of the vertex. The evaluation
   (``refu.evaluation.protocol``) uses it.

@@ -34,6 +34,10 @@ normalisation. The energy, per step:
   detector's 3D ones: weighted mean of ``1 - cos``. It adds what 2D keypoints cannot say, which way a
   limb points in depth.
 * ``prior``: squared corrections of pose (rad^2) and shape, keeping the result near the estimate.
+* ``learned_pose_prior`` (only with ``BodyFitSettings.pose_prior``): the joint rotations' best-component negative
+  log-likelihood per dimension under a Gaussian mixture fitted to posed training bodies
+  (:class:`refu.body.pose_prior.PosePrior`, SMPLify's MaxMixture idea): which 3D poses people take, what the
+  image terms cannot say about limbs in depth.
 
 The result is the parameters of the step with the lowest energy (Adam may overshoot at the end).
 """
@@ -50,6 +54,7 @@ import torch
 from refu.body.anny_backend import PHENOTYPES, AnnyBody
 from refu.body.frames import Normalisation
 from refu.body.model import BodyParams
+from refu.body.pose_prior import PosePrior
 from refu.cameras import Camera
 from refu.body.posing import POSED_JOINTS, posed_vertices
 from refu.body.rotations import matrix_to_rotvec
@@ -72,6 +77,8 @@ class BodyFitSettings:
     """Mask pixels that feed the coverage term."""
     seed: int = 0
     """Picks the vertices and the pixels."""
+    pose_prior: PosePrior | None = None
+    """The learned pose prior of the ``learned_pose_prior`` term (needed when its weight is > 0)."""
 
 
 @dataclass(frozen=True)
@@ -100,10 +107,12 @@ class BodyFitWeights:
     """Scale ``c`` of the robust keypoint distance (image units): errors well beyond it stop pulling."""
     bones: float = 0.1
     """Limb directions that disagree with the detector's 3D landmarks (1 - cos)."""
+    learned_pose_prior: float = 0.0
+    """Joint rotations unlikely under the learned pose prior (nll per dimension; ``BodyFitSettings.pose_prior``)."""
 
     def __post_init__(self) -> None:
         for name in ("inside", "surface", "silhouette", "coverage", "pose_prior", "shape_prior", "placement_prior",
-                     "coverage_cap", "keypoints", "keypoint_scale", "bones"):
+                     "coverage_cap", "keypoints", "keypoint_scale", "bones", "learned_pose_prior"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= 0):
                 raise ValueError(f"BodyFitWeights.{name} must be a finite number >= 0, got {value!r}")
@@ -333,6 +342,7 @@ def optimise_body(body_model: AnnyBody, initial: BodyParams, *, occupancy: Occup
                  for size in (6, (len(names), 3), 3, (), 3)]
     d_shape, d_pose, d_global, d_log_scale, d_translation = variables
     regress = _keypoint_rows(body_model, keypoints, like=mask)
+    learned = _prior_input(initial, names, settings.pose_prior, like=mask) if weights.learned_pose_prior > 0 else None
     optimizer = torch.optim.Adam(variables, lr=lr)
 
     def evaluate() -> tuple[dict[str, torch.Tensor], tuple]:
@@ -360,6 +370,8 @@ def optimise_body(body_model: AnnyBody, initial: BodyParams, *, occupancy: Occup
             "shape_prior": (shape - shape0).square().sum(),
             "placement_prior": d_log_scale.square() + d_translation.square().sum(),
         }
+        if learned is not None:
+            terms["learned_pose_prior"] = learned(pose0 + d_pose)
         if regress is not None:
             kp_world = regress @ world
             terms.update(keypoint_terms(camera.project(kp_world)[0], kp_world, keypoints, weights))
@@ -406,6 +418,26 @@ def _minimise(evaluate, optimizer: torch.optim.Optimizer, steps: int) -> tuple[t
         terms["total"].backward()
         optimizer.step()
     return tuple(losses), best[1], best[2]
+
+
+def _prior_input(initial: BodyParams, names: Sequence[str], prior: PosePrior | None, *, like: torch.Tensor
+                 ) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The ``learned_pose_prior`` energy as a function of the optimised joint rotvecs ``(J, 3)`` (rows in
+    ``names`` order): the prior's joints are taken from them, or fixed at ``initial``'s rotation (rest when it
+    has none) where the fit does not optimise them."""
+    if prior is None:
+        raise ValueError("BodyFitWeights.learned_pose_prior > 0 needs BodyFitSettings.pose_prior "
+                         "(refu.body.pose_prior.PosePrior.load())")
+    index = torch.tensor([names.index(j) if j in names else -1 for j in prior.joints], device=like.device)
+    fixed = torch.as_tensor(np.asarray([initial.pose.get(j, (0.0, 0.0, 0.0)) for j in prior.joints],
+                                       dtype=np.float64), dtype=like.dtype, device=like.device)
+    optimised = (index >= 0)[:, None]
+
+    def energy(pose: torch.Tensor) -> torch.Tensor:
+        rows = torch.where(optimised, pose[index.clamp_min(0)], fixed)
+        return prior.nll(rows.reshape(-1))
+
+    return energy
 
 
 def _coverage_pixels(mask: torch.Tensor, count: int, *, seed: int) -> torch.Tensor:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from functools import lru_cache
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -155,8 +156,10 @@ def _estimated_body(estimator: BodyEstimator | None, model: BodyModel, initial: 
         return posed_body(model.pose(params), resolution, params=params, estimated=params,
                           notes=(f"body: {_said(source, rank, landmark)}, no body reference optimisation "
                                  "(body_fit_steps = 0)",))
+    weights = settings.weights or BodyFitWeights()
     fit_settings = BodyFitSettings(lr=settings.lr, occupancy_vertices=settings.occupancy_vertices,
-                                   coverage_pixels=settings.coverage_pixels)
+                                   coverage_pixels=settings.coverage_pixels,
+                                   pose_prior=_pose_prior() if weights.learned_pose_prior > 0 else None)
     best = None
     for source, rank, candidate in candidates:
         start = posed_body(model.pose(candidate), resolution, params=candidate)
@@ -164,7 +167,7 @@ def _estimated_body(estimator: BodyEstimator | None, model: BodyModel, initial: 
         with torch.enable_grad():
             fit = optimise_body(model, candidate, occupancy=occupancy, mask=inputs.mask[0].to(dev),
                                 camera=inputs.camera, steps=steps, keypoints=keypoints, settings=fit_settings,
-                                weights=settings.weights or BodyFitWeights())
+                                weights=weights)
         energy = float(fit.losses[fit.best_step]["total"])
         if best is None or energy < best[0]:
             best = (energy, fit, rank, source)
@@ -180,6 +183,18 @@ def _estimated_body(estimator: BodyEstimator | None, model: BodyModel, initial: 
             f"(energy {energy:.4g}){turned}")
     return posed_body(model.pose(after), resolution, params=after, estimated=fit.before, keypoints=keypoints,
                       notes=(note,), fit_energy=fit.losses[fit.best_step])
+
+
+@lru_cache(maxsize=1)
+def _pose_prior():
+    """The tracked learned pose prior (``refu/body/pose_prior.npz``), loaded once; a missing file is a
+    :class:`ReconstructionError` that says how to remake it."""
+    from refu.body.pose_prior import PosePrior
+
+    try:
+        return PosePrior.load()
+    except FileNotFoundError as error:
+        raise ReconstructionError(str(error)) from error
 
 
 def _starts(estimator: BodyEstimator | None, model: BodyModel, inputs: FramedInputs,

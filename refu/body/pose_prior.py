@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -120,6 +121,12 @@ class PosePrior:
                 raise ValueError(f"{path} is {str(f['format'])!r}, expected {FORMAT!r}")
             return cls(joints=tuple(str(j) for j in f["joints"]), weights=f["weights"].astype(np.float64),
                        means=f["means"].astype(np.float64), covariances=f["covariances"].astype(np.float64))
+
+
+@lru_cache(maxsize=1)
+def default_pose_prior() -> PosePrior:
+    """The tracked prior (:data:`DEFAULT_PATH`), loaded once (FileNotFoundError saying how to remake it)."""
+    return PosePrior.load(DEFAULT_PATH)
 
 
 def fit_mixture(X: np.ndarray, components: int = 4, *, diagonal: bool = False, floor: float = 0.003,

@@ -54,7 +54,7 @@ import torch
 from refu.body.anny_backend import PHENOTYPES, AnnyBody
 from refu.body.frames import Normalisation
 from refu.body.model import BodyParams
-from refu.body.pose_prior import PosePrior
+from refu.body.pose_prior import PosePrior, default_pose_prior
 from refu.cameras import Camera
 from refu.body.posing import POSED_JOINTS, posed_vertices
 from refu.body.rotations import matrix_to_rotvec
@@ -78,7 +78,8 @@ class BodyFitSettings:
     seed: int = 0
     """Picks the vertices and the pixels."""
     pose_prior: PosePrior | None = None
-    """The learned pose prior of the ``learned_pose_prior`` term (needed when its weight is > 0)."""
+    """The learned pose prior of the ``learned_pose_prior`` term (None: the tracked ``refu/body/pose_prior.npz``,
+    loaded when that weight is > 0)."""
 
 
 @dataclass(frozen=True)
@@ -107,8 +108,10 @@ class BodyFitWeights:
     """Scale ``c`` of the robust keypoint distance (image units): errors well beyond it stop pulling."""
     bones: float = 0.1
     """Limb directions that disagree with the detector's 3D landmarks (1 - cos)."""
-    learned_pose_prior: float = 0.0
-    """Joint rotations unlikely under the learned pose prior (nll per dimension; ``BodyFitSettings.pose_prior``)."""
+    learned_pose_prior: float = 0.03
+    """Joint rotations unlikely under the learned pose prior (nll per dimension; ``BodyFitSettings.pose_prior``).
+    0.03: on the 36 held-out demo views (``benchmarks/bench_body_init.py``) the body error went 13.79 -> 13.63 cm
+    (PA 9.22 -> 8.91); 0.01 gave 13.74 (9.06), 0.1 13.88 (9.27). 0 is the fit without it."""
 
     def __post_init__(self) -> None:
         for name in ("inside", "surface", "silhouette", "coverage", "pose_prior", "shape_prior", "placement_prior",
@@ -422,12 +425,11 @@ def _minimise(evaluate, optimizer: torch.optim.Optimizer, steps: int) -> tuple[t
 
 def _prior_input(initial: BodyParams, names: Sequence[str], prior: PosePrior | None, *, like: torch.Tensor
                  ) -> Callable[[torch.Tensor], torch.Tensor]:
-    """The ``learned_pose_prior`` energy as a function of the optimised joint rotvecs ``(J, 3)`` (rows in
-    ``names`` order): the prior's joints are taken from them, or fixed at ``initial``'s rotation (rest when it
+    """The ``learned_pose_prior`` energy of ``prior`` (None: the tracked one) as a function of the optimised joint
+    rotvecs ``(J, 3)`` (rows in ``names`` order): the prior's joints are taken from them, or fixed at ``initial``'s rotation (rest when it
     has none) where the fit does not optimise them."""
     if prior is None:
-        raise ValueError("BodyFitWeights.learned_pose_prior > 0 needs BodyFitSettings.pose_prior "
-                         "(refu.body.pose_prior.PosePrior.load())")
+        prior = default_pose_prior()
     index = torch.tensor([names.index(j) if j in names else -1 for j in prior.joints], device=like.device)
     fixed = torch.as_tensor(np.asarray([initial.pose.get(j, (0.0, 0.0, 0.0)) for j in prior.joints],
                                        dtype=np.float64), dtype=like.dtype, device=like.device)

@@ -189,10 +189,10 @@ def _estimated_body(estimator: BodyEstimator | None, model: BodyModel, initial: 
 def _pose_prior():
     """The tracked learned pose prior (``refu/body/pose_prior.npz``), loaded once; a missing file is a
     :class:`ReconstructionError` that says how to remake it."""
-    from refu.body.pose_prior import PosePrior
+    from refu.body.pose_prior import default_pose_prior
 
     try:
-        return PosePrior.load()
+        return default_pose_prior()
     except FileNotFoundError as error:
         raise ReconstructionError(str(error)) from error
 

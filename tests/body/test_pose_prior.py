@@ -1,5 +1,5 @@
 """The learned pose prior: EM finds known clusters, the tracked prior prefers the sampler's poses to random
-rotations, the file round-trips, and the body fit's term has gradients and is checked."""
+rotations, the file round-trips, and the body fit's term has gradients and is left out at weight 0."""
 
 import numpy as np
 import pytest
@@ -51,7 +51,7 @@ def test_nll_is_the_best_component():
 
 
 @pytest.mark.usefixtures("one_torch_thread")
-def test_fit_term_has_gradients_and_needs_the_prior(anny_body):
+def test_fit_term_has_gradients_and_is_left_out_at_weight_zero(anny_body):
     from refu.body.frames import fit_normalisation
     from refu.cameras import Camera
     from refu.inputs.body_fit import BodyFitSettings, BodyFitWeights, _prior_input, optimise_body
@@ -69,11 +69,15 @@ def test_fit_term_has_gradients_and_needs_the_prior(anny_body):
     mask[8:56, 20:44] = 1
     occupancy = lambda p: torch.full(p.shape[:2], 0.6)  # noqa: E731
     weights = BodyFitWeights(learned_pose_prior=1.0)
-    with pytest.raises(ValueError, match="pose_prior"):
-        optimise_body(anny_body, truth, occupancy=occupancy, mask=mask, camera=Camera(resolution=64), steps=0,
-                      weights=weights)
+    off = optimise_body(anny_body, truth, occupancy=occupancy, mask=mask, camera=Camera(resolution=64), steps=0,
+                        weights=BodyFitWeights(learned_pose_prior=0.0))
+    assert "learned_pose_prior" not in off.losses[0]
+    assert BodyFitWeights().learned_pose_prior > 0  # on by default, with the tracked prior
     result = optimise_body(anny_body, truth, occupancy=occupancy, mask=mask, camera=Camera(resolution=64), steps=1,
                            weights=weights, settings=BodyFitSettings(pose_prior=prior))
     assert "learned_pose_prior" in result.losses[0]
+    tracked = optimise_body(anny_body, truth, occupancy=occupancy, mask=mask, camera=Camera(resolution=64),
+                            steps=0, weights=weights)
+    assert tracked.losses[0]["learned_pose_prior"] == pytest.approx(result.losses[0]["learned_pose_prior"])
     assert result.losses[0]["learned_pose_prior"] == pytest.approx(float(prior.nll(torch.from_numpy(
         pose_vector(truth)))), rel=1e-4)

@@ -108,10 +108,13 @@ class BodyFitWeights:
     """Scale ``c`` of the robust keypoint distance (image units): errors well beyond it stop pulling."""
     bones: float = 0.1
     """Limb directions that disagree with the detector's 3D landmarks (1 - cos)."""
-    learned_pose_prior: float = 0.03
-    """Joint rotations unlikely under the learned pose prior (nll per dimension; ``BodyFitSettings.pose_prior``).
-    0.03: on the 36 held-out demo views (``benchmarks/bench_body_init.py``) the body error went 13.79 -> 13.63 cm
-    (PA 9.22 -> 8.91); 0.01 gave 13.74 (9.06), 0.1 13.88 (9.27). 0 is the fit without it."""
+    learned_pose_prior: float = 0.0
+    """Joint rotations unlikely under the learned pose prior (nll per dimension; ``BodyFitSettings.pose_prior``);
+    0, the default, leaves the term out. On the 36 held-out demo views (``benchmarks/bench_body_init.py``) 0.03
+    took the body error 13.79 -> 13.63 cm (PA 9.22 -> 8.91), 0.01 13.74 (9.06), 0.1 13.88 (9.27); but at 0.03 17
+    views got better and 17 worse (median change -0.03 cm, one view -8.8 cm), and the prior is fitted to the
+    synthetic sampler's poses, which the held-out subjects share and photographs do not: off until it is
+    measured on photographs."""
 
     def __post_init__(self) -> None:
         for name in ("inside", "surface", "silhouette", "coverage", "pose_prior", "shape_prior", "placement_prior",

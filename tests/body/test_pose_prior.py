@@ -72,7 +72,7 @@ def test_fit_term_has_gradients_and_is_left_out_at_weight_zero(anny_body):
     off = optimise_body(anny_body, truth, occupancy=occupancy, mask=mask, camera=Camera(resolution=64), steps=0,
                         weights=BodyFitWeights(learned_pose_prior=0.0))
     assert "learned_pose_prior" not in off.losses[0]
-    assert BodyFitWeights().learned_pose_prior > 0  # on by default, with the tracked prior
+    assert BodyFitWeights().learned_pose_prior == 0  # off by default (see BodyFitWeights); a weight loads the tracked prior
     result = optimise_body(anny_body, truth, occupancy=occupancy, mask=mask, camera=Camera(resolution=64), steps=1,
                            weights=weights, settings=BodyFitSettings(pose_prior=prior))
     assert "learned_pose_prior" in result.losses[0]

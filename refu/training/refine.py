@@ -8,8 +8,14 @@ renders the coarse back view I'_trg, the warp f and the rendered mask from each,
 is faster than rendering each step by the full render time (demo: ~2 s a view with footprint skipping,
 against a ~1 s training step), and exact, since the initial field does not change while the refiner
 trains; the cost is that the refiner sees ``views_per_subject`` source yaws per subject, not 360.
-Rendering skips pixels outside the ground-truth back mask dilated by ``footprint_dilation`` pixels;
-floaters of the initial field further out than that are not in the training inputs.
+Two renderers (``cache_renderer``, recorded in the cache's manifest and the run's settings, so a cache is
+never reused by the other): ``guided`` (default), as inference renders its back view: per view the initial
+field's coarse-to-fine occupancy grid at 128^3 guides a render of the whole view
+(:mod:`refu.rendering.guided`), so the refiner trains on the coarse views it will be given, floaters
+included; ``exact``, the exact volume renderer on the ground-truth back mask dilated by
+``footprint_dilation`` pixels (floaters further out are not in the training inputs). Demo preset, 8 views,
+1 thread (``benchmarks/bench_refine_cache.py``): exact 5.04 s/view, guided 2.11 s/view (2.39x); guided vs
+exact coarse view 36.8 dB PSNR (min 35.2), rendered masks IoU >= 0.987.
 
 Training subjects. ``data``'s training split, plus that of every ``extra_data`` folder (the recipe adds
 ``DATA/refine``, 80 subjects of another seed). The initial stage trained on ``data``'s subjects and renders
@@ -60,7 +66,8 @@ from refu.refine.generator import RefineGenerator
 from refu.training import distributed as dist_utils
 from refu.training.loop import Intervals, run_training
 from refu.training.precision import MixedPrecision, PrecisionConfig
-from refu.training.refine_data import BackViewCache, ConcatViews, RefineInputs, mirror_views, render_inputs
+from refu.training.refine_data import (BackViewCache, CacheRenderer, ConcatViews, RefineInputs, mirror_views,
+                                      render_inputs)
 from refu.training.scaffold import DataPosition, RunParts, epoch_order, load_init_from, resume_run, run_meta, save_run
 from refu.training.recipes import recipe
 from refu.training.refine_config import RefineTrainingConfig
@@ -99,7 +106,11 @@ class RefineRunConfig:
     views_per_subject: int | None = None
     """Cached source views per subject (None: the training numbers' ``views_per_subject``)."""
     footprint_dilation: int = 6
-    """Pixels the ground-truth back mask is dilated by to choose the rays rendered into the cache."""
+    """Pixels the ground-truth back mask is dilated by to choose the rays the exact cache renderer renders."""
+    cache_renderer: CacheRenderer = "guided"
+    """How the cached coarse views are rendered (:data:`refu.training.refine_data.CacheRenderer`): ``guided``
+    as inference renders them (the initial field's 128^3 occupancy grid guides the render; measured by
+    ``benchmarks/bench_refine_cache.py``), or ``exact`` (the exact renderer on the dilated ground-truth mask)."""
     checkpoint_every: int = 200
     """Steps between checkpoints (and at the end)."""
     preview_every: int = 250
@@ -149,8 +160,11 @@ class RefineSettings:
     """The architecture (the generator's modulation among it)."""
     recipe: RefineTrainingConfig
     """The training numbers."""
+    cache_renderer: str = "exact"
+    """How the cached coarse views were rendered (``guided`` or ``exact``)."""
 
-    ADDED_SINCE: ClassVar[tuple[tuple[str, object], ...]] = (("recipe.losses.feature_match", 0.0),)
+    ADDED_SINCE: ClassVar[tuple[tuple[str, object], ...]] = (("recipe.losses.feature_match", 0.0),
+                                                             ("cache_renderer", "exact"))
     """Settings gained after runs were saved, with the value those runs trained with (filled into their
     saved settings on resume, ``refu.training.state.fill_added_settings``)."""
 
@@ -208,7 +222,8 @@ class RefineTrainer:
                           disable=not progress or self.rank != 0 or not todo):
             sample = self.dataset.assemble(index)
             self.cache.write(index, render_inputs(self.initial, sample, preset=self.run.preset,
-                                                  dilation=self.run.footprint_dilation, device=self.device))
+                                                  dilation=self.run.footprint_dilation, device=self.device,
+                                                  renderer=self.run.cache_renderer))
         dist_utils.barrier()
 
     def _check_cache_manifest(self) -> None:
@@ -225,13 +240,18 @@ class RefineTrainer:
         manifest = {"data": str(Path(self.run.data).resolve()), "seed": self.run.seed,
                     "views_per_subject": self.views_per_subject, "subjects": [s.id for s in self.dataset.subjects],
                     "initial_weights_sha1": digest.hexdigest(), "footprint_dilation": self.run.footprint_dilation,
-                    "preset": self.run.preset.name}
+                    "preset": self.run.preset.name, "cache_renderer": self.run.cache_renderer}
         if self.run.extra_data:  # only then, so caches made before extra_data existed stay valid
             manifest["extra_data"] = [str(Path(p).resolve()) for p in self.run.extra_data]
             manifest["subjects"] = [f"{k}/{s.id}" for k, ds in enumerate(self.dataset.parts) for s in ds.subjects]
         path = self.cache.folder / "manifest.json"
         if path.is_file():
             old = json.loads(path.read_text())
+            old.setdefault("cache_renderer", "exact")  # caches made before the option were rendered exactly
+            if old["cache_renderer"] != manifest["cache_renderer"]:
+                raise ValueError(f"{self.cache.folder} was rendered with --cache-renderer {old['cache_renderer']}, "
+                                 f"this run asks for {manifest['cache_renderer']}: pass --cache-renderer "
+                                 f"{old['cache_renderer']}, delete the cache, or choose another --out")
             if old != manifest:
                 diff = sorted(k for k in manifest if old.get(k) != manifest[k])
                 raise ValueError(f"{self.cache.folder} was rendered for other inputs (differs in {', '.join(diff)}); "
@@ -361,7 +381,8 @@ class RefineTrainer:
         """What decides this run's results beyond its step count (compared on resume)."""
         return RefineSettings(preset=self.run.preset.name, seed=self.run.seed, views_per_subject=self.views_per_subject,
                               perceptual=self.perceptual is not None, extra_data=len(self.run.extra_data),
-                              preset_config=self.run.preset, recipe=self.train)
+                              preset_config=self.run.preset, recipe=self.train,
+                              cache_renderer=self.run.cache_renderer)
 
     # -------------------------------------------------------------------------------- previews
     @torch.no_grad()

@@ -11,6 +11,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -19,8 +20,16 @@ import torch.nn.functional as F
 from refu.checkpoint import CheckpointError
 from refu.configs import Preset
 from refu.data.dataset import RefuDataset
+from refu.extraction.grid import DEFAULT_BAND, evaluate_coarse_to_fine
 from refu.fields import ImplicitField
 from refu.refine.warp import render_back_view
+from refu.rendering.guided import GUIDE_RESOLUTION, guide_from_grid
+
+CacheRenderer = Literal["guided", "exact"]
+"""How the cache's coarse views are rendered: ``guided`` (per view, the initial field's coarse-to-fine
+occupancy grid at the guide's resolution, then :func:`refu.rendering.guided.render_rays_guided`, as inference
+renders its back view) or ``exact`` (the exact volume renderer on the dilated ground-truth back mask)."""
+CACHE_RENDERERS: tuple[str, ...] = ("guided", "exact")
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,17 +72,26 @@ INPUT_KEYS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(RefineInp
 
 
 @torch.no_grad()
-def render_inputs(field: ImplicitField, sample, *, preset: Preset, dilation: int, device: torch.device
-                  ) -> RefineInputs:
+def render_inputs(field: ImplicitField, sample, *, preset: Preset, dilation: int, device: torch.device,
+                  renderer: CacheRenderer = "exact") -> RefineInputs:
     """One view's refinement inputs (each ``(C, H, W)`` float32 on the CPU) from a ``refine``-stage
     :class:`~refu.data.dataset.TrainingSample`: the initial field renders I'_trg, the warp and its mask
-    from the sample's source view, on the ground-truth back mask dilated by ``dilation``."""
+    from the sample's source view (noise-free). ``renderer="exact"``: the exact volume renderer on the
+    ground-truth back mask dilated by ``dilation`` px; ``"guided"``: the field's occupancy grid at
+    :data:`~refu.rendering.guided.GUIDE_RESOLUTION`^3 (coarse-to-fine) guides the render of the whole view,
+    as inference does (``dilation`` is then unused)."""
+    if renderer not in CACHE_RENDERERS:
+        raise ValueError(f"renderer must be one of {', '.join(CACHE_RENDERERS)}, got {renderer!r}")
     image, volume = sample.image[None].to(device), sample.body_volume[None].to(device)
-    cond = field.encode(image, volume, [sample.source_camera])
-    mask = sample.back_mask[None].to(device)
-    footprint = F.max_pool2d(mask, 2 * dilation + 1, stride=1, padding=dilation) > 0.5 if dilation else mask > 0.5
-    view = render_back_view(field.query_fn(cond), sample.source_camera, config=preset.renderer.deterministic(),
-                            footprint=footprint)
+    query = field.query_fn(field.encode(image, volume, [sample.source_camera]))
+    config = preset.renderer.deterministic()
+    if renderer == "guided":
+        grid = evaluate_coarse_to_fine(query, resolution=GUIDE_RESOLUTION, band=DEFAULT_BAND)
+        view = render_back_view(query, sample.source_camera, config=config, guide=guide_from_grid(grid))
+    else:
+        mask = sample.back_mask[None].to(device)
+        footprint = (F.max_pool2d(mask, 2 * dilation + 1, stride=1, padding=dilation) if dilation else mask) > 0.5
+        view = render_back_view(query, sample.source_camera, config=config, footprint=footprint)
     return RefineInputs(source=sample.image, target=sample.back_image, target_mask=sample.back_mask,
                         coarse=view.coarse_back[0].clamp(0, 1).cpu(), warp=view.warp[0].cpu(),
                         rendered_mask=view.mask[0].cpu())

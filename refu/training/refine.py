@@ -111,6 +111,10 @@ class RefineRunConfig:
     """How the cached coarse views are rendered (:data:`refu.training.refine_data.CacheRenderer`): ``guided``
     as inference renders them (the initial field's 128^3 occupancy grid guides the render; measured by
     ``benchmarks/bench_refine_cache.py``), or ``exact`` (the exact renderer on the dilated ground-truth mask)."""
+    cache_workers: int = 1
+    """Processes that render the missing cached views (1: this one). More: that many spawned processes
+    each render every N-th missing view (disjoint shares, each file written atomically) with this
+    process's threads split among them; not under torchrun, where each rank renders its own share."""
     checkpoint_every: int = 200
     """Steps between checkpoints (and at the end)."""
     preview_every: int = 250
@@ -139,6 +143,31 @@ def load_initial_field(path: Path, preset: Preset, device: torch.device) -> tupl
     load_into(field, ckpt.stages["initial"], name=f"{path} initial stage")
     field.to(device).eval().requires_grad_(False)
     return field, ckpt.stages
+
+
+def cached_views(run: RefineRunConfig, views_per_subject: int) -> ConcatViews:
+    """The views the cache holds: ``views_per_subject`` source views of each training subject of ``data``
+    and then of each ``extra_data`` folder (index ``i`` is cache file ``i``)."""
+    config = dataclasses.replace(sample_config(run.preset, "refine"), source_yaws=None)
+    extra = ScanOptions(smpl_dir=run.scans.smpl_dir, smpl_gender=run.scans.smpl_gender)
+    sources = [(run.data, run.scans)] + [(folder, extra) for folder in run.extra_data]
+    return ConcatViews([RefuDataset(folder, split="train", config=config, seed=run.seed,
+                                    views_per_subject=views_per_subject, scans=scans) for folder, scans in sources])
+
+
+def render_cache_share(run: RefineRunConfig, views_per_subject: int, indices: list[int], threads: int) -> None:
+    """Render cached views ``indices`` of ``run`` into its cache (a ``--cache-workers`` process, started by
+    spawn: the frozen initial field and the views are loaded again here)."""
+    torch.set_num_threads(max(1, int(threads)))
+    device = torch.device(run.device)
+    field, _ = load_initial_field(run.init_from, run.preset, device)
+    views = cached_views(run, views_per_subject)
+    views.set_epoch(0)
+    cache = BackViewCache(run.out / "cache", len(views))
+    for index in indices:
+        cache.write(index, render_inputs(field, views.assemble(index), preset=run.preset,
+                                         dilation=run.footprint_dilation, device=device,
+                                         renderer=run.cache_renderer))
 
 
 @dataclass(frozen=True)
@@ -194,13 +223,8 @@ class RefineTrainer:
         if self.perceptual is not None:
             self.perceptual.to(self.device)
         self.weights = self.train.losses if self.perceptual is not None else self.train.losses.without_perceptual()
-        config = dataclasses.replace(sample_config(preset, "refine"), source_yaws=None)
         self.views_per_subject = int(run.views_per_subject or self.train.views_per_subject)
-        extra = ScanOptions(smpl_dir=run.scans.smpl_dir, smpl_gender=run.scans.smpl_gender)
-        sources = [(run.data, run.scans)] + [(folder, extra) for folder in run.extra_data]
-        self.dataset = ConcatViews([RefuDataset(folder, split="train", config=config, seed=run.seed,
-                                                views_per_subject=self.views_per_subject, scans=scans)
-                                    for folder, scans in sources])
+        self.dataset = cached_views(run, self.views_per_subject)
         self.cache = BackViewCache(run.out / "cache", len(self.dataset))
         self._check_cache_manifest()
         self.build_cache(progress=progress)
@@ -217,6 +241,11 @@ class RefineTrainer:
         from tqdm import tqdm
 
         todo = self.cache.missing(range(self.rank, len(self.dataset), self.world))
+        if int(self.run.cache_workers) < 1:
+            raise ValueError(f"cache_workers must be at least 1, got {self.run.cache_workers}")
+        if int(self.run.cache_workers) > 1 and self.world == 1 and len(todo) > 1:
+            self._build_cache_in_workers(todo, progress=progress)
+            return
         self.dataset.set_epoch(0)
         for index in tqdm(todo, desc="caching coarse back views", unit="view",
                           disable=not progress or self.rank != 0 or not todo):
@@ -225,6 +254,33 @@ class RefineTrainer:
                                                   dilation=self.run.footprint_dilation, device=self.device,
                                                   renderer=self.run.cache_renderer))
         dist_utils.barrier()
+
+    def _build_cache_in_workers(self, todo: list[int], *, progress: bool) -> None:
+        """Render the views ``todo`` in ``cache_workers`` spawned processes, worker k taking ``todo[k::N]``
+        (disjoint; files written atomically), with a progress bar counting the files as they appear."""
+        import multiprocessing
+        import time
+
+        from tqdm import tqdm
+
+        n = min(int(self.run.cache_workers), len(todo))
+        threads = max(1, torch.get_num_threads() // n)
+        context = multiprocessing.get_context("spawn")
+        workers = [context.Process(target=render_cache_share, args=(self.run, self.views_per_subject, todo[k::n],
+                                                                     threads), daemon=True) for k in range(n)]
+        for worker in workers:
+            worker.start()
+        with tqdm(total=len(todo), desc=f"caching coarse back views ({n} processes)", unit="view",
+                  disable=not progress) as bar:
+            while any(w.is_alive() for w in workers):
+                time.sleep(1.0)
+                bar.update(len(todo) - len(self.cache.missing(todo)) - bar.n)
+        failed = [k for k, w in enumerate(workers) if w.exitcode != 0]
+        left = self.cache.missing(todo)
+        if failed or left:
+            raise RuntimeError(f"cache workers {failed} failed (exit codes "
+                               f"{[workers[k].exitcode for k in failed]}); {len(left)} views are not cached: "
+                               "rerun with --resume to render them (the cached ones are kept)")
 
     def _check_cache_manifest(self) -> None:
         """The cache's files are only valid for the views and the initial field they were rendered with:

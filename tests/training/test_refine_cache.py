@@ -12,7 +12,7 @@ from refu.cameras import Camera
 from refu.configs import preset
 from refu.training.field import FieldRunConfig, train_field
 from refu.training.refine import RefineRunConfig, RefineTrainer, train_refine
-from refu.training.refine_data import render_inputs
+from refu.training.refine_data import INPUT_KEYS, render_inputs
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +59,20 @@ def test_a_cache_is_never_reused_by_the_other_renderer(initial, tmp_path):
     with pytest.raises(ValueError, match="rendered with --cache-renderer exact, this run asks for guided"):
         RefineTrainer(_run(data, ckpt, out, steps=1, cache_renderer="guided"))
     RefineTrainer(_run(data, ckpt, out, steps=1, cache_renderer="exact"))
+
+
+def test_cache_workers_render_the_same_files_once(initial, tmp_path):
+    data, ckpt = initial
+    one = RefineTrainer(_run(data, ckpt, tmp_path / "one", steps=1))
+    two = RefineTrainer(_run(data, ckpt, tmp_path / "two", steps=1, cache_workers=2))
+    names = sorted(p.name for p in (tmp_path / "two" / "cache").iterdir())
+    assert names == sorted(p.name for p in (tmp_path / "one" / "cache").iterdir())  # no temporary files left
+    assert len(names) == len(two.dataset) + 1  # and the manifest
+    for index in range(len(two.dataset)):
+        a, b = one.cache.read(index), two.cache.read(index)
+        assert all(torch.equal(getattr(a, k), getattr(b, k)) for k in INPUT_KEYS)
+    with pytest.raises(ValueError, match="cache_workers must be at least 1"):
+        RefineTrainer(_run(data, ckpt, tmp_path / "three", steps=1, cache_workers=0))
 
 
 class BlobField:

@@ -114,7 +114,9 @@ class RefineRunConfig:
     cache_workers: int = 1
     """Processes that render the missing cached views (1: this one). More: that many spawned processes
     each render every N-th missing view (disjoint shares, each file written atomically) with this
-    process's threads split among them; not under torchrun, where each rank renders its own share."""
+    process's threads split among them; not under torchrun, where each rank renders its own share. Pays only
+    with idle cores: on this 2-core machine under a background load (8 demo views, guided, 1 thread each)
+    1 process took 2.10 s/view and 2 processes 3.82 s/view, their start-up included."""
     checkpoint_every: int = 200
     """Steps between checkpoints (and at the end)."""
     preview_every: int = 250

@@ -8,8 +8,14 @@ renders the coarse back view I'_trg, the warp f and the rendered mask from each,
 is faster than rendering each step by the full render time (demo: ~2 s a view with footprint skipping,
 against a ~1 s training step), and exact, since the initial field does not change while the refiner
 trains; the cost is that the refiner sees ``views_per_subject`` source yaws per subject, not 360.
-Rendering skips pixels outside the ground-truth back mask dilated by ``footprint_dilation`` pixels;
-floaters of the initial field further out than that are not in the training inputs.
+Two renderers (``cache_renderer``, recorded in the cache's manifest and the run's settings, so a cache is
+never reused by the other): ``guided`` (default), as inference renders its back view: per view the initial
+field's coarse-to-fine occupancy grid at 128^3 guides a render of the whole view
+(:mod:`refu.rendering.guided`), so the refiner trains on the coarse views it will be given, floaters
+included; ``exact``, the exact volume renderer on the ground-truth back mask dilated by
+``footprint_dilation`` pixels (floaters further out are not in the training inputs). Demo preset, 8 views,
+1 thread (``benchmarks/bench_refine_cache.py``): exact 5.04 s/view, guided 2.11 s/view (2.39x); guided vs
+exact coarse view 36.8 dB PSNR (min 35.2), rendered masks IoU >= 0.987.
 
 Training subjects. ``data``'s training split, plus that of every ``extra_data`` folder (the recipe adds
 ``DATA/refine``, 80 subjects of another seed). The initial stage trained on ``data``'s subjects and renders
@@ -60,7 +66,8 @@ from refu.refine.generator import RefineGenerator
 from refu.training import distributed as dist_utils
 from refu.training.loop import Intervals, run_training
 from refu.training.precision import MixedPrecision, PrecisionConfig
-from refu.training.refine_data import BackViewCache, ConcatViews, RefineInputs, mirror_views, render_inputs
+from refu.training.refine_data import (BackViewCache, CacheRenderer, ConcatViews, RefineInputs, mirror_views,
+                                      render_inputs)
 from refu.training.scaffold import DataPosition, RunParts, epoch_order, load_init_from, resume_run, run_meta, save_run
 from refu.training.recipes import recipe
 from refu.training.refine_config import RefineTrainingConfig
@@ -99,7 +106,17 @@ class RefineRunConfig:
     views_per_subject: int | None = None
     """Cached source views per subject (None: the training numbers' ``views_per_subject``)."""
     footprint_dilation: int = 6
-    """Pixels the ground-truth back mask is dilated by to choose the rays rendered into the cache."""
+    """Pixels the ground-truth back mask is dilated by to choose the rays the exact cache renderer renders."""
+    cache_renderer: CacheRenderer = "guided"
+    """How the cached coarse views are rendered (:data:`refu.training.refine_data.CacheRenderer`): ``guided``
+    as inference renders them (the initial field's 128^3 occupancy grid guides the render; measured by
+    ``benchmarks/bench_refine_cache.py``), or ``exact`` (the exact renderer on the dilated ground-truth mask)."""
+    cache_workers: int = 1
+    """Processes that render the missing cached views (1: this one). More: that many spawned processes
+    each render every N-th missing view (disjoint shares, each file written atomically) with this
+    process's threads split among them; not under torchrun, where each rank renders its own share. Pays only
+    with idle cores: on this 2-core machine under a background load (8 demo views, guided, 1 thread each)
+    1 process took 2.10 s/view and 2 processes 3.82 s/view, their start-up included."""
     checkpoint_every: int = 200
     """Steps between checkpoints (and at the end)."""
     preview_every: int = 250
@@ -130,6 +147,31 @@ def load_initial_field(path: Path, preset: Preset, device: torch.device) -> tupl
     return field, ckpt.stages
 
 
+def cached_views(run: RefineRunConfig, views_per_subject: int) -> ConcatViews:
+    """The views the cache holds: ``views_per_subject`` source views of each training subject of ``data``
+    and then of each ``extra_data`` folder (index ``i`` is cache file ``i``)."""
+    config = dataclasses.replace(sample_config(run.preset, "refine"), source_yaws=None)
+    extra = ScanOptions(smpl_dir=run.scans.smpl_dir, smpl_gender=run.scans.smpl_gender)
+    sources = [(run.data, run.scans)] + [(folder, extra) for folder in run.extra_data]
+    return ConcatViews([RefuDataset(folder, split="train", config=config, seed=run.seed,
+                                    views_per_subject=views_per_subject, scans=scans) for folder, scans in sources])
+
+
+def render_cache_share(run: RefineRunConfig, views_per_subject: int, indices: list[int], threads: int) -> None:
+    """Render cached views ``indices`` of ``run`` into its cache (a ``--cache-workers`` process, started by
+    spawn: the frozen initial field and the views are loaded again here)."""
+    torch.set_num_threads(max(1, int(threads)))
+    device = torch.device(run.device)
+    field, _ = load_initial_field(run.init_from, run.preset, device)
+    views = cached_views(run, views_per_subject)
+    views.set_epoch(0)
+    cache = BackViewCache(run.out / "cache", len(views))
+    for index in indices:
+        cache.write(index, render_inputs(field, views.assemble(index), preset=run.preset,
+                                         dilation=run.footprint_dilation, device=device,
+                                         renderer=run.cache_renderer))
+
+
 @dataclass(frozen=True)
 class RefineSettings:
     """What decides a refinement run's results beyond its step count: saved with its training state,
@@ -149,8 +191,11 @@ class RefineSettings:
     """The architecture (the generator's modulation among it)."""
     recipe: RefineTrainingConfig
     """The training numbers."""
+    cache_renderer: str = "exact"
+    """How the cached coarse views were rendered (``guided`` or ``exact``)."""
 
-    ADDED_SINCE: ClassVar[tuple[tuple[str, object], ...]] = (("recipe.losses.feature_match", 0.0),)
+    ADDED_SINCE: ClassVar[tuple[tuple[str, object], ...]] = (("recipe.losses.feature_match", 0.0),
+                                                             ("cache_renderer", "exact"))
     """Settings gained after runs were saved, with the value those runs trained with (filled into their
     saved settings on resume, ``refu.training.state.fill_added_settings``)."""
 
@@ -180,13 +225,8 @@ class RefineTrainer:
         if self.perceptual is not None:
             self.perceptual.to(self.device)
         self.weights = self.train.losses if self.perceptual is not None else self.train.losses.without_perceptual()
-        config = dataclasses.replace(sample_config(preset, "refine"), source_yaws=None)
         self.views_per_subject = int(run.views_per_subject or self.train.views_per_subject)
-        extra = ScanOptions(smpl_dir=run.scans.smpl_dir, smpl_gender=run.scans.smpl_gender)
-        sources = [(run.data, run.scans)] + [(folder, extra) for folder in run.extra_data]
-        self.dataset = ConcatViews([RefuDataset(folder, split="train", config=config, seed=run.seed,
-                                                views_per_subject=self.views_per_subject, scans=scans)
-                                    for folder, scans in sources])
+        self.dataset = cached_views(run, self.views_per_subject)
         self.cache = BackViewCache(run.out / "cache", len(self.dataset))
         self._check_cache_manifest()
         self.build_cache(progress=progress)
@@ -203,13 +243,46 @@ class RefineTrainer:
         from tqdm import tqdm
 
         todo = self.cache.missing(range(self.rank, len(self.dataset), self.world))
+        if int(self.run.cache_workers) < 1:
+            raise ValueError(f"cache_workers must be at least 1, got {self.run.cache_workers}")
+        if int(self.run.cache_workers) > 1 and self.world == 1 and len(todo) > 1:
+            self._build_cache_in_workers(todo, progress=progress)
+            return
         self.dataset.set_epoch(0)
         for index in tqdm(todo, desc="caching coarse back views", unit="view",
                           disable=not progress or self.rank != 0 or not todo):
             sample = self.dataset.assemble(index)
             self.cache.write(index, render_inputs(self.initial, sample, preset=self.run.preset,
-                                                  dilation=self.run.footprint_dilation, device=self.device))
+                                                  dilation=self.run.footprint_dilation, device=self.device,
+                                                  renderer=self.run.cache_renderer))
         dist_utils.barrier()
+
+    def _build_cache_in_workers(self, todo: list[int], *, progress: bool) -> None:
+        """Render the views ``todo`` in ``cache_workers`` spawned processes, worker k taking ``todo[k::N]``
+        (disjoint; files written atomically), with a progress bar counting the files as they appear."""
+        import multiprocessing
+        import time
+
+        from tqdm import tqdm
+
+        n = min(int(self.run.cache_workers), len(todo))
+        threads = max(1, torch.get_num_threads() // n)
+        context = multiprocessing.get_context("spawn")
+        workers = [context.Process(target=render_cache_share, args=(self.run, self.views_per_subject, todo[k::n],
+                                                                     threads), daemon=True) for k in range(n)]
+        for worker in workers:
+            worker.start()
+        with tqdm(total=len(todo), desc=f"caching coarse back views ({n} processes)", unit="view",
+                  disable=not progress) as bar:
+            while any(w.is_alive() for w in workers):
+                time.sleep(1.0)
+                bar.update(len(todo) - len(self.cache.missing(todo)) - bar.n)
+        failed = [k for k, w in enumerate(workers) if w.exitcode != 0]
+        left = self.cache.missing(todo)
+        if failed or left:
+            raise RuntimeError(f"cache workers {failed} failed (exit codes "
+                               f"{[workers[k].exitcode for k in failed]}); {len(left)} views are not cached: "
+                               "rerun with --resume to render them (the cached ones are kept)")
 
     def _check_cache_manifest(self) -> None:
         """The cache's files are only valid for the views and the initial field they were rendered with:
@@ -225,13 +298,18 @@ class RefineTrainer:
         manifest = {"data": str(Path(self.run.data).resolve()), "seed": self.run.seed,
                     "views_per_subject": self.views_per_subject, "subjects": [s.id for s in self.dataset.subjects],
                     "initial_weights_sha1": digest.hexdigest(), "footprint_dilation": self.run.footprint_dilation,
-                    "preset": self.run.preset.name}
+                    "preset": self.run.preset.name, "cache_renderer": self.run.cache_renderer}
         if self.run.extra_data:  # only then, so caches made before extra_data existed stay valid
             manifest["extra_data"] = [str(Path(p).resolve()) for p in self.run.extra_data]
             manifest["subjects"] = [f"{k}/{s.id}" for k, ds in enumerate(self.dataset.parts) for s in ds.subjects]
         path = self.cache.folder / "manifest.json"
         if path.is_file():
             old = json.loads(path.read_text())
+            old.setdefault("cache_renderer", "exact")  # caches made before the option were rendered exactly
+            if old["cache_renderer"] != manifest["cache_renderer"]:
+                raise ValueError(f"{self.cache.folder} was rendered with --cache-renderer {old['cache_renderer']}, "
+                                 f"this run asks for {manifest['cache_renderer']}: pass --cache-renderer "
+                                 f"{old['cache_renderer']}, delete the cache, or choose another --out")
             if old != manifest:
                 diff = sorted(k for k in manifest if old.get(k) != manifest[k])
                 raise ValueError(f"{self.cache.folder} was rendered for other inputs (differs in {', '.join(diff)}); "
@@ -361,7 +439,8 @@ class RefineTrainer:
         """What decides this run's results beyond its step count (compared on resume)."""
         return RefineSettings(preset=self.run.preset.name, seed=self.run.seed, views_per_subject=self.views_per_subject,
                               perceptual=self.perceptual is not None, extra_data=len(self.run.extra_data),
-                              preset_config=self.run.preset, recipe=self.train)
+                              preset_config=self.run.preset, recipe=self.train,
+                              cache_renderer=self.run.cache_renderer)
 
     # -------------------------------------------------------------------------------- previews
     @torch.no_grad()

@@ -9,11 +9,12 @@ is faster than rendering each step by the full render time (demo: ~2 s a view wi
 against a ~1 s training step), and exact, since the initial field does not change while the refiner
 trains; the cost is that the refiner sees ``views_per_subject`` source yaws per subject, not 360.
 Two renderers (``cache_renderer``, recorded in the cache's manifest and the run's settings, so a cache is
-never reused by the other): ``guided`` (default), as inference renders its back view: per view the initial
+never reused by the other): ``guided``, as inference renders its back view: per view the initial
 field's coarse-to-fine occupancy grid at 128^3 guides a render of the whole view
 (:mod:`refu.rendering.guided`), so the refiner trains on the coarse views it will be given, floaters
-included; ``exact``, the exact volume renderer on the ground-truth back mask dilated by
-``footprint_dilation`` pixels (floaters further out are not in the training inputs). Demo preset, 8 views,
+included; ``exact`` (the default, what the bundled refiner trained on), the exact volume renderer on the
+ground-truth back mask dilated by ``footprint_dilation`` pixels (floaters further out are not in the training
+inputs). Demo preset, 8 views,
 1 thread (``benchmarks/bench_refine_cache.py``): exact 5.04 s/view, guided 2.11 s/view (2.39x); guided vs
 exact coarse view 36.8 dB PSNR (min 35.2), rendered masks IoU >= 0.987.
 
@@ -107,10 +108,13 @@ class RefineRunConfig:
     """Cached source views per subject (None: the training numbers' ``views_per_subject``)."""
     footprint_dilation: int = 6
     """Pixels the ground-truth back mask is dilated by to choose the rays the exact cache renderer renders."""
-    cache_renderer: CacheRenderer = "guided"
-    """How the cached coarse views are rendered (:data:`refu.training.refine_data.CacheRenderer`): ``guided``
-    as inference renders them (the initial field's 128^3 occupancy grid guides the render; measured by
-    ``benchmarks/bench_refine_cache.py``), or ``exact`` (the exact renderer on the dilated ground-truth mask)."""
+    cache_renderer: CacheRenderer = "exact"
+    """How the cached coarse views are rendered (:data:`refu.training.refine_data.CacheRenderer`): ``exact``
+    (the default: the exact renderer on the dilated ground-truth mask, what the bundled refiner and the runs
+    before this option trained on, so their caches and resumes stay valid), or ``guided`` as inference renders
+    them (the initial field's 128^3 occupancy grid guides the render; 2.4x faster on demo views, measured by
+    ``benchmarks/bench_refine_cache.py``; on the test preset's tiny views the 128^3 grid costs more than it
+    saves)."""
     cache_workers: int = 1
     """Processes that render the missing cached views (1: this one). More: that many spawned processes
     each render every N-th missing view (disjoint shares, each file written atomically) with this

@@ -177,7 +177,9 @@ def test_older_settings_are_brought_to_todays_layout():
                             preset_config=preset("test"), recipe=recipe("test").refine)
     old = {"preset": "test", "seed": 0, "views_per_subject": 2, "perceptual": False, "extra_data": 0,
            "preset_config": _legacy_field_settings()["preset_config"]}
-    assert upgrade_settings(old, refine, legacy_recipe="refine_training") == plain_settings(refine)
+    expected = plain_settings(refine)
+    expected.pop("cache_renderer")  # added since (RefineSettings.ADDED_SINCE): filled in by check_settings
+    assert upgrade_settings(old, refine, legacy_recipe="refine_training") == expected
     # A body run kept its numbers (without the step count) as "training" and no preset configuration.
     from refu.training.body import BodySettings
 

@@ -5,21 +5,9 @@ import torch
 
 from refu.checkpoint import CheckpointError, load_checkpoint
 from refu.configs import preset
-from refu.training.field import FieldRunConfig, train_field
 from refu.training.recipes import recipe
 from refu.training.refine import RefineRunConfig, RefineTrainer, train_refine
 from refu.training.refine_data import INPUT_KEYS, RefineInputs, mirror_views
-
-
-@pytest.fixture(scope="module")
-def initial(tmp_path_factory):
-    from refu.data.synth.folder import synthesise
-
-    root = tmp_path_factory.mktemp("refine")
-    data = root / "data"
-    synthesise(data, subjects=2, seed=3, workers=1, voxel_size=0.012, test_fraction=0.0)
-    run = FieldRunConfig(data=data, out=root / "init", preset=preset("test"), steps=1, preview_every=0)
-    return data, train_field(run, progress=False)
 
 
 def _run(data, ckpt, out, **kw):

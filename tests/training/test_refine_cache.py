@@ -10,20 +10,8 @@ import torch
 
 from refu.cameras import Camera
 from refu.configs import preset
-from refu.training.field import FieldRunConfig, train_field
 from refu.training.refine import RefineRunConfig, RefineTrainer, train_refine
 from refu.training.refine_data import INPUT_KEYS, render_inputs
-
-
-@pytest.fixture(scope="module")
-def initial(tmp_path_factory):
-    from refu.data.synth.folder import synthesise
-
-    root = tmp_path_factory.mktemp("refine_cache")
-    data = root / "data"
-    synthesise(data, subjects=2, seed=3, workers=1, voxel_size=0.012, test_fraction=0.0)
-    run = FieldRunConfig(data=data, out=root / "init", preset=preset("test"), steps=1, preview_every=0)
-    return data, train_field(run, progress=False)
 
 
 def _run(data, ckpt, out, **kw):

@@ -28,6 +28,19 @@ describe the surface facing away from the source camera. Separate weights let ea
 ``paper`` preset, 0.29 M in ``demo``), not compute, since each image goes through one hourglass either
 way. The back view is sampled at its own camera's projection pi_trg(p) (eq. 12 and 13 write pi(p) for
 both views, which can only mean each image's own camera).
+
+Target views, one or three (``FieldConfig.target_views``, T): the paper's default conditions the fusion
+field on the back view alone (T = 1); its 4-view variant (supplementary C.2) on the back, left and right
+views (T = 3; source yaw + 180, + 90, + 270 degrees, in that order). C(p) then holds the source feature and
+one target feature per view, each sampled at its own camera's projection, and the gammas are a softmax over
+T + 2 channels (source, each target view in order, predicted colour). The T target views share ONE encoder
+(``back_image_encoder``): they are the same kind of image (the same refinement generator's output, trained
+against ground-truth renders of the unseen side), the camera that tells them apart enters through pi_t(p) and
+the MLP, which sees the views' features in a fixed order, and one encoder keeps the parameter count of the
+2-view field (the 4-view field's encoders load from a 2-view fusion checkpoint), where T encoders would
+triple the target encoder's parameters for inputs of one kind. The T images go through it as one batch.
+Per-view outputs are stacked along the channel axis: ``back_rgb (B, N, 3T)`` and ``uv_back (B, N, 2T)`` (view t
+at channels ``3t:3t+3`` and ``2t:2t+2``); T = 1 is exactly the 2-view field.
 """
 
 from __future__ import annotations
@@ -43,13 +56,17 @@ from torch import nn
 from refu.cameras import Camera
 from refu.nets.encoding import PositionalEncodingConfig, positional_encoding
 from refu.nets.hourglass import HourglassConfig, StackedHourglass
-from refu.nets.implicit_mlp import (Activation, ImplicitMLP, ImplicitMLPConfig, composite_fusion,
+from refu.nets.implicit_mlp import (Activation, DecodedOutputs, ImplicitMLP, ImplicitMLPConfig, composite_fusion,
                                     composite_initial, condition_features, decode_fusion, decode_initial,
                                     num_outputs)
 from refu.nets.sampling import sample_image, sample_volume
 from refu.nets.volume_encoder import VolumeEncoder, VolumeEncoderConfig
 
 Stage = Literal["initial", "fusion"]
+
+TARGET_VIEW_COUNTS = (1, 3)
+"""Target views a fusion field may take: 1 (the back view, the paper's default) or 3 (back, left, right: the
+4-view variant of supplementary C.2)."""
 
 BOX_BOUND = 1.0
 """Half-size of the world box [-1, 1]^3 that V_O and F_V cover (``refu.cameras``)."""
@@ -77,10 +94,16 @@ class FieldConfig:
     """Per-channel mean subtracted from the sRGB [0, 1] images before E_I."""
     image_std: tuple[float, float, float] = (0.5, 0.5, 0.5)
     """Per-channel divisor applied after the mean (0.5 and 0.5 map [0, 1] to [-1, 1], as PIFu)."""
+    target_views: int = 1
+    """Target views T the fusion field is conditioned on: 1 (the back view) or 3 (back, left, right: the 4-view
+    variant); the initial stage ignores it. Checkpoints written before it existed mean 1."""
 
     def __post_init__(self) -> None:
         if self.stage not in ("initial", "fusion"):
             raise ValueError(f"stage must be 'initial' or 'fusion', got {self.stage!r}")
+        if self.target_views not in TARGET_VIEW_COUNTS or isinstance(self.target_views, bool):
+            raise ValueError(f"target_views must be 1 (the back view) or 3 (back, left, right), got "
+                             f"{self.target_views!r}")
         if self.hourglass.in_channels != 3:
             raise ValueError(f"hourglass.in_channels must be 3 (RGB), got {self.hourglass.in_channels}")
         if self.volume.in_channels != 1:
@@ -94,9 +117,19 @@ class FieldConfig:
         _ = self.mlp  # builds G's config now, so bad widths or activations fail here
 
     @property
+    def num_targets(self) -> int:
+        """Target views in C(p): 0 (initial) or ``target_views`` (fusion)."""
+        return 0 if self.stage == "initial" else int(self.target_views)
+
+    @property
     def num_images(self) -> int:
-        """Images whose pixel-aligned features enter C(p): 1 (initial) or 2 (fusion: source and back)."""
-        return 1 if self.stage == "initial" else 2
+        """Images whose pixel-aligned features enter C(p): 1 (initial) or 1 + T (fusion: source and targets)."""
+        return 1 + self.num_targets
+
+    @property
+    def num_gammas(self) -> int:
+        """Gamma channels: 1 (initial) or T + 2 (fusion: source, each target view, predicted colour)."""
+        return 1 if self.stage == "initial" else self.num_targets + 2
 
     @property
     def mlp(self) -> ImplicitMLPConfig:
@@ -104,7 +137,8 @@ class FieldConfig:
         width = condition_features(image_channels=self.hourglass.out_channels,
                                    volume_channels=self.volume.out_channels, encoding=self.encoding,
                                    num_images=self.num_images)
-        return ImplicitMLPConfig(in_features=width, hidden=self.mlp_hidden, out_features=num_outputs(self.stage),
+        out = num_outputs(self.stage) + (self.num_targets - 1 if self.stage == "fusion" else 0)
+        return ImplicitMLPConfig(in_features=width, hidden=self.mlp_hidden, out_features=out,
                                  activation=self.mlp_activation)
 
     def with_stage(self, stage: Stage) -> FieldConfig:
@@ -181,6 +215,60 @@ def _check_image(name: str, image: torch.Tensor, config: HourglassConfig, batch:
         raise ValueError(f"{name} must have batch size {batch} (the source image's), got {image.shape[0]}")
 
 
+def _target_views(back_image: torch.Tensor, back_camera, config: FieldConfig, batch: int
+                  ) -> tuple[torch.Tensor, tuple[Camera, ...]]:
+    """The target views and cameras of :meth:`ImplicitField.encode`, checked, as view-major rows:
+    ``(T * B, 3, H, W)`` and ``T * B`` cameras."""
+    T = config.num_targets
+    if isinstance(back_image, torch.Tensor) and back_image.ndim == 5:
+        if back_image.shape[1] != T:
+            raise ValueError(f"back_image holds {back_image.shape[1]} target views (B, T, 3, H, W), this fusion "
+                             f"field takes target_views = {T}")
+        images = back_image.transpose(0, 1).reshape(-1, *back_image.shape[2:])  # view-major
+        _check_image("back_image", back_image[:, 0], config.hourglass, batch=batch)
+    elif T == 1:
+        _check_image("back_image", back_image, config.hourglass, batch=batch)
+        return back_image, _as_cameras("back_camera", back_camera, batch)
+    else:
+        shape = tuple(back_image.shape) if isinstance(back_image, torch.Tensor) else type(back_image).__name__
+        raise ValueError(f"this fusion field takes {T} target views: back_image must be (B, {T}, 3, H, W), got {shape}")
+    if T == 1 and (isinstance(back_camera, Camera) or len(back_camera) != 1):
+        back_camera = (back_camera,)
+    cams = tuple(back_camera) if isinstance(back_camera, Sequence) and not isinstance(back_camera, Camera) else ()
+    if len(cams) != T:
+        raise ValueError(f"back_camera must hold {T} entries (one per target view, each a Camera or {batch} "
+                         f"Cameras), got {len(cams) if cams else type(back_camera).__name__}")
+    per_view = [_as_cameras(f"back_camera[{t}]", c, batch) for t, c in enumerate(cams)]
+    return images, tuple(c for view in per_view for c in view)
+
+
+def decode_views(raw: torch.Tensor, targets: int) -> DecodedOutputs:
+    """Fusion stage with T target views: raw ``(..., 6 + T)`` = [alpha, r, g, b, gamma_1..T+2] -> sigmoids and a
+    softmax over the T + 2 gammas, ordered (source, target view 1..T, predicted). T = 1 is ``decode_fusion``."""
+    if raw.ndim < 1 or raw.shape[-1] != 6 + targets:
+        raise ValueError(f"raw must be (..., {6 + targets}) for {targets} target views, got {tuple(raw.shape)}")
+    return DecodedOutputs(alpha=torch.sigmoid(raw[..., 0]), rgb=torch.sigmoid(raw[..., 1:4]),
+                          gamma=torch.softmax(raw[..., 4:], dim=-1))
+
+
+def composite_views(gamma: torch.Tensor, source_rgb: torch.Tensor, target_rgb: Sequence[torch.Tensor],
+                    rgb: torch.Tensor) -> torch.Tensor:
+    """c' = gamma_1 S(I, pi(p)) + sum_t gamma_(t+1) S(I_t, pi_t(p)) + gamma_(T+2) c, eq. 13 over T target views.
+
+    ``gamma (..., T + 2)``, ``source_rgb``, each of the T ``target_rgb`` and ``rgb`` ``(..., 3)`` -> ``(..., 3)``."""
+    T = len(target_rgb)
+    if gamma.shape[-1:] != (T + 2,):
+        raise ValueError(f"gamma must be (..., {T + 2}) for {T} target views, got {tuple(gamma.shape)}")
+    named = [("source_rgb", source_rgb), ("rgb", rgb), *((f"target_rgb[{i}]", x) for i, x in enumerate(target_rgb))]
+    for name, t in named:
+        if t.shape != gamma.shape[:-1] + (3,):
+            raise ValueError(f"{name} must be {tuple(gamma.shape[:-1]) + (3,)}, got {tuple(t.shape)}")
+    out = gamma[..., 0:1] * source_rgb + gamma[..., T + 1:T + 2] * rgb
+    for i, x in enumerate(target_rgb):
+        out = out + gamma[..., i + 1:i + 2] * x
+    return out
+
+
 # ----------------------------------------------------------------------------------- boundaries
 @dataclass(frozen=True, eq=False)
 class FieldCondition:
@@ -196,36 +284,39 @@ class FieldCondition:
     camera: tuple[Camera, ...]
     """Source camera of each subject (length B): pi."""
     back_features: tuple[torch.Tensor, ...] | None = None
-    """Fusion stage: F_{I_trg} per stack, shapes as ``image_features``; None in the initial stage."""
+    """Fusion stage: F_{I_trg} of the T target views per stack, each ``(T * B, C_I, H / 4, W / 4)`` view-major
+    (view t of subject b at row ``t * B + b``; T = 1: shaped as ``image_features``); None in the initial stage."""
     back_image: torch.Tensor | None = None
-    """Fusion stage: ``(B, 3, H, W)`` the back view I_trg (refined or ground truth), sRGB [0, 1]."""
+    """Fusion stage: ``(T * B, 3, H, W)`` the target views I_trg (refined or ground truth), view-major, sRGB [0, 1]."""
     back_camera: tuple[Camera, ...] | None = None
-    """Fusion stage: back camera of each subject (length B): pi_trg."""
+    """Fusion stage: the target cameras pi_trg (length T * B, view-major like ``back_image``)."""
 
     def __post_init__(self) -> None:
         B = self.image.shape[0]
         if not self.image_features:
             raise ValueError("image_features must hold at least one stack")
-        tensors = [("volume_features", self.volume_features),
-                   *((f"image_features[{i}]", f) for i, f in enumerate(self.image_features))]
-        if self.back_features is not None:
-            tensors += [(f"back_features[{i}]", f) for i, f in enumerate(self.back_features)]
-        if self.back_image is not None:
-            tensors.append(("back_image", self.back_image))
-        for name, t in tensors:
-            if t.shape[0] != B:
-                raise ValueError(f"{name} has batch size {t.shape[0]}, the image has {B}")
-        if len(self.camera) != B:
-            raise ValueError(f"camera must hold {B} cameras (one per subject), got {len(self.camera)}")
         back = (self.back_features, self.back_image, self.back_camera)
         if any(v is None for v in back) and not all(v is None for v in back):
             raise ValueError("back_features, back_image and back_camera come together (fusion) or not at all")
+        rows = B if self.back_image is None else self.back_image.shape[0]
+        if rows % max(B, 1) or rows < B:
+            raise ValueError(f"back_image has {rows} rows, not a multiple T * B of the batch size {B}")
+        tensors = [("volume_features", self.volume_features, B),
+                   *((f"image_features[{i}]", f, B) for i, f in enumerate(self.image_features))]
+        if self.back_features is not None:
+            tensors += [(f"back_features[{i}]", f, rows) for i, f in enumerate(self.back_features)]
+        for name, t, want in tensors:
+            if t.shape[0] != want:
+                raise ValueError(f"{name} has batch size {t.shape[0]}, expected {want} (the image has {B})")
+        if len(self.camera) != B:
+            raise ValueError(f"camera must hold {B} cameras (one per subject), got {len(self.camera)}")
         if self.back_features is not None:
             if len(self.back_features) != len(self.image_features):
                 raise ValueError(f"back_features has {len(self.back_features)} stacks, image_features "
                                  f"{len(self.image_features)}")
-            if len(self.back_camera) != B:
-                raise ValueError(f"back_camera must hold {B} cameras, got {len(self.back_camera)}")
+            if len(self.back_camera) != rows:
+                raise ValueError(f"back_camera must hold {rows} cameras (T * B, view-major), got "
+                                 f"{len(self.back_camera)}")
 
     @property
     def stage(self) -> Stage:
@@ -236,6 +327,11 @@ class FieldCondition:
     def batch_size(self) -> int:
         """B, the number of subjects."""
         return self.image.shape[0]
+
+    @property
+    def num_targets(self) -> int:
+        """T, the target views per subject (0 in the initial stage)."""
+        return 0 if self.back_image is None else self.back_image.shape[0] // self.batch_size
 
     @property
     def num_stacks(self) -> int:
@@ -256,17 +352,20 @@ class FieldCondition:
         """The condition of subject ``index`` alone (B = 1), e.g. to render one image."""
         if not -self.batch_size <= index < self.batch_size:
             raise IndexError(f"index {index} out of range for {self.batch_size} subject(s)")
-        i = index % self.batch_size
+        B = self.batch_size
+        i = index % B
         sl = slice(i, i + 1)
+        rows = [t * B + i for t in range(self.num_targets)]
 
         def pick(maps: tuple[torch.Tensor, ...] | None) -> tuple[torch.Tensor, ...] | None:
-            return None if maps is None else tuple(f[sl] for f in maps)
+            return None if maps is None else tuple(f[rows] if len(rows) > 1 else f[rows[0]:rows[0] + 1]
+                                                   for f in maps)
 
         return FieldCondition(
-            image_features=pick(self.image_features), volume_features=self.volume_features[sl],
+            image_features=tuple(f[sl] for f in self.image_features), volume_features=self.volume_features[sl],
             image=self.image[sl], camera=(self.camera[i],), back_features=pick(self.back_features),
-            back_image=None if self.back_image is None else self.back_image[sl],
-            back_camera=None if self.back_camera is None else (self.back_camera[i],))
+            back_image=None if self.back_image is None else pick((self.back_image,))[0],
+            back_camera=None if self.back_camera is None else tuple(self.back_camera[r] for r in rows))
 
 
 @dataclass(frozen=True, eq=False)
@@ -278,8 +377,8 @@ class FieldOutputs:
     rgb: torch.Tensor
     """``(B, N, 3)`` predicted colour c."""
     gamma: torch.Tensor
-    """``(B, N, 1)`` initial stage: weight of S(I, pi(p)); ``(B, N, 3)`` fusion stage: softmax weights of
-    (source image, back image, predicted colour)."""
+    """``(B, N, 1)`` initial stage: weight of S(I, pi(p)); ``(B, N, T + 2)`` fusion stage: softmax weights of
+    (source image, each target view in order (T = 1: the back view), predicted colour)."""
     rgb_composited: torch.Tensor
     """``(B, N, 3)`` final colour c' (gamma-composited)."""
     source_rgb: torch.Tensor
@@ -287,9 +386,11 @@ class FieldOutputs:
     uv_source: torch.Tensor
     """``(B, N, 2)`` pi(p): normalised source-image coordinates (x right, y down), the warp's per-point value."""
     back_rgb: torch.Tensor | None = None
-    """Fusion stage: ``(B, N, 3)`` S(I_trg, pi_trg(p)); None in the initial stage."""
+    """Fusion stage: ``(B, N, 3T)`` S(I_trg, pi_trg(p)) of each target view (view t at channels 3t:3t+3); None in
+    the initial stage."""
     uv_back: torch.Tensor | None = None
-    """Fusion stage: ``(B, N, 2)`` pi_trg(p), normalised back-image coordinates; None in the initial stage."""
+    """Fusion stage: ``(B, N, 2T)`` pi_trg(p) of each target view, normalised image coordinates (view t at
+    channels 2t:2t+2); None in the initial stage."""
 
 
 QUERY_CHUNK = 8192
@@ -370,7 +471,8 @@ class ImplicitField(nn.Module):
 
     def encode(self, image: torch.Tensor, body_volume: torch.Tensor, camera: Camera | Sequence[Camera], *,
                back_image: torch.Tensor | None = None,
-               back_camera: Camera | Sequence[Camera] | None = None) -> FieldCondition:
+               back_camera: Camera | Sequence[Camera] | Sequence[Camera | Sequence[Camera]] | None = None
+               ) -> FieldCondition:
         """Run the encoders once.
 
         Args:
@@ -379,8 +481,12 @@ class ImplicitField(nn.Module):
             body_volume: ``(B, 1, D, H, W)`` body occupancy V_O over the box (``sample_volume`` order);
                 cast to the image's dtype.
             camera: the source camera, shared, or one per subject.
-            back_image: fusion stage only (required there): ``(B, 3, H, W)`` back view I_trg.
-            back_camera: fusion stage only (required there): its camera, shared or one per subject.
+            back_image: fusion stage only (required there): the target views I_trg, ``(B, 3, H, W)`` when
+                ``config.target_views`` is 1 (the back view), ``(B, T, 3, H, W)`` for T target views (in the
+                order back, left, right; T = 1 may be given this way too).
+            back_camera: fusion stage only (required there): T = 1: the back camera, shared or one per subject;
+                T > 1: a sequence of T entries (view order), each a camera shared by the subjects or one per
+                subject.
 
         Returns the :class:`FieldCondition` (features keep the image's dtype and device).
         """
@@ -401,13 +507,13 @@ class ImplicitField(nn.Module):
         elif back_image is None or back_camera is None:
             raise ValueError("the fusion stage needs back_image and back_camera")
         else:
-            _check_image("back_image", back_image, cfg.hourglass, batch=B)
-            back_cameras = _as_cameras("back_camera", back_camera, B)
+            back_image, back_cameras = _target_views(back_image, back_camera, cfg, B)
         image_features = _pixel_major(self.image_encoder(normalise_image(image, cfg.image_mean, cfg.image_std)))
         volume_features = self.volume_encoder(body_volume.to(image.dtype))
         if cfg.stage == "initial":
             return FieldCondition(image_features=image_features, volume_features=volume_features, image=image,
                                   camera=cameras)
+        # One shared encoder, all T views in one batch (view-major rows; module docstring).
         back_features = _pixel_major(self.back_image_encoder(normalise_image(back_image, cfg.image_mean,
                                                                              cfg.image_std)))
         return FieldCondition(image_features=image_features, volume_features=volume_features, image=image,
@@ -448,27 +554,35 @@ class ImplicitField(nn.Module):
 
     def _query_chunk(self, condition: FieldCondition, points: torch.Tensor, stack: int) -> FieldOutputs:
         enc = self.config.encoding
+        B, T = condition.batch_size, condition.num_targets
         uv = project_points(condition.camera, points)
         features = [sample_image(condition.image_features[stack], uv)]
-        uv_back = None
-        if condition.back_features is not None:
-            uv_back = project_points(condition.back_camera, points)
-            features.append(sample_image(condition.back_features[stack], uv_back))
+        uv_back = []
+        for t in range(T):
+            rows = slice(t * B, (t + 1) * B)
+            uv_back.append(project_points(condition.back_camera[rows], points))
+            features.append(sample_image(condition.back_features[stack][rows], uv_back[t]))
         features.append(sample_volume(condition.volume_features, points, bound=BOX_BOUND))
         features.append(positional_encoding(points, num_frequencies=enc.num_frequencies,
                                             include_input=enc.include_input))
         raw = self.mlp(torch.cat(features, dim=-1))
         source_rgb = sample_image(condition.image, uv)
-        if uv_back is None:
+        if T == 0:
             decoded = decode_initial(raw)
             return FieldOutputs(alpha=decoded.alpha, rgb=decoded.rgb, gamma=decoded.gamma,
                                 rgb_composited=composite_initial(decoded.gamma, source_rgb, decoded.rgb),
                                 source_rgb=source_rgb, uv_source=uv)
-        decoded = decode_fusion(raw)
-        back_rgb = sample_image(condition.back_image, uv_back)
+        back_rgb = [sample_image(condition.back_image[t * B:(t + 1) * B], uv_back[t]) for t in range(T)]
+        if T == 1:  # the paper's 2-view field, exactly as before the 4-view variant
+            decoded = decode_fusion(raw)
+            return FieldOutputs(alpha=decoded.alpha, rgb=decoded.rgb, gamma=decoded.gamma,
+                                rgb_composited=composite_fusion(decoded.gamma, source_rgb, back_rgb[0], decoded.rgb),
+                                source_rgb=source_rgb, uv_source=uv, back_rgb=back_rgb[0], uv_back=uv_back[0])
+        decoded = decode_views(raw, T)
         return FieldOutputs(alpha=decoded.alpha, rgb=decoded.rgb, gamma=decoded.gamma,
-                            rgb_composited=composite_fusion(decoded.gamma, source_rgb, back_rgb, decoded.rgb),
-                            source_rgb=source_rgb, uv_source=uv, back_rgb=back_rgb, uv_back=uv_back)
+                            rgb_composited=composite_views(decoded.gamma, source_rgb, back_rgb, decoded.rgb),
+                            source_rgb=source_rgb, uv_source=uv, back_rgb=torch.cat(back_rgb, dim=-1),
+                            uv_back=torch.cat(uv_back, dim=-1))
 
     def query_fn(self, condition: FieldCondition, *, stack: int = -1) -> FieldQuery:
         """``condition`` bound into a :class:`PointQuery`: points ``(B, N, 3)`` -> :class:`FieldOutputs` (read

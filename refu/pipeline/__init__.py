@@ -23,17 +23,23 @@ the immutable records before it to its own (:mod:`refu.pipeline.records`, :mod:`
    coloured from the source image and the refined back view where their cameras see it), **fused**; the
    :class:`Reconstruction` keeps the three meshes at tau and the owner answers any other tau.
 
+The 4-view variant (supplementary C.2; a checkpoint whose fusion field has ``target_views`` 3, or
+``ReconstructOptions(views=4)``): stages 4 and 5 also render and refine the left and right views
+(``Reconstruction.side_views``), the fusion field is conditioned on all three target views and the refined mesh
+is coloured from the source and every refined view.
+
 ``Reconstructor.rerun(rec.inputs, body)`` runs stages 2-7 again from kept inputs (the viewer's body edit).
 Everything happens in the world box of ``refu.cameras`` with the checkpoint's camera; ``inputs.framing``
 maps results back to the input image. Per-vertex gammas: initial (gamma, 1 - gamma) as (source, predicted),
-fused (gamma_1, gamma_2, gamma_3) as (source, back, predicted); :func:`gamma_rgb` colour-codes them as the
+fused (gamma_1, gamma_2, gamma_3) as (source, back, predicted), or (source, back, left, right, predicted) in the
+4-view variant; :func:`gamma_rgb` colour-codes them as the
 paper's Fig. C (red = predicted colour, green = source image, blue = back view).
 """
 
 from refu.extraction.surfaces import MESH_NAMES
 from refu.pipeline.records import (FramedInputs, PosedBody, Reconstruction, ReconstructionError, RefinedBack,
-                                   gamma_rgb)
+                                   TargetViewRecord, gamma_rgb)
 from refu.pipeline.reconstructor import STAGES, Cancelled, Progress, Reconstructor, ReconstructOptions
 
 __all__ = ["MESH_NAMES", "STAGES", "Cancelled", "FramedInputs", "PosedBody", "Progress", "Reconstruction",
-           "ReconstructionError", "Reconstructor", "ReconstructOptions", "RefinedBack", "gamma_rgb"]
+           "ReconstructionError", "Reconstructor", "ReconstructOptions", "RefinedBack", "TargetViewRecord", "gamma_rgb"]

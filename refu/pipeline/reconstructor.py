@@ -25,10 +25,11 @@ from refu.configs import Preset
 from refu.extraction.grid import DEFAULT_BAND
 from refu.fields import FieldConfig, ImplicitField
 from refu.pipeline.body import BodyStageSettings, checked_params, estimated_body, keypoints_for, posed_body
-from refu.pipeline.records import FramedInputs, PosedBody, Reconstruction, ReconstructionError
+from refu.pipeline.records import FramedInputs, PosedBody, Reconstruction, ReconstructionError, TargetViewRecord
 from refu.pipeline.stages import (MESH_KEYS, GridSettings, build_surfaces, encode_fusion, encode_initial, frame_inputs,
                                   initial_grid, reconstruction_meshes, refine_back, render_back)
 from refu.refine.generator import RefineConfig, RefineGenerator
+from refu.refine.warp import TARGET_VIEWS, target_names
 
 STAGES = ("inputs", "body", "initial", "back view", "refine", "fusion", "meshes")
 Progress = Callable[[str, float], None]
@@ -78,8 +79,15 @@ class ReconstructOptions:
     """``grid``: the grids record c' and gamma at the vertices they query and each mesh vertex takes them
     interpolated along its lattice edge (no query; ``refu.extraction.recorded``); ``query``: the field is
     queried at every mesh vertex (the reference twin)."""
+    views: Literal[2, 4] | None = None
+    """Views the reconstruction fuses: None, what the checkpoint's fusion field takes (2: source and back, the
+    paper's default; 4: source, back, left and right, its supplementary C.2 variant); 2 or 4 asks for that
+    one and is a :class:`ReconstructionError` when the fusion field takes the other. Without a fusion stage, 4
+    still refines the side views and colours the refined mesh from them."""
 
     def __post_init__(self) -> None:
+        if self.views not in (None, 2, 4) or isinstance(self.views, bool):
+            raise ValueError(f"views must be None, 2 or 4, got {self.views!r}")
         if self.segmentation not in ("auto", "mediapipe", "colour"):
             raise ValueError(f"segmentation must be 'auto', 'mediapipe' or 'colour', got {self.segmentation!r}")
         if self.keypoints not in ("auto", "off"):
@@ -141,6 +149,20 @@ class Reconstructor:
                             name=f"{self.checkpoint.path} {stage} stage")
         return net.to(self.device).eval()
 
+    def target_views(self, options: ReconstructOptions = ReconstructOptions()) -> int:
+        """T, the target views a reconstruction with ``options`` renders and refines: the fusion field's
+        (1 or 3), else 3 when ``options.views`` is 4, else 1. A :class:`ReconstructionError` (one line, for
+        ``refu-recon``) when ``options.views`` asks for what the fusion field does not take."""
+        if self.fusion is None:
+            return 3 if options.views == 4 else 1
+        T = self.fusion.config.target_views
+        if options.views is not None and options.views != T + 1:
+            raise ReconstructionError(f"{options.views} views asked for, but the fusion field of "
+                                      f"{self.checkpoint.path} takes {T + 1} (source and {T} target view"
+                                      f"{'s' * (T > 1)}); train a {options.views}-view one with refu-train fusion "
+                                      f"--views {options.views}, or leave out --views")
+        return T
+
     @property
     def missing_stages(self) -> list[str]:
         """Stages of the full pipeline the checkpoint lacks."""
@@ -198,6 +220,7 @@ class Reconstructor:
 
     def _run(self, inputs: FramedInputs, body: Any, options: ReconstructOptions, clock: _Clock) -> Reconstruction:
         missing, notes = [], list(inputs.notes)
+        sides = target_names(self.target_views(options))[1:]  # refused before any work when it cannot be
         clock.start("body")
         posed = self.pose(body, inputs, options)
         notes += posed.notes
@@ -210,26 +233,34 @@ class Reconstructor:
                             record=MESH_KEYS if options.mesh_colours == "grid" else ())
         grids = {"initial": initial_grid(initial, grid)} if options.back_view == "guided" else {}
         back = render_back(initial, inputs.camera, self.preset.renderer, grid=grids.get("initial"))
+        coarse_sides = [render_back(initial, inputs.camera, self.preset.renderer, grid=grids.get("initial"),
+                                    target=TARGET_VIEWS[name]) for name in sides]
         clock.start("refine")
-        refined = refine_back(self.generator, inputs, back) if self.generator is not None else None
+        refine = (lambda view: refine_back(self.generator, inputs, view)) if self.generator is not None else None
+        refined = refine(back) if refine is not None else None
+        side_views = tuple(TargetViewRecord(name=name, coarse=view, refined=refine(view) if refine else None)
+                           for name, view in zip(sides, coarse_sides))
         if refined is None:
             missing.append("refined back view: the checkpoint has no refine stage")
         clock.start("fusion")
-        fusion = encode_fusion(self.fusion, inputs, posed, back, refined) if self.fusion is not None else None
+        fusion = (encode_fusion(self.fusion, inputs, posed, back, refined, sides=side_views)
+                  if self.fusion is not None else None)
         if fusion is None:
             missing.append("fused mesh: the checkpoint has no fusion stage")
         elif refined is None:
             notes.append("fusion used the coarse back view (no refine stage in the checkpoint)")
         clock.start("meshes")
         surfaces = build_surfaces(initial, fusion, inputs, back, refined, grid=grid,
-                                  remove_floaters=options.remove_floaters, progress=clock.fraction, grids=grids)
+                                  remove_floaters=options.remove_floaters, progress=clock.fraction, grids=grids,
+                                  sides=side_views)
         meshes = reconstruction_meshes(surfaces, options.threshold)
         notes += [f"the {name} mesh is empty at threshold {options.threshold}: the field never reaches it"
                   for name, mesh in meshes.items() if mesh.is_empty]
         clock.stop()
         return Reconstruction(inputs=inputs, posed=posed, initial_field=initial, back_view=back, refined=refined,
                               fusion_field=fusion, surfaces=surfaces, meshes=meshes, threshold=options.threshold,
-                              timings=clock.timings, missing=tuple(missing), notes=tuple(notes))
+                              timings=clock.timings, missing=tuple(missing), notes=tuple(notes),
+                              side_views=side_views)
 
     def pose(self, body: Any, inputs: FramedInputs, options: ReconstructOptions) -> PosedBody:
         """Stage 2: ``body`` (see :meth:`reconstruct`) posed and voxelised; None: estimated and fitted."""

@@ -5,6 +5,9 @@ Chain (``refu.pipeline.stages`` computes each record from the ones before it)::
 
     FramedInputs -> PosedBody -> initial FieldQuery -> BackView -> RefinedBack -> fusion FieldQuery -> Surfaces
 
+The 4-view variant (supplementary C.2) adds a :class:`TargetViewRecord` (coarse view and refinement) per side
+view (``Reconstruction.side_views``); ``Reconstruction.target_views`` lists every target view, back first.
+
 ``BackView`` is ``refu.refine.warp``'s record and a field stage's record is the ``refu.fields.FieldQuery`` (the
 field bound to its encoded condition); the surfaces' owner is ``refu.extraction.surfaces.Surfaces``.
 """
@@ -100,6 +103,24 @@ class RefinedBack:
 
 
 @dataclass(frozen=True, eq=False)
+class TargetViewRecord:
+    """One target view of a reconstruction: the initial field rendered from it and its refinement (the 4-view
+    variant, supplementary C.2, has three: back, left and right)."""
+
+    name: str
+    """``back``, ``left`` or ``right`` (``refu.refine.warp.TARGET_NAMES``)."""
+    coarse: BackView
+    """The coarse view I'_trg, its alpha and mask, the warp f and depth, from this view's camera (batch of 1)."""
+    refined: RefinedBack | None
+    """The refinement generator's view, or None (no refine stage in the checkpoint)."""
+
+    @property
+    def camera(self) -> Camera:
+        """This view's camera at the rendered resolution."""
+        return self.coarse.camera[0]
+
+
+@dataclass(frozen=True, eq=False)
 class Reconstruction:
     """Every stage's record of one reconstruction (absent stages are None and named in ``missing``).
 
@@ -130,11 +151,19 @@ class Reconstruction:
     """What could not be produced, each with its reason."""
     notes: tuple[str, ...] = ()
     """What the reconstruction did that a user should know (mask source, substitutions...)."""
+    side_views: tuple[TargetViewRecord, ...] = ()
+    """The 4-view variant's side views (left, right), each coarse and refined; empty in the 2-view default (the
+    back view is ``back_view`` and ``refined``)."""
 
     def __post_init__(self) -> None:
         # Read-only views: the record is a stage result, not a cache (``surfaces`` answers other thresholds).
         object.__setattr__(self, "meshes", MappingProxyType(dict(self.meshes)))
         object.__setattr__(self, "timings", MappingProxyType(dict(self.timings)))
+
+    @property
+    def target_views(self) -> tuple[TargetViewRecord, ...]:
+        """Every target view in the fusion field's order: the back view, then the side views (if any)."""
+        return (TargetViewRecord(name="back", coarse=self.back_view, refined=self.refined), *self.side_views)
 
     def mesh(self, name: str, threshold: float) -> ExtractedMesh:
         """The mesh ``name`` at ``threshold``: ``surfaces.mesh`` (by the field-query route unless a cached volume
@@ -147,10 +176,14 @@ class Reconstruction:
 
 def gamma_rgb(mesh_name: str, gamma: np.ndarray) -> np.ndarray:
     """Per-vertex gammas as the paper's Fig. C colours (V, 3): red = predicted colour, green = source
-    image, blue = back view. ``gamma`` is (V, 1) (initial: the source weight) or (V, 3) (fused)."""
+    image, blue = back view. ``gamma`` is (V, 1) (initial: the source weight), (V, 3) (fused) or, for the
+    4-view variant, (V, T + 2) (source, T target views, predicted): blue is then the target views' summed
+    weight."""
     g = np.asarray(gamma, dtype=np.float32)
-    if g.ndim != 2 or g.shape[1] not in (1, 3):
-        raise ValueError(f"gamma must be (V, 1) or (V, 3), got {g.shape}")
+    if g.ndim != 2 or not (g.shape[1] == 1 or g.shape[1] >= 3):
+        raise ValueError(f"gamma must be (V, 1), (V, 3) or (V, T + 2), got {g.shape}")
     if g.shape[1] == 1:
         return np.concatenate([1.0 - g, g, np.zeros_like(g)], axis=1)
-    return np.stack([g[:, 2], g[:, 0], g[:, 1]], axis=1)
+    if g.shape[1] == 3:
+        return np.stack([g[:, 2], g[:, 0], g[:, 1]], axis=1)
+    return np.stack([g[:, -1], g[:, 0], g[:, 1:-1].sum(1)], axis=1)

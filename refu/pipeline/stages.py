@@ -11,6 +11,10 @@ so any stage re-runs from kept results (inference only: those that run networks 
     refine_back     FramedInputs, BackView             -> RefinedBack
     encode_fusion   FramedInputs, PosedBody, BackView, RefinedBack | None -> FieldQuery (fusion)
     build_surfaces  the fields, FramedInputs, BackView, RefinedBack | None -> Surfaces
+
+The 4-view variant (supplementary C.2) runs ``render_back`` and ``refine_back`` once more per side view
+(``target=`` the left or right camera, ``refu.refine.warp.TARGET_VIEWS``) and passes the side views'
+:class:`TargetViewRecord` s to ``encode_fusion`` and ``build_surfaces`` (``sides=``).
 """
 
 from __future__ import annotations
@@ -27,9 +31,9 @@ from refu.extraction.grid import DEFAULT_BAND, OccupancyGrid, evaluate_coarse_to
 from refu.extraction.mesh import ExtractedMesh
 from refu.extraction.surfaces import Surfaces, reconstruction_rules
 from refu.fields import FieldQuery, ImplicitField
-from refu.pipeline.records import FramedInputs, PosedBody, ReconstructionError, RefinedBack
+from refu.pipeline.records import FramedInputs, PosedBody, ReconstructionError, RefinedBack, TargetViewRecord
 from refu.refine.generator import RefineGenerator, composite_refined
-from refu.refine.warp import BackView, estimate_footprint, render_back_view
+from refu.refine.warp import BACK, BackView, TargetView, estimate_footprint, render_back_view
 from refu.rendering.guided import guide_from_grid
 from refu.rendering.volume import VolumeRendererConfig
 
@@ -122,17 +126,18 @@ def initial_grid(initial: FieldQuery, settings: GridSettings = GridSettings()) -
 
 @torch.no_grad()
 def render_back(initial: FieldQuery, camera: Camera, renderer: VolumeRendererConfig, *,
-                grid: OccupancyGrid | None = None) -> BackView:
+                grid: OccupancyGrid | None = None, target: TargetView = BACK) -> BackView:
     """Stage 4: the initial field volume-rendered from the back (coarse I'_trg, mask, warp f), noise-free;
-    ``camera`` is the source camera at resolution S. With the initial field's ``grid``: guided by it
-    (the field queried only near its surface, :mod:`refu.rendering.guided`); without: the exact renderer
-    on the footprint of a quarter-resolution render (the reference twin)."""
+    ``camera`` is the source camera at resolution S, ``target`` the view relative to it (the back; a side
+    view of the 4-view variant). With the initial field's ``grid``: guided by it (the field queried only near
+    its surface, :mod:`refu.rendering.guided`); without: the exact renderer on the footprint of a
+    quarter-resolution render (the reference twin)."""
     config = renderer.deterministic()
     if grid is not None:
         guide = guide_from_grid(grid)
-        return render_back_view(initial, camera, config=config, guide=guide)
-    footprint = estimate_footprint(initial, camera, resolution=camera.resolution, config=config)
-    return render_back_view(initial, camera, config=config, footprint=footprint)
+        return render_back_view(initial, camera, target=target, config=config, guide=guide)
+    footprint = estimate_footprint(initial, camera, resolution=camera.resolution, config=config, target=target)
+    return render_back_view(initial, camera, target=target, config=config, footprint=footprint)
 
 
 @torch.no_grad()
@@ -147,14 +152,25 @@ def refine_back(generator: RefineGenerator, inputs: FramedInputs, back: BackView
 
 @torch.no_grad()
 def encode_fusion(field: ImplicitField, inputs: FramedInputs, body: PosedBody, back: BackView,
-                  refined: RefinedBack | None) -> FieldQuery:
+                  refined: RefinedBack | None, *, sides: tuple[TargetViewRecord, ...] = ()) -> FieldQuery:
     """Stage 6: the fusion field conditioned on the source view, V_O and the refined back view (the coarse
-    one when ``refined`` is None)."""
-    dev = _device(field)
-    back_image = refined.image if refined is not None else back.coarse_back[0].clamp(0, 1)
+    one when ``refined`` is None); a 4-view field also on the ``sides`` (left, right), each refined or coarse
+    alike. The number of target views must be the field's ``config.target_views``."""
+    T = field.config.target_views
+    if 1 + len(sides) != T:
+        raise ReconstructionError(f"the fusion field takes {T} target view(s), the pipeline rendered "
+                                  f"{1 + len(sides)}")
     S = inputs.camera.resolution
+    views = [TargetViewRecord(name="back", coarse=back, refined=refined), *sides]
+    images = [(v.refined.image if v.refined is not None else v.coarse.coarse_back[0].clamp(0, 1)) for v in views]
+    cameras = [v.camera.with_resolution(S) for v in views]
+    dev = _device(field)
+    if T == 1:  # the 2-view call, as before the 4-view variant
+        back_image, back_camera = images[0][None], [cameras[0]]
+    else:
+        back_image, back_camera = torch.stack(images)[None], cameras
     cond = field.encode(inputs.image[None].to(dev), body.volume[None].to(dev), [inputs.camera],
-                        back_image=back_image[None], back_camera=[back.camera[0].with_resolution(S)])
+                        back_image=back_image.to(dev), back_camera=back_camera)
     return field.query_fn(cond)
 
 
@@ -162,12 +178,15 @@ def encode_fusion(field: ImplicitField, inputs: FramedInputs, body: PosedBody, b
 def build_surfaces(initial: FieldQuery, fusion: FieldQuery | None, inputs: FramedInputs, back: BackView,
                    refined: RefinedBack | None, *, grid: GridSettings = GridSettings(), remove_floaters: bool = False,
                    progress: Callable[[float], None] | None = None,
-                   grids: Mapping[str, OccupancyGrid] | None = None) -> Surfaces:
+                   grids: Mapping[str, OccupancyGrid] | None = None,
+                   sides: tuple[TargetViewRecord, ...] = ()) -> Surfaces:
     """Stage 7: the surfaces' owner: coarse-to-fine grids of both fields (as ``grid`` says) and ReFu's three
-    mesh rules (the refined mesh coloured from the source and the refined back view); ``grids`` already built
-    (the initial one, from :func:`initial_grid`) are kept, not rebuilt."""
+    mesh rules (the refined mesh coloured from the source and the refined back view, and the refined ``sides``
+    of the 4-view variant); ``grids`` already built (the initial one, from :func:`initial_grid`) are kept, not
+    rebuilt."""
     fields = {"initial": initial} | ({"fusion": fusion} if fusion is not None else {})
-    views = None if refined is None else [(inputs.image, inputs.camera), (refined.image, back.camera[0])]
+    views = None if refined is None else [(inputs.image, inputs.camera), (refined.image, back.camera[0]),
+                                          *((v.refined.image, v.camera) for v in sides if v.refined is not None)]
     rules = reconstruction_rules(fusion=fusion is not None, views=views)
     return Surfaces.build(fields, rules, resolution=grid.resolution, band=grid.band,
                           remove_floaters=remove_floaters, progress=progress, grids=grids, record=grid.record)

@@ -101,6 +101,20 @@ class TargetView:
 BACK = TargetView()
 """The back view at the source's resolution."""
 
+TARGET_NAMES: tuple[str, ...] = ("back", "left", "right")
+"""The target views of the 4-view variant (supplementary C.2) in the fusion field's order; the 2-view
+default uses the first alone."""
+TARGET_VIEWS: dict[str, TargetView] = {"back": BACK, "left": TargetView(yaw=90.0), "right": TargetView(yaw=270.0)}
+"""Each target view relative to the source camera: the back (yaw + 180), the subject's left (yaw + 90: the
+camera on the +X side, where a subject facing the source camera has its left hand) and right (yaw + 270)."""
+
+
+def target_names(count: int) -> tuple[str, ...]:
+    """The names of the first ``count`` target views (1: back; 3: back, left, right)."""
+    if count not in (1, 3):
+        raise ValueError(f"there are 1 (back) or 3 (back, left, right) target views, got {count!r}")
+    return TARGET_NAMES[:count]
+
 
 def render_back_view(query: PointQuery, source_camera: Camera | Sequence[Camera], *, target: TargetView = BACK,
                      config: VolumeRendererConfig, tau: float = 0.5, bound: float = 1.0,

@@ -10,6 +10,11 @@ timings, notes, what is missing), and the fitted body: ``body.json`` (``refu.bod
 reads, so a later run can start from it) and ``body.ply`` (the posed body mesh, in the frame of the other
 meshes; ``.obj`` too with ``--obj``). Existing outputs are never overwritten without ``--overwrite``.
 
+The 4-view variant (supplementary C.2: a checkpoint whose fusion field takes the back, left and right views,
+``refu-train fusion --views 4``) also writes ``coarse_left.png``, ``refined_left.png``, ``left_mask.png`` and the
+same for ``right``. ``--views 4`` asks for it and is refused in one line with a 2-view checkpoint (``--views 2``
+likewise with a 4-view one); without ``--views`` the checkpoint decides.
+
 An image with no ``--mask`` and no transparency in which MediaPipe (the ``photo`` extra) finds no person is
 refused in one line that says how to go on; a partial body (a half-body portrait) is reconstructed with a note.
 
@@ -32,10 +37,13 @@ from refu.outputs import (OutputError, checked_imwrite, checked_save_npy, commit
                           discard_folder, stage_folder)
 
 DEFAULT_CKPT = Path(__file__).resolve().parents[2] / "assets" / "demo.safetensors"
+SIDE_NAMES = ("left", "right")
+"""The 4-view variant's side views (``refu.refine.warp.TARGET_NAMES`` after the back)."""
 
 
 EPILOG = """outputs in --out: initial / refined / fused .glb and .ply meshes (.obj with --obj); input.png and
-mask.png (the framed source view); coarse_back.png, refined_back.png, back_mask.png; warp.png and warp.npy;
+mask.png (the framed source view); coarse_back.png, refined_back.png, back_mask.png (and coarse_left /
+refined_left / left_mask and the same for right with a 4-view checkpoint); warp.png and warp.npy;
 gamma_<mesh>_front.png / _back.png; body.json (the fitted body, refu.body/1: give it back with --body) and
 body.ply (the posed body mesh, same frame as the meshes; .obj with --obj); recon.json (settings, timings,
 notes, what is missing). An image without --mask or transparency in which MediaPipe finds no person is
@@ -71,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--obj", action="store_true", help="also write OBJ meshes")
     p.add_argument("--exact", action="store_true", help="the reference paths: the back view rendered along whole "
                    "rays and mesh colours queried at every vertex (slower; default: guided by the grids)")
+    p.add_argument("--views", type=int, choices=(2, 4), default=None, help="views fused: 2 (source and refined "
+                   "back, the paper's default) or 4 (source and refined back, left and right: the 4-view variant); "
+                   "must be what the checkpoint's fusion field takes (default: the checkpoint's)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, ... (default cpu)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs in --out")
     return p
@@ -97,6 +108,8 @@ def output_names(obj: bool) -> list[str]:
     """Every file ``refu-recon`` may write (to check for overwrites before any work)."""
     names = ["input.png", "mask.png", "coarse_back.png", "refined_back.png", "back_mask.png", "warp.png",
              "warp.npy", "recon.json", "body.json", "body.ply"] + (["body.obj"] if obj else [])
+    names += [f"{kind}_{side}.png" for side in SIDE_NAMES for kind in ("coarse", "refined")]
+    names += [f"{side}_mask.png" for side in SIDE_NAMES]
     for mesh in ("initial", "refined", "fused"):
         names += [f"{mesh}.glb", f"{mesh}.ply"] + ([f"{mesh}.obj"] if obj else [])
         names += [f"gamma_{mesh}_front.png", f"gamma_{mesh}_back.png"]
@@ -149,7 +162,7 @@ def _settings(args: argparse.Namespace, ckpt: Path) -> dict:
             "body": None if args.body is None else str(args.body), "checkpoint": str(ckpt),
             "resolution": args.resolution, "threshold": args.threshold, "device": args.device,
             "smpl_dir": None if args.smpl_dir is None else str(args.smpl_dir), "smpl_gender": args.smpl_gender,
-            "exact": bool(args.exact)}
+            "exact": bool(args.exact), "views": args.views}
 
 
 def _reconstruct(args: argparse.Namespace, ckpt: Path):
@@ -176,7 +189,8 @@ def _reconstruct(args: argparse.Namespace, ckpt: Path):
                                      keypoints="off" if args.no_keypoints else "auto",
                                      smpl_dir=args.smpl_dir, smpl_gender=args.smpl_gender,
                                      back_view="exact" if args.exact else "guided",
-                                     mesh_colours="query" if args.exact else "grid")
+                                     mesh_colours="query" if args.exact else "grid", views=args.views)
+        reconstructor.target_views(options)  # a --views the checkpoint cannot serve: one line, before any work
         return reconstructor.reconstruct(args.image, args.mask, args.body, options=options, progress=progress)
     except (InputError, ReconstructionError, CheckpointError, ValueError) as err:
         return str(err)
@@ -200,6 +214,11 @@ def write_outputs(rec, out: Path, *, obj: bool, settings: dict) -> None:
         checked_save_npy(out / "warp.npy", rec.back_view.warp[0].cpu().numpy().astype(np.float32))
     if rec.refined is not None:
         _write_png(out / "refined_back.png", rec.refined.image.cpu().numpy())
+    for side in rec.side_views:  # the 4-view variant's left and right views
+        _write_png(out / f"coarse_{side.name}.png", side.coarse.coarse_back[0].cpu().numpy())
+        _write_png(out / f"{side.name}_mask.png", side.coarse.mask[0].cpu().numpy())
+        if side.refined is not None:
+            _write_png(out / f"refined_{side.name}.png", side.refined.image.cpu().numpy())
     meshes = {}
     for name, mesh in rec.meshes.items():
         if mesh.is_empty:

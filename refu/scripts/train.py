@@ -23,7 +23,9 @@ FIELD_STAGES = {
                "Train the fusion stage's implicit field (7 outputs, softmax gammas over source image, back view "
                "and predicted colour) with the same losses, on ground-truth back views as the paper does. "
                "--from a checkpoint holding the initial stage starts the encoders from it and carries its "
-               "stages into the output."),
+               "stages into the output. --views 4 trains the 4-view variant (supplementary C.2): conditioned "
+               "on ground-truth back, left and right views (9 outputs, softmax gammas over source, the three "
+               "target views and predicted colour)."),
 }
 
 
@@ -114,6 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
                                        f"OUT/log.csv and OUT/previews/. Multi-process: torchrun --nproc_per_node N "
                                        f"-m refu.scripts.train {stage} ...")
         _add_stage(q, stage)
+        if stage == "fusion":
+            q.add_argument("--views", type=int, choices=(2, 4), default=2, help="views the fusion field fuses: 2 "
+                           "(source and back, the paper's default) or 4 (source, back, left and right: the 4-view "
+                           "variant; saved in the checkpoint, refu-recon then renders and refines the side views "
+                           "too); pass it again with --resume (default 2)")
     q = sub.add_parser("refine", help="the refinement stage: StyleGAN2 generator on coarse back views",
                        description="Train the refinement generator and its discriminator (non-saturating GAN + R1, "
                                    "masked L1, VGG perceptual loss with --vgg-weights) on coarse back views, warps "
@@ -186,7 +193,10 @@ def main(argv: list[str] | None = None) -> int:
         training = recipe_overrides(args, args.stage)
     except ValueError as err:
         return _fail(str(err))
-    run = FieldRunConfig(preset=preset(args.preset), stage=args.stage, scans=scan_options_from(args), training=training,
+    from refu.training.target_views import preset_with_views
+
+    chosen = preset_with_views(preset(args.preset), args.views) if args.stage == "fusion" else preset(args.preset)
+    run = FieldRunConfig(preset=chosen, stage=args.stage, scans=scan_options_from(args), training=training,
                          precision=PrecisionConfig(**options_from(args, PrecisionConfig, ("amp", "tf32"))),
                          **options_from(args, FieldRunConfig, FIELD_OPTIONS))
     try:

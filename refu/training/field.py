@@ -10,6 +10,11 @@ stage may start from a checkpoint holding the initial stage (``init_from``): eve
 shape agree is copied (the image and volume encoders), the back-view encoder starts as a copy of the
 image encoder, and the MLP, whose input and output widths differ, starts fresh.
 
+The 4-view variant (supplementary C.2; ``refu-train fusion --views 4``, a preset whose ``field.target_views``
+is 3, :func:`refu.training.target_views.preset_with_views`): the fusion field is conditioned on ground-truth
+back, left and right views, rendered as the back view is (:class:`refu.training.target_views.TargetViewDataset`),
+with the same losses; the initial stage is the same as the 2-view one.
+
 The training numbers are the stage's recipe (``refu.training.recipes``: the preset's, or the run's own
 ``training``); the checkpoint's entry records them (``info["recipe"]``) and the settings compared on resume
 (:class:`FieldSettings`) hold them.
@@ -29,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -38,6 +44,7 @@ from refu.configs import Preset, PresetName
 from refu.data.dataset import RefuDataset, TrainingBatch, collate, sample_config
 from refu.data.thuman import ScanOptions
 from refu.fields import ImplicitField, Stage
+from refu.refine.warp import target_names
 from refu.rendering.volume import render_image, render_rays
 from refu.training import distributed as dist_utils
 from refu.training import loader
@@ -48,6 +55,7 @@ from refu.training.field_config import FieldTrainingConfig
 from refu.training.recipes import recipe
 from refu.training.state import require_finite_weights
 from refu.training.losses import TERMS, initial_losses
+from refu.training.target_views import TargetViewDataset, make_target_loader
 
 VIEWS_PER_SUBJECT = 360
 LOG_FIELDS = ("step", "seconds", "total", "occupancy", "color", "color_composited", "volume", "volume_composited")
@@ -128,6 +136,10 @@ class FieldSettings:
     recipe: FieldTrainingConfig
     """The training numbers."""
 
+    ADDED_SINCE: ClassVar[tuple[tuple[str, object], ...]] = (("preset_config.field.target_views", 1),)
+    """Settings gained after runs were saved, with the value those runs trained with (filled into their saved
+    settings on resume, ``refu.training.state.fill_added_settings``)."""
+
 
 class FieldTrainer:
     """Holds the field, the optimiser and the data position; ``step()`` runs one optimiser step."""
@@ -156,9 +168,7 @@ class FieldTrainer:
             samples = dataclasses.replace(samples, source_yaws=tuple(run.source_yaws))
         # Many views per subject make an epoch long, so a DataLoader (and its workers) lives for many steps
         # even on a handful of subjects; every index still draws its own source yaw and samples.
-        self.dataset = RefuDataset(run.data, split="train", config=samples, seed=run.seed,
-                                   views_per_subject=VIEWS_PER_SUBJECT, cache_size=run.cache_subjects or 1,
-                                   scans=run.scans)
+        self.dataset = self._dataset(samples, views_per_subject=VIEWS_PER_SUBJECT, cache_size=run.cache_subjects or 1)
         self.workers = loader.default_workers(self.device, world=self.world) if run.workers is None else run.workers
         if run.cache_subjects is None:  # before any worker copies the dataset
             self.dataset.cache_size = loader.cache_subjects(self.dataset, workers=self.workers)
@@ -170,18 +180,34 @@ class FieldTrainer:
             self._resume()
 
     # ----------------------------------------------------------------------------------- data
+    @property
+    def target_views(self) -> int:
+        """T, the target views of the fusion field (0 for the initial stage)."""
+        return self.field.config.num_targets
+
+    def _dataset(self, samples, **kwargs) -> RefuDataset:
+        """The training views; with T > 1 target views, each carrying its ground-truth targets."""
+        common = dict(split="train", config=samples, seed=self.run.seed, scans=self.run.scans, **kwargs)
+        if self.target_views > 1:
+            return TargetViewDataset(self.run.data, targets=target_names(self.target_views), **common)
+        return RefuDataset(self.run.data, **common)
+
     def _epoch_order(self, epoch: int) -> list[list[int]]:
         """Global batches of dataset indices for ``epoch`` (the same on every rank)."""
         return epoch_order(len(self.dataset), self.train.batch_size * self.world, (self.run.seed, epoch))
 
     def _loader(self, epoch: int, batches: list[list[int]]):
         self.dataset.set_epoch(epoch)
-        return loader.make_loader(self.dataset, batches, workers=self.workers, device=self.device)
+        make = make_target_loader if self.target_views > 1 else loader.make_loader
+        return make(self.dataset, batches, workers=self.workers, device=self.device)
 
     def _next_batch(self) -> TrainingBatch:
         return self.position.next().to(self.device)
 
     def _encode(self, batch: TrainingBatch):
+        if self.target_views > 1:  # (B, T, 3, H, W) and T cameras per subject
+            return self.field.encode(batch.image, batch.body_volume, list(batch.source_camera),
+                                     back_image=batch.target_images, back_camera=batch.target_cameras)
         if self.stage == "fusion":
             return self.field.encode(batch.image, batch.body_volume, list(batch.source_camera),
                                      back_image=batch.back_image, back_camera=list(batch.back_camera))
@@ -281,11 +307,12 @@ class FieldTrainer:
         """Save source | volume-rendered back view (c') | ground-truth back view of the first subject."""
         import cv2
 
+        from refu.training.target_views import collate_targets
+
         cfg = dataclasses.replace(sample_config(self.run.preset, "fusion", self.train), source_yaws=(0,))
-        sample = RefuDataset(self.run.data, split="train", config=cfg, seed=self.run.seed,
-                             scans=self.run.scans).assemble(0)
+        sample = self._dataset(cfg).assemble(0)
         self.field.train(False)
-        cond = self._encode(collate([sample]).to(self.device))
+        cond = self._encode((collate_targets if self.target_views > 1 else collate)([sample]).to(self.device))
         back = render_image(self.field.query_fn(cond), sample.back_camera.with_resolution(self.run.preview_size),
                             config=self.run.preset.renderer.deterministic(), values=("rgb_composited",))
         size = self.run.preview_size

@@ -35,7 +35,7 @@ FIELD_OPTIONS = ("data", "out", "steps", "init_from", "force_resume", "seed", "w
                  "checkpoint_every", "log_every", "volume_loss", "preview_every", "preview_size")
 REFINE_OPTIONS = ("data", "out", "steps", "init_from", "force_resume", "seed", "device", "checkpoint_every",
                   "log_every", "vgg_weights", "views_per_subject", "extra_data", "footprint_dilation", "cache_renderer",
-                  "cache_workers", "preview_every")
+                  "cache_workers", "preview_every", "targets")
 BODY_OPTIONS = ("data", "out", "preset", "steps", "lr", "batch", "init_from", "force_resume", "seed", "device",
                 "checkpoint_every", "log_every", "cache_views", "workers", "threads", "cache_subjects", "appearance")
 RECIPE_OPTIONS = ("out", "data", "preset", "seed", "train_subjects", "test_subjects", "refine_subjects",

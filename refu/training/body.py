@@ -30,7 +30,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import torch
@@ -303,6 +303,9 @@ class BodySettings:
     """The architecture (the estimator is ``preset_config.body``; sizes and camera of the views)."""
     recipe: BodyTrainingConfig
     """The training numbers, with the recipe's ``iterations`` (``--steps`` extends a run)."""
+
+    ADDED_SINCE: ClassVar[tuple[tuple[str, object], ...]] = (("preset_config.field.target_views", 1),)
+    """Settings gained after runs were saved, with their value then (``refu.training.state.fill_added_settings``)."""
 
 
 class BodyTrainer:

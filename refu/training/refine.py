@@ -18,6 +18,13 @@ inputs). Demo preset, 8 views,
 1 thread (``benchmarks/bench_refine_cache.py``): exact 5.04 s/view, guided 2.11 s/view (2.39x); guided vs
 exact coarse view 36.8 dB PSNR (min 35.2), rendered masks IoU >= 0.987.
 
+Target views (``targets``): ``back`` (the default, the paper's) trains on back views only; ``back+sides``
+draws each cached view's target among the back, left and right views (source yaw + 180, + 90, + 270;
+:class:`refu.training.target_views.TargetViewDataset` with ``draw=True``), so the one generator that the
+4-view variant runs on every target view learns side views too. The generator is not told which view it
+refines (as at inference): the coarse view and the warp say what it sees. The choice is in the cache's
+manifest (only when not ``back``, so older caches stay valid) and in the run's settings.
+
 Training subjects. ``data``'s training split, plus that of every ``extra_data`` folder (the recipe adds
 ``DATA/refine``, 80 subjects of another seed). The initial stage trained on ``data``'s subjects and renders
 their coarse back views better than anyone else's (demo: cached L1 0.078 against 0.088 on held-out
@@ -67,8 +74,9 @@ from refu.refine.generator import RefineGenerator
 from refu.training import distributed as dist_utils
 from refu.training.loop import Intervals, run_training
 from refu.training.precision import MixedPrecision, PrecisionConfig
-from refu.training.refine_data import (BackViewCache, CacheRenderer, ConcatViews, RefineInputs, mirror_views,
-                                      render_inputs)
+from refu.training.refine_data import (BackViewCache, CacheRenderer, ConcatViews, RefineInputs, RefineTargets,
+                                      mirror_views, render_inputs)
+from refu.training.target_views import TargetViewDataset
 from refu.training.scaffold import DataPosition, RunParts, epoch_order, load_init_from, resume_run, run_meta, save_run
 from refu.training.recipes import recipe
 from refu.training.refine_config import RefineTrainingConfig
@@ -115,6 +123,10 @@ class RefineRunConfig:
     them (the initial field's 128^3 occupancy grid guides the render; 2.4x faster on demo views, measured by
     ``benchmarks/bench_refine_cache.py``; on the test preset's tiny views the 128^3 grid costs more than it
     saves)."""
+    targets: RefineTargets = "back"
+    """Target views of the cached training views (:data:`refu.training.refine_data.RefineTargets`): ``back``
+    (the default: the back view, as the paper and every run before this option) or ``back+sides`` (each view's
+    target drawn among back, left and right, for the 4-view variant's side views)."""
     cache_workers: int = 1
     """Processes that render the missing cached views (1: this one). More: that many spawned processes
     each render every N-th missing view (disjoint shares, each file written atomically) with this
@@ -157,8 +169,16 @@ def cached_views(run: RefineRunConfig, views_per_subject: int) -> ConcatViews:
     config = dataclasses.replace(sample_config(run.preset, "refine"), source_yaws=None)
     extra = ScanOptions(smpl_dir=run.scans.smpl_dir, smpl_gender=run.scans.smpl_gender)
     sources = [(run.data, run.scans)] + [(folder, extra) for folder in run.extra_data]
-    return ConcatViews([RefuDataset(folder, split="train", config=config, seed=run.seed,
-                                    views_per_subject=views_per_subject, scans=scans) for folder, scans in sources])
+    if run.targets not in ("back", "back+sides"):
+        raise ValueError(f"targets must be 'back' or 'back+sides', got {run.targets!r}")
+
+    def views(folder: Path, scans: ScanOptions) -> RefuDataset:
+        common = dict(split="train", config=config, seed=run.seed, views_per_subject=views_per_subject, scans=scans)
+        if run.targets == "back":
+            return RefuDataset(folder, **common)
+        return TargetViewDataset(folder, targets=("back", "left", "right"), draw=True, **common)
+
+    return ConcatViews([views(folder, scans) for folder, scans in sources])
 
 
 def render_cache_share(run: RefineRunConfig, views_per_subject: int, indices: list[int], threads: int) -> None:
@@ -197,9 +217,12 @@ class RefineSettings:
     """The training numbers."""
     cache_renderer: str = "exact"
     """How the cached coarse views were rendered (``guided`` or ``exact``)."""
+    targets: str = "back"
+    """The cached views' target views (``back`` or ``back+sides``)."""
 
     ADDED_SINCE: ClassVar[tuple[tuple[str, object], ...]] = (("recipe.losses.feature_match", 0.0),
-                                                             ("cache_renderer", "exact"))
+                                                             ("cache_renderer", "exact"), ("targets", "back"),
+                                                             ("preset_config.field.target_views", 1))
     """Settings gained after runs were saved, with the value those runs trained with (filled into their
     saved settings on resume, ``refu.training.state.fill_added_settings``)."""
 
@@ -303,6 +326,8 @@ class RefineTrainer:
                     "views_per_subject": self.views_per_subject, "subjects": [s.id for s in self.dataset.subjects],
                     "initial_weights_sha1": digest.hexdigest(), "footprint_dilation": self.run.footprint_dilation,
                     "preset": self.run.preset.name, "cache_renderer": self.run.cache_renderer}
+        if self.run.targets != "back":  # only then, so caches made before the option stay valid
+            manifest["targets"] = self.run.targets
         if self.run.extra_data:  # only then, so caches made before extra_data existed stay valid
             manifest["extra_data"] = [str(Path(p).resolve()) for p in self.run.extra_data]
             manifest["subjects"] = [f"{k}/{s.id}" for k, ds in enumerate(self.dataset.parts) for s in ds.subjects]
@@ -315,7 +340,7 @@ class RefineTrainer:
                                  f"this run asks for {manifest['cache_renderer']}: pass --cache-renderer "
                                  f"{old['cache_renderer']}, delete the cache, or choose another --out")
             if old != manifest:
-                diff = sorted(k for k in manifest if old.get(k) != manifest[k])
+                diff = sorted(k for k in {**old, **manifest} if old.get(k) != manifest.get(k))
                 raise ValueError(f"{self.cache.folder} was rendered for other inputs (differs in {', '.join(diff)}); "
                                  f"delete it or choose another --out")
         elif self.rank == 0:
@@ -444,7 +469,7 @@ class RefineTrainer:
         return RefineSettings(preset=self.run.preset.name, seed=self.run.seed, views_per_subject=self.views_per_subject,
                               perceptual=self.perceptual is not None, extra_data=len(self.run.extra_data),
                               preset_config=self.run.preset, recipe=self.train,
-                              cache_renderer=self.run.cache_renderer)
+                              cache_renderer=self.run.cache_renderer, targets=self.run.targets)
 
     # -------------------------------------------------------------------------------- previews
     @torch.no_grad()

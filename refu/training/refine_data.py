@@ -22,7 +22,7 @@ from refu.configs import Preset
 from refu.data.dataset import RefuDataset
 from refu.extraction.grid import DEFAULT_BAND, evaluate_coarse_to_fine
 from refu.fields import ImplicitField
-from refu.refine.warp import render_back_view
+from refu.refine.warp import BACK, TARGET_VIEWS, render_back_view
 from refu.rendering.guided import GUIDE_RESOLUTION, guide_from_grid
 
 CacheRenderer = Literal["guided", "exact"]
@@ -30,6 +30,8 @@ CacheRenderer = Literal["guided", "exact"]
 occupancy grid at the guide's resolution, then :func:`refu.rendering.guided.render_rays_guided`, as inference
 renders its back view) or ``exact`` (the exact volume renderer on the dilated ground-truth back mask)."""
 CACHE_RENDERERS: tuple[str, ...] = ("guided", "exact")
+RefineTargets = Literal["back", "back+sides"]
+"""The refiner's training targets: the back view alone, or each view's target drawn among back, left, right."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -79,20 +81,29 @@ def render_inputs(field: ImplicitField, sample, *, preset: Preset, dilation: int
     from the sample's source view (noise-free). ``renderer="exact"``: the exact volume renderer on the
     ground-truth back mask dilated by ``dilation`` px; ``"guided"``: the field's occupancy grid at
     :data:`~refu.rendering.guided.GUIDE_RESOLUTION`^3 (coarse-to-fine) guides the render of the whole view,
-    as inference does (``dilation`` is then unused)."""
+    as inference does (``dilation`` is then unused). A sample with one target view
+    (``refu.training.target_views.TargetSample``, e.g. a side view) is rendered from that view, its ground truth
+    the target's; any other from the back."""
     if renderer not in CACHE_RENDERERS:
         raise ValueError(f"renderer must be one of {', '.join(CACHE_RENDERERS)}, got {renderer!r}")
+    target, truth, truth_mask = BACK, sample.back_image, sample.back_mask
+    names = getattr(sample, "target_names", ())
+    if len(names) > 1:
+        raise ValueError(f"a refinement view has one target, this sample has {len(names)} ({', '.join(names)})")
+    if names:
+        target, truth, truth_mask = TARGET_VIEWS[names[0]], sample.target_images[0], sample.target_masks[0]
     image, volume = sample.image[None].to(device), sample.body_volume[None].to(device)
     query = field.query_fn(field.encode(image, volume, [sample.source_camera]))
     config = preset.renderer.deterministic()
     if renderer == "guided":
         grid = evaluate_coarse_to_fine(query, resolution=GUIDE_RESOLUTION, band=DEFAULT_BAND)
-        view = render_back_view(query, sample.source_camera, config=config, guide=guide_from_grid(grid))
+        view = render_back_view(query, sample.source_camera, target=target, config=config,
+                                guide=guide_from_grid(grid))
     else:
-        mask = sample.back_mask[None].to(device)
+        mask = truth_mask[None].to(device)
         footprint = (F.max_pool2d(mask, 2 * dilation + 1, stride=1, padding=dilation) if dilation else mask) > 0.5
-        view = render_back_view(query, sample.source_camera, config=config, footprint=footprint)
-    return RefineInputs(source=sample.image, target=sample.back_image, target_mask=sample.back_mask,
+        view = render_back_view(query, sample.source_camera, target=target, config=config, footprint=footprint)
+    return RefineInputs(source=sample.image, target=truth, target_mask=truth_mask,
                         coarse=view.coarse_back[0].clamp(0, 1).cpu(), warp=view.warp[0].cpu(),
                         rendered_mask=view.mask[0].cpu())
 

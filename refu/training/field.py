@@ -13,7 +13,9 @@ image encoder, and the MLP, whose input and output widths differ, starts fresh.
 The 4-view variant (supplementary C.2; ``refu-train fusion --views 4``, a preset whose ``field.target_views``
 is 3, :func:`refu.training.target_views.preset_with_views`): the fusion field is conditioned on ground-truth
 back, left and right views, rendered as the back view is (:class:`refu.training.target_views.TargetViewDataset`),
-with the same losses; the initial stage is the same as the 2-view one.
+with the same losses; the initial stage is the same as the 2-view one. Started ``--from`` a checkpoint that
+holds a trained 2-view fusion stage, a 4-view run starts from that field's answers
+(:func:`refu.training.target_views.expand_fusion_state`) instead of the initial stage's encoders.
 
 The training numbers are the stage's recipe (``refu.training.recipes``: the preset's, or the run's own
 ``training``); the checkpoint's entry records them (``info["recipe"]``) and the settings compared on resume
@@ -160,7 +162,10 @@ class FieldTrainer:
         self.precision = MixedPrecision.for_device(run.precision, self.device)
         self.carried = self._carried_stages()
         self.initialised_from: tuple[int, int] | None = None  # (tensors copied, tensors in all) from init_from
-        if run.stage == "fusion" and "initial" in self.carried and not resume:
+        two_view = self._two_view_fusion() if run.stage == "fusion" and not resume else None
+        if two_view is not None:
+            self._init_from_two_view(two_view)
+        elif run.stage == "fusion" and "initial" in self.carried and not resume:
             self._init_from_initial(self.carried["initial"])
         self.optimizer = torch.optim.Adam(self.field.parameters(), lr=self.train.lr, betas=self.train.betas)
         samples = sample_config(preset, run.stage, self.train)
@@ -220,6 +225,24 @@ class FieldTrainer:
             return {}
         ckpt = load_init_from(self.run.init_from, self.run.preset.name)
         return {name: st for name, st in ckpt.stages.items() if name != self.stage}
+
+    def _two_view_fusion(self) -> StageState | None:
+        """A 4-view run's ``init_from`` 2-view fusion stage (the source of its start), else None."""
+        if self.run.init_from is None or self.target_views <= 1:
+            return None
+        stage = load_init_from(self.run.init_from, self.run.preset.name).stages.get("fusion")
+        if stage is None or int(stage.config.get("target_views", 1)) != 1:
+            return None
+        return stage
+
+    def _init_from_two_view(self, fusion: StageState) -> None:
+        """Start from the 2-view fusion field's weights, expanded to answer as it does (module docstring)."""
+        from refu.training.target_views import expand_fusion_state
+
+        config = self.field.config
+        state = expand_fusion_state(fusion.state_dict, dataclasses.replace(config, target_views=1), config)
+        self.field.load_state_dict(state)
+        self.initialised_from = (len(state), len(self.field.state_dict()))
 
     def _init_from_initial(self, initial: StageState) -> None:
         """Copy the initial stage's tensors that fit (encoders); the back encoder starts as the image encoder."""

@@ -15,12 +15,18 @@ item's other generators so the draw never moves them). The back view is the pare
 :func:`collate_targets` stacks them and :func:`make_target_loader` is the DataLoader the trainers use then
 (``refu.training.loader.make_loader`` with this collate function). :func:`preset_with_views` gives a preset
 whose fusion field takes 2 or 4 views (what ``--views`` selects).
+
+:func:`expand_fusion_state` turns a 2-view fusion field's weights into a 4-view field's that answers as the
+2-view one does (the side views' features enter with zero weight, their gammas start at ~e^-30 of the
+others'): a 4-view run started ``--from`` a checkpoint with a trained 2-view fusion stage starts from that
+field's answers (the shared target encoder is already trained on back views), and
+``benchmarks/bench_fourview.py`` times the 4-view pipeline on the trained 2-view surface.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -28,6 +34,7 @@ import torch
 
 from refu.cameras import Camera
 from refu.configs import Preset
+from refu.fields import FieldConfig
 from refu.data.dataset import RefuDataset, TrainingBatch, TrainingSample, collate
 from refu.refine.warp import TARGET_NAMES, TARGET_VIEWS
 
@@ -43,6 +50,43 @@ def preset_with_views(preset: Preset, views: int) -> Preset:
     if preset.field.target_views == views - 1:
         return preset
     return replace(preset, field=replace(preset.field, target_views=views - 1))
+
+
+SIDE_GAMMA_LOGIT = -30.0
+"""Bias of the side views' gamma logits in :func:`expand_fusion_state` (their softmax weight ~1e-13 of the others')."""
+
+
+def expand_fusion_state(state: Mapping[str, torch.Tensor], two: FieldConfig, four: FieldConfig
+                        ) -> dict[str, torch.Tensor]:
+    """The weights of fusion field ``four`` (T target views) that answer as the 1-target fusion field ``two``
+    with weights ``state``: encoders copied (the target encoder is shared), G's input columns of the added
+    views' features zero (in every layer the input is fed to), G's output rows of their gammas zero with
+    bias :data:`SIDE_GAMMA_LOGIT`. ``alpha``, ``rgb`` and c' are then the 2-view field's up to float rounding
+    (measured ~1e-7 in float32; the side views' gammas ~1e-14). ``two`` and ``four`` must be the same architecture but for ``target_views``."""
+    if two.stage != "fusion" or four.stage != "fusion" or two.num_targets != 1:
+        raise ValueError("expand_fusion_state takes a 1-target (2-view) fusion config and a fusion config")
+    if replace(four, target_views=1) != two:
+        raise ValueError("the two fusion configs differ in more than target_views")
+    C, T, hidden = two.hourglass.out_channels, four.num_targets, two.mlp_hidden
+    x_old = list(range(two.mlp.in_features))
+    x_map = x_old[:2 * C] + [-1] * ((T - 1) * C) + x_old[2 * C:]  # new input column -> old one (-1: none)
+    out = {k: v.clone() for k, v in state.items() if not k.startswith("mlp.")}
+
+    def columns(old: torch.Tensor, mapping: list[int]) -> torch.Tensor:
+        new = old.new_zeros(old.shape[0], len(mapping))
+        keep = [i for i, j in enumerate(mapping) if j >= 0]
+        new[:, keep] = old[:, [mapping[i] for i in keep]]
+        return new
+
+    for k in range(len(hidden)):
+        mapping = x_map if k == 0 else list(range(hidden[k - 1])) + [j + hidden[k - 1] if j >= 0 else -1 for j in x_map]
+        out[f"mlp.hidden.{k}.weight"] = columns(state[f"mlp.hidden.{k}.weight"], mapping)
+        out[f"mlp.hidden.{k}.bias"] = state[f"mlp.hidden.{k}.bias"].clone()
+    rows = list(range(6)) + [-1] * (T - 1) + [6]  # [alpha, rgb, g_source, g_back, (g_sides), g_predicted]
+    weight, bias = state["mlp.head.weight"], state["mlp.head.bias"]
+    out["mlp.head.weight"] = torch.stack([weight[j] if j >= 0 else torch.zeros_like(weight[0]) for j in rows])
+    out["mlp.head.bias"] = torch.stack([bias[j] if j >= 0 else bias.new_tensor(SIDE_GAMMA_LOGIT) for j in rows])
+    return out
 
 
 @dataclass(frozen=True, eq=False)

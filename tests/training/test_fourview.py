@@ -110,3 +110,26 @@ def test_settings_saved_before_target_views_resume_as_2_view():
     assert settings_differences(saved, now)  # without the upgrade it would be refused
     assert settings_differences(fill_added_settings(saved, FieldSettings.ADDED_SINCE), now) == []
     json.dumps(saved)
+
+
+def test_a_4_view_run_from_a_2_view_fusion_checkpoint_starts_from_its_answers(initial, tmp_path):
+    data, init = initial
+    two = train_field(FieldRunConfig(data=data, out=tmp_path / "two", preset=preset("test"), stage="fusion", steps=1,
+                                     preview_every=0, init_from=init), progress=False)
+    trainer = FieldTrainer(_run(data, tmp_path / "four", steps=1, init_from=two))
+    assert trainer.initialised_from[0] == trainer.initialised_from[1]
+    from refu.fields import ImplicitField
+
+    field2 = ImplicitField(preset("test").field_config("fusion")).eval()
+    field2.load_state_dict(load_checkpoint(two).stages["fusion"].state_dict)
+    sample = trainer.dataset.assemble(0)
+    points = torch.rand(1, 200, 3) * 1.6 - 0.8
+    with torch.no_grad():
+        o2 = field2.query(field2.encode(sample.image[None], sample.body_volume[None], [sample.source_camera],
+                                        back_image=sample.back_image[None], back_camera=[sample.back_camera]), points)
+        four = trainer.field.eval()
+        o4 = four.query(four.encode(sample.image[None], sample.body_volume[None], [sample.source_camera],
+                                    back_image=sample.target_images[None],
+                                    back_camera=[[c] for c in sample.target_cameras]), points)
+    assert torch.allclose(o2.alpha, o4.alpha, atol=1e-5) and torch.allclose(o2.rgb_composited, o4.rgb_composited,
+                                                                           atol=1e-5)

@@ -179,6 +179,7 @@ def test_older_settings_are_brought_to_todays_layout():
            "preset_config": _legacy_field_settings()["preset_config"]}
     expected = plain_settings(refine)
     expected.pop("cache_renderer")  # added since (RefineSettings.ADDED_SINCE): filled in by check_settings
+    expected.pop("targets")  # likewise
     assert upgrade_settings(old, refine, legacy_recipe="refine_training") == expected
     # A body run kept its numbers (without the step count) as "training" and no preset configuration.
     from refu.training.body import BodySettings

@@ -6,8 +6,9 @@ checkpoint and held-out data) its gain.
         --data data/demo/test [--split test] [--views 4]
 
 **Cost** (always): one input (``--image``/``--mask``/``--body``, default the first bundled sample) reconstructed
-by the 2-view checkpoint ``--ckpt`` and by a 4-view one, in the same run, alternating, twice each; the second
-run of each is reported, per stage and in all, with the 4-view / 2-view ratio. The 4-view checkpoint is
+by the 2-view checkpoint ``--ckpt`` and by a 4-view one, in the same run, alternating; one warm-up run of
+each, then ``--repeats`` runs of each, the minimum reported per stage and in all (wall seconds and this
+process's CPU seconds), with the 4-view / 2-view ratio. The 4-view checkpoint is
 ``--four`` when given, else ``--ckpt`` with its fusion field expanded to three target views by
 :func:`refu.training.target_views.expand_fusion_state` (untrained side-view weights that answer as the 2-view
 field: the same surface, so the grids cost what a trained field's would; the cost is the architecture's:
@@ -76,28 +77,34 @@ def four_view_checkpoint(path: Path):
     return dataclasses.replace(ckpt, meta=meta, stages=stages)
 
 
-def bench_cost(two, four, image, mask, body, resolution: int) -> None:
-    """Time both reconstructions (alternating, twice each; the second reported) and print the profile."""
+def bench_cost(two, four, image, mask, body, resolution: int, repeats: int = 3) -> None:
+    """Time both reconstructions, alternating, ``repeats`` times each after one warm-up run of each; print
+    the per-stage minimum wall seconds and the minimum process CPU seconds (steadier than wall time on a
+    shared machine: other processes' load does not count), with the 4-view / 2-view ratios."""
     from refu.pipeline import ReconstructOptions
 
     options = ReconstructOptions(resolution=resolution)
-    runs: dict[str, dict[str, float]] = {}
-    for _ in range(2):
+    runs: dict[str, dict[str, list[float]]] = {"2-view": defaultdict(list), "4-view": defaultdict(list)}
+    faces = {}
+    for rep in range(repeats + 1):
         for name, rec in (("2-view", two), ("4-view", four)):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             out = rec.reconstruct(image, mask, body, options=options)
-            runs[name] = dict(out.timings)
-            runs[name]["(other)"] = time.perf_counter() - t0 - sum(out.timings.values())
-            runs[name]["mesh faces"] = float(len(out.meshes["fused"].faces)) if "fused" in out.meshes else 0.0
-    faces = {n: r.pop("mesh faces") for n, r in runs.items()}
-    print(f"cost: {resolution}^3 grids, {torch.get_num_threads()} threads, seconds per stage (second run of each)")
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            faces[name] = len(out.meshes["fused"].faces) if "fused" in out.meshes else 0
+            if rep == 0:  # warm-up: allocations, the body model, first-call costs
+                continue
+            for stage, seconds in out.timings.items():
+                runs[name][stage].append(seconds)
+            runs[name]["total"].append(wall)
+            runs[name]["total CPU"].append(cpu)
+    print(f"cost: {resolution}^3 grids, {torch.get_num_threads()} threads, minimum of {repeats} runs each "
+          f"(seconds; CPU = this process's CPU time)")
     print(f"  {'stage':12s}{'2-view':>10s}{'4-view':>10s}{'ratio':>8s}")
-    for stage in dict.fromkeys(k for r in runs.values() for k in r):
-        a, b = runs["2-view"].get(stage, 0.0), runs["4-view"].get(stage, 0.0)
+    for stage in runs["2-view"]:
+        a, b = min(runs["2-view"][stage]), min(runs["4-view"].get(stage, [math.nan]))
         print(f"  {stage:12s}{a:10.2f}{b:10.2f}{(b / a if a > 0 else math.nan):8.2f}")
-    total = {n: sum(r.values()) for n, r in runs.items()}
-    print(f"  {'total':12s}{total['2-view']:10.2f}{total['4-view']:10.2f}{total['4-view'] / total['2-view']:8.2f}")
-    print(f"  fused mesh faces: 2-view {faces['2-view']:.0f}, 4-view {faces['4-view']:.0f}")
+    print(f"  fused mesh faces: 2-view {faces['2-view']}, 4-view {faces['4-view']}")
 
 
 def _side_views(rec, out):
@@ -190,6 +197,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--split", default="test")
     p.add_argument("--views", type=int, default=4, help="source yaws per subject for the gain (default 4)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--repeats", type=int, default=3, help="timed runs of each after a warm-up (default 3)")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -204,7 +212,7 @@ def main(argv: list[str] | None = None) -> None:
     if four.target_views() != 3:
         raise SystemExit(f"--four {args.four} is not a 4-view checkpoint")
     print(f"2-view: {args.ckpt}; 4-view: {args.four or f'{args.ckpt} expanded (untrained side-view weights)'}")
-    bench_cost(two, four, args.image, args.mask, args.body, args.resolution)
+    bench_cost(two, four, args.image, args.mask, args.body, args.resolution, args.repeats)
     if args.data is not None:
         if args.four is None:
             print("gain: skipped (needs a trained 4-view checkpoint, --four)")

@@ -62,7 +62,8 @@ def expand_fusion_state(state: Mapping[str, torch.Tensor], two: FieldConfig, fou
     with weights ``state``: encoders copied (the target encoder is shared), G's input columns of the added
     views' features zero (in every layer the input is fed to), G's output rows of their gammas zero with
     bias :data:`SIDE_GAMMA_LOGIT`. ``alpha``, ``rgb`` and c' are then the 2-view field's up to float rounding
-    (measured ~1e-7 in float32; the side views' gammas ~1e-14). ``two`` and ``four`` must be the same architecture but for ``target_views``."""
+    (measured ~1e-7 in float32; the side views' gammas ~1e-14). ``two`` and ``four`` must be the same
+    architecture but for ``target_views``."""
     if two.stage != "fusion" or four.stage != "fusion" or two.num_targets != 1:
         raise ValueError("expand_fusion_state takes a 1-target (2-view) fusion config and a fusion config")
     if replace(four, target_views=1) != two:

@@ -29,8 +29,9 @@ def four(trained_test_checkpoints, tmp_path_factory):
     """The session's test checkpoints plus a 4-view one (its fusion stage trained a step on three target views
     from the full checkpoint, whose initial and refine stages it carries), a training sample and its body."""
     data = trained_test_checkpoints["data"]
-    run = FieldRunConfig(data=data, out=tmp_path_factory.mktemp("four") / "f", preset=preset_with_views(preset("test"), 4),
-                         stage="fusion", steps=1, preview_every=0, init_from=trained_test_checkpoints["full"])
+    out = tmp_path_factory.mktemp("four") / "f"
+    run = FieldRunConfig(data=data, out=out, preset=preset_with_views(preset("test"), 4), stage="fusion", steps=1,
+                         preview_every=0, init_from=trained_test_checkpoints["full"])
     config = dataclasses.replace(sample_config(preset("test")), source_yaws=(0.0,))
     ds = RefuDataset(data, split="train", config=config, seed=0)
     return {**trained_test_checkpoints, "four": train_field(run, progress=False), "sample": ds.assemble(0),

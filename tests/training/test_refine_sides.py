@@ -70,3 +70,26 @@ def test_refine_settings_saved_before_the_option_resume_as_back_targets():
     del saved["targets"], saved["preset_config"]["field"]["target_views"]
     assert settings_differences(saved, now)
     assert settings_differences(fill_added_settings(saved, RefineSettings.ADDED_SINCE), now) == []
+
+
+def test_target_views_are_the_canonical_cameras_views_of_the_turned_subject(initial):
+    """At any source yaw, each target view is what its canonical camera (yaw + 180 / + 90 / + 270) sees of the
+    subject turned into the source-canonical frame, as the dataset's back view is."""
+    import dataclasses
+
+    from refu.data.dataset import sample_config, source_canonical_rotation
+    from refu.data.render import MeshRenderer
+    from refu.data.scans import load_scan
+    from refu.training.target_views import TargetViewDataset
+
+    data, _ = initial
+    config = dataclasses.replace(sample_config(preset("test"), "refine"), source_yaws=(37.0,))
+    views = TargetViewDataset(data, split="train", config=config, seed=0)
+    sample = views.assemble(0)
+    scan = load_scan(views.subjects[0])
+    turned = dataclasses.replace(scan.mesh, vertices=scan.mesh.vertices @ source_canonical_rotation(37.0).T)
+    renderer = MeshRenderer(turned)
+    for camera, mask in zip(sample.target_cameras, sample.target_masks):
+        seen = renderer.render(camera, background=(1.0, 1.0, 1.0)).mask > 0.5
+        truth = mask[0].numpy() > 0.5
+        assert (seen & truth).sum() / (seen | truth).sum() > 0.99

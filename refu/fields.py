@@ -77,7 +77,8 @@ class FieldConfig:
     """Architecture and query options of :class:`ImplicitField` (encoders, MLP, chunking, normalisation)."""
 
     stage: Stage = "initial"
-    """``initial`` (source image + body, 5 outputs) or ``fusion`` (adds the back view, 7 outputs)."""
+    """``initial`` (source image + body, 5 outputs) or ``fusion`` (adds the back view, 7 outputs; with
+    ``target_views`` 3, the back, left and right views, 9 outputs)."""
     hourglass: HourglassConfig = HourglassConfig()
     """Image encoder E_I (and the fusion stage's back-view encoder); ``in_channels`` must be 3."""
     volume: VolumeEncoderConfig = VolumeEncoderConfig()

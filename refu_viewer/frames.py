@@ -221,9 +221,11 @@ def colour(mode: RenderMode, values: Mapping[str, np.ndarray], acc: np.ndarray, 
     normalised = {k: v / np.maximum(a, 1e-6) for k, v in values.items()}
     if mode == "gamma":
         g = normalised["gamma"]
-        if g.shape[1] not in (1, 3):
-            raise ValueError(f"the field's gamma has {g.shape[1]} channels; expected 1 (initial) or 3 (fusion)")
-        return gamma_rgb("fused" if g.shape[1] == 3 else "initial", np.clip(g, 0.0, 1.0)) * a + bg * (1.0 - a)
+        if g.shape[1] != 1 and g.shape[1] < 3:
+            raise ValueError(f"the field's gamma has {g.shape[1]} channels; expected 1 (initial), 3 (fusion) "
+                             f"or T + 2 (the 4-view fusion: source, T target views, predicted colour)")
+        # gamma_rgb: red = predicted colour, green = source, blue = the target views' (summed) weight.
+        return gamma_rgb("initial" if g.shape[1] == 1 else "fused", np.clip(g, 0.0, 1.0)) * a + bg * (1.0 - a)
     if mode == "warp":
         flow = torch.from_numpy(np.ascontiguousarray(normalised["uv_source"].T[None, :, :, None]))
         mask = torch.from_numpy((acc > MASK_LEVEL).astype(np.float32)[None, None, :, None])

@@ -61,6 +61,7 @@ class Panels:
     frame_status: Any
     warp_image: Any
     back_views: Any
+    target_views: Any
     show_warp_lines: Any
     warp_density: Any
     back_split: Any
@@ -119,6 +120,10 @@ def build_panels(gui: Any, *, checkpoint_text: str, sample_names: list[str],
         warp_image = gui.add_image(PLACEHOLDER, label="warp f (R = x, G = y; black: off the mask)", format="png")
         back_views = gui.add_image(back_view_strip([None, None, None]), format="png",
                                    label="source warped to the back | coarse back | refined back")
+        # The 4-view variant (supplementary C.2) refines right, back and left views; shown only when the
+        # reconstruction has side views (a 4-view checkpoint).
+        target_views = gui.add_image(target_view_grid([]), format="png", visible=False,
+                                     label="target views, coarse (top) and refined (bottom): right | back | left")
         show_warp_lines = gui.add_checkbox("3D warp segments", False)
         warp_density = gui.add_slider("Segments", min=10, max=2000, step=10, initial_value=200)
         back_split = gui.add_slider("coarse | refined", min=0.0, max=1.0, step=0.01, initial_value=0.5,
@@ -136,8 +141,8 @@ def build_panels(gui: Any, *, checkpoint_text: str, sample_names: list[str],
                   show_source_camera=show_source_camera, colour_mode=colour_mode, camera_buttons=camera_buttons,
                   threshold=threshold, histogram=histogram, threshold_status=threshold_status, live=live,
                   live_field=live_field, live_mode=live_mode, frame_status=frame_status, warp_image=warp_image,
-                  back_views=back_views, show_warp_lines=show_warp_lines, warp_density=warp_density,
-                  back_split=back_split, back_compare=back_compare, export_glb=export_glb,
+                  back_views=back_views, target_views=target_views, show_warp_lines=show_warp_lines,
+                  warp_density=warp_density, back_split=back_split, back_compare=back_compare, export_glb=export_glb,
                   export_ply=export_ply, export_view=export_view)
 
 
@@ -178,13 +183,17 @@ def occupancy_histogram(counts: np.ndarray | None, threshold: float, *, size: tu
 STRIP_LABELS = ("source warped", "coarse back", "refined back")
 
 
-def back_view_strip(images: list[np.ndarray | None], *, tile: int = 160) -> np.ndarray:
-    """The back-view pictures side by side, ``(tile + 14, 3 * tile, 3)`` uint8, each ``(H, W, 3)`` uint8
-    image resized to ``tile`` and captioned; a missing one (None) is a grey tile captioned "absent"."""
+def back_view_strip(images: list[np.ndarray | None], *, tile: int = 160,
+                    labels: tuple[str, ...] = STRIP_LABELS) -> np.ndarray:
+    """The pictures side by side, ``(tile + 14, len(labels) * tile, 3)`` uint8, each ``(H, W, 3)`` uint8
+    image resized to ``tile`` and captioned with its label; a missing one (None) is a grey tile captioned
+    "absent"."""
     import cv2
 
+    if len(images) != len(labels):
+        raise ValueError(f"{len(labels)} labels for {len(images)} pictures")
     row = []
-    for label, img in zip(STRIP_LABELS, images):
+    for label, img in zip(labels, images):
         cell = np.full((tile, tile, 3), 235, np.uint8) if img is None else cv2.resize(
             img, (tile, tile), interpolation=cv2.INTER_AREA)
         caption = np.full((14, tile, 3), 255, np.uint8)
@@ -192,6 +201,25 @@ def back_view_strip(images: list[np.ndarray | None], *, tile: int = 160) -> np.n
                     0.35, (40, 40, 40), 1, cv2.LINE_AA)
         row.append(np.concatenate([caption, cell], axis=0))
     return np.concatenate(row, axis=1)
+
+
+TARGET_ORDER = ("right", "back", "left")
+"""Column order of :func:`target_view_grid`: the paper's Fig. (4-view variant) order, as the camera orbits."""
+
+
+def target_view_grid(views: Any, *, tile: int = 128) -> np.ndarray:
+    """The target views of a reconstruction (``Reconstruction.target_views``: records with ``name``, ``coarse``
+    and ``refined``) as a 2-row picture uint8: coarse views on top, refined below, columns in
+    :data:`TARGET_ORDER` (views a reconstruction lacks are grey "absent" tiles)."""
+    from refu_viewer.scene import image_hwc
+
+    by_name = {v.name: v for v in views}
+    coarse = [None if n not in by_name else image_hwc(by_name[n].coarse.coarse_back[0]) for n in TARGET_ORDER]
+    refined = [None if n not in by_name or by_name[n].refined is None else image_hwc(by_name[n].refined.image)
+               for n in TARGET_ORDER]
+    top = back_view_strip(coarse, tile=tile, labels=tuple(f"coarse {n}" for n in TARGET_ORDER))
+    bottom = back_view_strip(refined, tile=tile, labels=tuple(f"refined {n}" for n in TARGET_ORDER))
+    return np.concatenate([top, bottom], axis=0)
 
 
 def show_reconstruction(p: Panels, rec: Any, *, histogram: np.ndarray | None, has_estimated_body: bool,
@@ -226,6 +254,10 @@ def show_reconstruction(p: Panels, rec: Any, *, histogram: np.ndarray | None, ha
     if rec.refined is not None:
         strip[2] = image_hwc(rec.refined.image)
     p.back_views.image = back_view_strip(strip)
+    side_views = tuple(getattr(rec, "side_views", ()))
+    p.target_views.visible = bool(side_views) and back is not None
+    if side_views and back is not None:
+        p.target_views.image = target_view_grid(rec.target_views)
     if back is not None:
         from refu_viewer.compare import back_split_image
 

@@ -47,6 +47,7 @@ def test_a_reconstruction_fills_the_scene_and_the_panel(landed):
     assert p.progress.value == pytest.approx(100.0) and "reconstructed" in p.status.content
     assert not p.show_mesh["fused"].disabled and p.show_mesh["fused"].value
     assert p.show_body_estimated.disabled  # the body was given: no estimate to show
+    assert not p.target_views.visible  # a 2-view checkpoint: no side views to show
     assert "preset test" in p.checkpoint_info.content and "initial: 0 steps" in p.checkpoint_info.content
     assert app.scene.handles["/meshes/fused"].visible and not app.scene.handles["/meshes/initial"].visible
 

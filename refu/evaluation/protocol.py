@@ -9,8 +9,8 @@ turned so the source camera sits at yaw 0). Per stage (initial, refined, fused):
   ``refined`` has the initial stage's geometry, so its geometry equals ``initial``'s;
 - texture, the paper's way: colours predicted **on the ground-truth vertices** (the field's c' for
   initial and fused; for refined, the source image or the refined back view where the source or the
-  back camera sees the vertex, c' elsewhere), the ground-truth mesh rendered unlit with them from the
-  reversed source view (yaw 180), compared with the ground-truth back render over its mask: PSNR, SSIM,
+  back camera sees the vertex (and the refined side views of a 4-view checkpoint), c' elsewhere), the
+  ground-truth mesh rendered unlit with them from the reversed source view (yaw 180), compared with the ground-truth back render over its mask: PSNR, SSIM,
   and LPIPS / ReID when their weights are given (else "not computed").
 
 ``body="gt"`` reconstructs with the ground-truth body (Anny, or SMPL-X for THUman2.0 fits: the data's
@@ -108,6 +108,8 @@ def evaluate_view(rec, sample, gt_vertices: np.ndarray, gt_faces: np.ndarray, co
     colours = {"initial": initial_c}
     if rec.refined is not None:
         views = [(rec.inputs.image, rec.inputs.camera), (rec.refined.image, back_cam)]
+        # The 4-view variant's refined side views colour what they see too (the 2-view default has none).
+        views += [(v.refined.image, v.camera) for v in getattr(rec, "side_views", ()) if v.refined is not None]
         colours["refined"] = colours_from_views(gt_vertices, gt_faces, views, initial_c, method="raycast").colors
     if rec.fusion_field is not None:
         colours["fused"] = field_colours(rec.fusion_field, gt_vertices)

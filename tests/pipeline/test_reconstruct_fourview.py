@@ -106,3 +106,26 @@ def test_refu_recon_writes_the_side_views_and_refuses_4_views_with_a_2_view_chec
     lines = [x for x in err.replace("\r", "\n").splitlines() if x.strip().startswith("refu-recon")]
     assert len(lines) == 1 and "--views 4" in lines[0] and "Traceback" not in err
     assert not bad.exists() or not any(bad.iterdir())
+
+
+def test_the_evaluation_colours_the_refined_mesh_from_every_refined_view(four, monkeypatch):
+    import refu.evaluation.protocol as protocol
+
+    s = four["sample"]
+    out = Reconstructor.from_checkpoint(four["four"]).reconstruct(s.image, s.mask, four["body"], options=OPTIONS)
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def spy(vertices, faces, views, fallback, method):
+        seen.append(views)
+        raise Stop
+
+    monkeypatch.setattr(protocol, "colours_from_views", spy)
+    vertices, faces = np.zeros((3, 3), np.float32), np.array([[0, 1, 2]])
+    with pytest.raises(Stop):
+        protocol.evaluate_view(out, s, vertices, faces, protocol.EvalConfig(views=1, resolution=32))
+    images = [image for image, _ in seen[0]]
+    assert len(images) == 4  # source, back, left, right
+    assert all(torch.equal(a, v.refined.image) for a, v in zip(images[1:], out.target_views))

@@ -10,8 +10,9 @@ turned so the source camera sits at yaw 0). Per stage (initial, refined, fused):
 - texture, the paper's way: colours predicted **on the ground-truth vertices** (the field's c' for
   initial and fused; for refined, the source image or the refined back view where the source or the
   back camera sees the vertex (and the refined side views of a 4-view checkpoint), c' elsewhere), the
-  ground-truth mesh rendered unlit with them from the reversed source view (yaw 180), compared with the ground-truth back render over its mask: PSNR, SSIM,
-  and LPIPS / ReID when their weights are given (else "not computed").
+  ground-truth mesh rendered unlit with them from the reversed source view (yaw 180), compared with the
+  ground-truth back render over its mask: PSNR, SSIM, and LPIPS / ReID when their weights are given
+  (else "not computed").
 
 ``body="gt"`` reconstructs with the ground-truth body (Anny, or SMPL-X for THUman2.0 fits: the data's
 body model, which must be the checkpoint's) posed in that frame; ``"estimated"`` lets the

@@ -5,8 +5,6 @@ targets, a 4-view fusion step (computing what the CPU computes) and a ``refu-rec
 from __future__ import annotations
 
 import dataclasses
-import json
-
 import numpy as np
 import pytest
 from device_standin import standin_device
@@ -19,32 +17,19 @@ from refu.training.target_views import preset_with_views
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    from refu.data.synth.folder import synthesise
-
-    out = tmp_path_factory.mktemp("device4") / "data"
-    synthesise(out, subjects=2, seed=3, workers=1, voxel_size=0.012, test_fraction=0.0)
-    index = json.loads((out / "index.json").read_text())
-    first, second = index["subjects"]
-    index["splits"] = {"train": [first], "test": [second]}
-    (out / "index.json").write_text(json.dumps(index))
-    return out
-
-
 def _fusion4(data, out, device, init_from):
     return FieldRunConfig(data=data, out=out, preset=preset_with_views(preset("test"), 4), stage="fusion", steps=1,
                           preview_every=0, checkpoint_every=1, device=device, init_from=init_from)
 
 
-def test_the_4_view_stages_and_recon_run_on_another_device(data, tmp_path):
+def test_the_4_view_stages_and_recon_run_on_another_device(trained_test_checkpoints, tmp_path):
     import cv2
 
     from refu.data.dataset import RefuDataset, sample_config
     from refu.scripts.recon import main as recon
 
-    initial = train_field(FieldRunConfig(data=data, out=tmp_path / "i", preset=preset("test"), steps=1,
-                                         preview_every=0), progress=False)
+    # The session's 2-subject folder and initial stage (tests/conftest.py): no data or initial run of its own.
+    data, initial = trained_test_checkpoints["data"], trained_test_checkpoints["initial"]
     with standin_device() as dev:
         refine = train_refine(RefineRunConfig(data=data, out=tmp_path / "r", preset=preset("test"), init_from=initial,
                                               steps=1, preview_every=0, checkpoint_every=1, device=str(dev),

@@ -38,11 +38,17 @@ def four(trained_test_checkpoints, tmp_path_factory):
             "body": BodyParams.load(ds.subjects[0].body_path), "body_path": ds.subjects[0].body_path}
 
 
-def test_a_4_view_checkpoint_refines_and_fuses_every_target_view(four):
+@pytest.fixture(scope="module")
+def reconstructed(four):
+    """The 4-view checkpoint's Reconstructor and its reconstruction of the fixture's sample."""
     rec = Reconstructor.from_checkpoint(four["four"])
-    assert rec.target_views() == 3 and rec.missing_stages == []
     s = four["sample"]
-    out = rec.reconstruct(s.image, s.mask, four["body"], options=OPTIONS)
+    return rec, rec.reconstruct(s.image, s.mask, four["body"], options=OPTIONS)
+
+
+def test_a_4_view_checkpoint_refines_and_fuses_every_target_view(reconstructed):
+    rec, out = reconstructed
+    assert rec.target_views() == 3 and rec.missing_stages == []
     assert out.missing == () and [v.name for v in out.target_views] == ["back", "left", "right"]
     assert [round(v.camera.yaw) for v in out.target_views] == [180, 90, 270]
     for view in out.side_views:
@@ -108,11 +114,10 @@ def test_refu_recon_writes_the_side_views_and_refuses_4_views_with_a_2_view_chec
     assert not bad.exists() or not any(bad.iterdir())
 
 
-def test_the_evaluation_colours_the_refined_mesh_from_every_refined_view(four, monkeypatch):
+def test_the_evaluation_colours_the_refined_mesh_from_every_refined_view(four, reconstructed, monkeypatch):
     import refu.evaluation.protocol as protocol
 
-    s = four["sample"]
-    out = Reconstructor.from_checkpoint(four["four"]).reconstruct(s.image, s.mask, four["body"], options=OPTIONS)
+    s, out = four["sample"], reconstructed[1]
     seen = []
 
     class Stop(Exception):

@@ -6,10 +6,18 @@ mediapipe 0.10.14: the last release that both ships the legacy ``solutions`` mod
 numpy 2) and is imported lazily inside the functions, so the core install never needs it.
 :func:`detect_person` runs ``mediapipe.solutions.pose.Pose(static_image_mode=True,
 model_complexity=1, enable_segmentation=True)`` (complexity 1 is the only model shipped in the wheel;
-0 and 2 would be downloaded at run time, so it is forced); when the full image yields no one it
-retries on a crop, first around the plain-background mask of :func:`~refu.inputs.segmentation.
-plain_background_segmentation` (when that mask is plausible), then on a centred crop, because the
-detector misses people who fill little of a cluttered picture. Results are mapped back to the full
+0 and 2 would be downloaded at run time, so it is forced) on a sequence of pictures and keeps the first
+plausible person (:func:`implausible_person`): the full image; then the image padded on every side by
+:data:`PAD_FRACTIONS` of its long side (border pixels replicated), because the detector misses a person who
+fills the whole height of a small picture (the 256^2 renders: a person 90% of the picture tall, touching
+its edges); then a crop around the plain-background mask of :func:`~refu.inputs.segmentation.
+plain_background_segmentation` (when that mask is plausible) and a centred crop, because it also misses
+people who fill little of a cluttered picture. Every detection must pass :func:`implausible_person` (both
+shoulders in the picture, the torso within :data:`MAX_TORSO_TILT_DEG` of upright, the landmarks it sees on its
+own mask): MediaPipe alone also "finds" people in photographs of a motorcycle, a cat's face or a coffee cup.
+Measured by ``benchmarks/bench_detect.py`` on the held-out renders (6 subjects x 6 yaws, 256^2, appearance
+seed 7) and 125 person-less photographs (120 random 256^2 crops of the training HDRIs and of scikit-image's
+photos, and 5 whole scikit-image photos); see there for the figures. Results are mapped back to the full
 image's pixels (OpenCV convention: pixel (row i, column j) centred at (x, y) = (j, i)).
 :func:`keypoint_targets` turns a detection into the body fit's :class:`~refu.inputs.body_fit.
 KeypointTargets`: only the landmarks with a clear counterpart among the body model's COCO keypoints
@@ -26,7 +34,7 @@ import importlib.util
 import re
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -65,6 +73,23 @@ BODY_PARTS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("knees", ("left_knee", "right_knee")),
     ("feet", ("left_ankle", "right_ankle", "left_heel", "right_heel", "left_foot_index", "right_foot_index")))
 """The parts a whole body shows, each with the landmarks that show it (:func:`missing_parts`)."""
+PAD_FRACTIONS: tuple[float, ...] = (0.25, 0.5)
+"""Padded retries: each side grown by this fraction of the image's long side, border pixels replicated (on the 36
+held-out skimage-background views of seed 7, unchecked, a constant grey border found 25 people, a replicated one
+27). MediaPipe's landmarks gathered once per picture on 288 held-out 256^2 views (seeds 7-10, training and
+skimage backgrounds), with the checks of :func:`implausible_person` and without the retry crops: the full image
+alone found 209 people, with the 25% pass 253, with the 50% pass too 258; a mirrored pass after them added 1
+person and 2 false ones among the 125 person-less photographs (0 before the padded passes, 1 after them)."""
+MAX_TORSO_TILT_DEG = 40.0
+"""A person's torso (hip midpoint to shoulder midpoint) leans at most this far from the picture's up direction.
+Renders of standing people: 98% within 14 degrees; scikit-image's cameraman (leaning) 19-29; false people found in
+photographs: half beyond 80 (a motorcycle's tank read as a lying torso)."""
+SEEN_VISIBILITY = 0.5
+"""A landmark is *seen* when its visibility is at least this and it lies inside the picture."""
+MIN_SEEN_ON_MASK = 0.8
+"""At least this share of the seen landmarks lies on MediaPipe's own person mask (dilated by 2 px): on renders the
+worst real detection had 0.58 and 98% had 0.85 or more; detections whose skeleton floats beside its mask were
+false ones or a mask on the wrong thing."""
 PART_VISIBILITY = 0.5
 """A landmark shows its part when MediaPipe's visibility is at least this and it lies inside the image. On the
 bundled samples (whole bodies on white) every part had a landmark at 0.83 or more; on scikit-image's astronaut
@@ -97,9 +122,10 @@ class PhotoPerson:
     world_landmarks: np.ndarray
     """(33, 3) float64 metres in MediaPipe's world frame (see :class:`PoseResult`; canonical body scale)."""
     crop: tuple[int, int, int, int] | None
-    """(x0, y0, x1, y1) exclusive crop the person was found on, None for the full image."""
+    """(x0, y0, x1, y1) exclusive box, in the full image's pixels, of the picture the person was found on (a retry
+    crop, or a padded picture reaching beyond the image), None for the full image."""
     note: str
-    """How it was found (full image or which retry crop)."""
+    """How it was found (full image, padded, or which retry crop; detections refused on the way)."""
 
     @property
     def world_landmarks_ours(self) -> np.ndarray:
@@ -152,24 +178,62 @@ def _listed(words: tuple[str, ...]) -> str:
     return words[0] if len(words) == 1 else f"{', '.join(words[:-1])} or {words[-1]}"
 
 
+def implausible_person(person: PhotoPerson) -> str | None:
+    """Why ``person`` is not a plausible detection of a person (None when it is): both shoulders must lie inside
+    the picture, the torso (hip midpoint to shoulder midpoint, in pixels) must lean at most
+    :data:`MAX_TORSO_TILT_DEG` from up, and at least :data:`MIN_SEEN_ON_MASK` of the seen landmarks
+    (:data:`SEEN_VISIBILITY`, inside the picture) must lie on the person mask dilated by 2 px."""
+    import cv2
+
+    h, w = person.mask.shape
+    x, y = person.keypoints[:, 0], person.keypoints[:, 1]
+    inside = (x >= -0.5) & (x < w - 0.5) & (y >= -0.5) & (y < h - 0.5)
+    shoulders = [LANDMARK_NAMES.index("left_shoulder"), LANDMARK_NAMES.index("right_shoulder")]
+    hips = [LANDMARK_NAMES.index("left_hip"), LANDMARK_NAMES.index("right_hip")]
+    if not inside[shoulders].all():
+        return "a shoulder lies outside the picture"
+    axis = person.keypoints[shoulders].mean(axis=0) - person.keypoints[hips].mean(axis=0)
+    if not np.hypot(*axis) > 0.0:
+        return "no torso (shoulders and hips at one point)"
+    tilt = float(np.degrees(np.arctan2(abs(axis[0]), -axis[1])))
+    if tilt > MAX_TORSO_TILT_DEG:
+        return f"torso {tilt:.0f} deg from upright"
+    seen = inside & (person.visibility >= SEEN_VISIBILITY)
+    if not seen.any():
+        return "no landmark seen"
+    on = cv2.dilate((person.mask > 0.5).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    cols = np.clip(np.round(x[seen]).astype(int), 0, w - 1)
+    rows = np.clip(np.round(y[seen]).astype(int), 0, h - 1)
+    share = float(on[rows, cols].mean())
+    if share < MIN_SEEN_ON_MASK:
+        return f"{share:.0%} of the seen landmarks on its mask"
+    return None
+
+
 def mediapipe_available() -> bool:
     """Whether the ``mediapipe`` package can be imported here (it is not imported to find out)."""
     return importlib.util.find_spec("mediapipe") is not None
 
 
 def detect_person(rgb: np.ndarray, *, retry_on_crop: bool = True,
-                  runner: Callable[[np.ndarray], PoseResult | None] | None = None) -> PhotoPerson | None:
+                  runner: Callable[[np.ndarray], PoseResult | None] | None = None,
+                  pads: tuple[float, ...] = PAD_FRACTIONS, check: bool = True) -> PhotoPerson | None:
     """Find one person in ``rgb (H, W, 3)`` (uint8, or float sRGB in [0, 1]); None when there is none.
 
-    ``retry_on_crop``: when the full image yields no one, retry on the plain-background mask's box
-    (grown by 15%) and then on a centred crop (middle half of the width, 90% of the height).
-    ``runner``: the detector, ``uint8 (h, w, 3) RGB -> PoseResult | None``; default MediaPipe Pose
-    (raises ImportError with the install command when mediapipe is missing)."""
+    The first plausible detection (``check``: :func:`implausible_person`; else the first detection) on the full
+    image, else (``retry_on_crop``) on the image padded by each of ``pads`` (fractions of the long side added on
+    every side), on the plain-background mask's box (grown by 15%) and on a centred crop (middle half of the
+    width, 90% of the height). ``pads=(), check=False`` is the detection before issue 15's padded passes and
+    checks (``benchmarks/bench_detect.py`` compares them). ``runner``: the detector, ``uint8 (h, w, 3) RGB ->
+    PoseResult | None``; default MediaPipe Pose (raises ImportError with the install command when mediapipe is
+    missing)."""
+    if any(not 0.0 < f <= 2.0 for f in pads):
+        raise ValueError(f"pads must be fractions in (0, 2], got {pads!r}")
     image = _as_uint8(rgb)
     if runner is not None:
-        return _detect(image, runner, retry_on_crop)
+        return _detect(image, runner, _attempts(image, retry_on_crop, pads), check)
     with mediapipe_pose() as run:
-        return _detect(image, run, retry_on_crop)
+        return _detect(image, run, _attempts(image, retry_on_crop, pads), check)
 
 
 @contextmanager
@@ -252,20 +316,56 @@ def _mediapipe_chatter_dropped() -> Iterator[None]:
 
 
 # -------------------------------------------------------------------------------------- helpers
-def _detect(image: np.ndarray, run: Callable[[np.ndarray], PoseResult | None], retry: bool) -> PhotoPerson | None:
+def _detect(image: np.ndarray, run: Callable[[np.ndarray], PoseResult | None],
+            attempts: Iterator[tuple[tuple[int, int, int, int], str]], check: bool) -> PhotoPerson | None:
+    """The first (``check``: plausible) person over the ``attempts`` (:func:`_attempts`), its note naming the
+    detections refused."""
     H, W = image.shape[:2]
-    found = run(image)
-    if found is not None:
-        return _to_person(found, (0, 0, W, H), (H, W), crop=None, note="found on the full image")
-    if not retry:
-        return None
-    for box, why in _retry_crops(image):
-        x0, y0, x1, y1 = box
-        found = run(np.ascontiguousarray(image[y0:y1, x0:x1]))
-        if found is not None:
-            return _to_person(found, box, (H, W), crop=box,
-                              note=f"no person on the full image; found on a retry crop ({why}) {x0},{y0}-{x1},{y1}")
+    refused: list[str] = []
+    for box, why in attempts:
+        found = run(_picture(image, box))
+        if found is None:
+            continue
+        full = box == (0, 0, W, H)
+        person = _to_person(found, box, (H, W), crop=None if full else box, note="")
+        reason = implausible_person(person) if check else None
+        if reason is not None:
+            refused.append(f"{why}: {reason}")
+            continue
+        note = "found on the full image" if full else f"no person on the full image; found on {why}"
+        if refused:
+            note += f" (refused as implausible: {'; '.join(refused)})"
+        return replace(person, note=note)
     return None
+
+
+def _attempts(image: np.ndarray, retry: bool,
+              pads: tuple[float, ...]) -> Iterator[tuple[tuple[int, int, int, int], str]]:
+    """The pictures to look at, in order, as full-image boxes (x0, y0, x1, y1; beyond the image = padding) with
+    what they are: the full image, then (``retry``) the image padded by each of ``pads`` and :func:`_retry_crops`
+    (computed only when reached)."""
+    H, W = image.shape[:2]
+    yield (0, 0, W, H), "the full image"
+    if not retry:
+        return
+    for fraction in pads:
+        p = max(1, round(fraction * max(H, W)))
+        yield (-p, -p, W + p, H + p), f"the image padded by {fraction:.0%} (replicated border)"
+    for (x0, y0, x1, y1), why in _retry_crops(image):
+        yield (x0, y0, x1, y1), f"a retry crop ({why}) {x0},{y0}-{x1},{y1}"
+
+
+def _picture(image: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+    """The (y1 - y0, x1 - x0, 3) picture of ``box``: a crop of ``image``, its border replicated beyond it."""
+    import cv2
+
+    H, W = image.shape[:2]
+    x0, y0, x1, y1 = box
+    cut = image[max(0, y0):min(H, y1), max(0, x0):min(W, x1)]
+    pads = (max(0, -y0), max(0, y1 - H), max(0, -x0), max(0, x1 - W))
+    if any(pads):
+        cut = cv2.copyMakeBorder(cut, *pads, cv2.BORDER_REPLICATE)
+    return np.ascontiguousarray(cut)
 
 
 def _retry_crops(image: np.ndarray) -> list[tuple[tuple[int, int, int, int], str]]:
@@ -287,7 +387,8 @@ def _retry_crops(image: np.ndarray) -> list[tuple[tuple[int, int, int, int], str
 
 def _to_person(found: PoseResult, box: tuple[int, int, int, int], size: tuple[int, int], *,
                crop: tuple[int, int, int, int] | None, note: str) -> PhotoPerson:
-    """Detector output on the crop ``box`` -> full-image pixels (OpenCV pixel-centre convention)."""
+    """Detector output on the picture of ``box`` (a crop, or padded beyond the image) -> full-image pixels
+    (OpenCV pixel-centre convention)."""
     x0, y0, x1, y1 = box
     lm = np.asarray(found.landmarks, dtype=np.float64)
     if lm.shape != (33, 4) or np.asarray(found.world_landmarks).shape != (33, 3):
@@ -298,7 +399,9 @@ def _to_person(found: PoseResult, box: tuple[int, int, int, int], size: tuple[in
     crop_mask = np.asarray(found.mask, dtype=np.float32)
     if crop_mask.shape != (y1 - y0, x1 - x0):
         raise ValueError(f"detector mask is {crop_mask.shape}, expected {(y1 - y0, x1 - x0)}")
-    mask[y0:y1, x0:x1] = np.clip(crop_mask, 0.0, 1.0)
+    H, W = size
+    ya, yb, xa, xb = max(0, y0), min(H, y1), max(0, x0), min(W, x1)  # the part of the box inside the image
+    mask[ya:yb, xa:xb] = np.clip(crop_mask[ya - y0:yb - y0, xa - x0:xb - x0], 0.0, 1.0)
     return PhotoPerson(mask=mask, keypoints=keypoints, visibility=np.clip(lm[:, 3], 0.0, 1.0),
                        world_landmarks=np.asarray(found.world_landmarks, dtype=np.float64), crop=crop, note=note)
 

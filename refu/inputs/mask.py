@@ -9,14 +9,15 @@ not fully opaque, then :func:`~refu.inputs.segmentation.segment_person`, which n
   fitted to the border) and ``grabcut`` (see there for the rules and measured IoU).
 
 With the ``photo`` extra installed (the README's set-up command installs it), ``segmentation`` picks between
-these colour models and MediaPipe Pose (:mod:`refu.inputs.photo`, with its retry crops), which also says
-whether there is a person at all: ``"colour"`` never uses MediaPipe; ``"mediapipe"`` makes the mask with it;
-``"auto"`` (the pipeline's default) runs MediaPipe on every image it segments and **refuses** one in which
-MediaPipe finds nobody (a :class:`NoPersonError` that says to give ``--mask``: a photo of a cat used to be
-reconstructed as a person), then keeps the colour model's mask when the border is a clean backdrop (plain, and
-at least :data:`CLEAN_BORDER_FIT` of it fits the smooth field: the colour model measured 0.98-0.99 IoU there,
-MediaPipe 0.5-0.98 on the same renders) and MediaPipe's otherwise (a real photo's border: the colour model
-measured 0.0-0.7 IoU on renders over photos, where MediaPipe, when it finds the person, gives 0.8-0.96).
+these colour models and MediaPipe Pose (:mod:`refu.inputs.photo`, with its padded and cropped retries and its
+plausibility check of every detection), which also says whether there is a person at all: ``"colour"`` never
+uses MediaPipe; ``"mediapipe"`` makes the mask with it; ``"auto"`` (the pipeline's default) runs MediaPipe on
+every image it segments and **refuses** one in which MediaPipe finds nobody (a :class:`NoPersonError` that says
+to give ``--mask``: a photo of a cat used to be reconstructed as a person), then keeps the colour model's mask
+when the border is a clean backdrop (plain, and at least :data:`CLEAN_BORDER_FIT` of it fits the smooth field:
+the colour model measured 0.98-0.99 IoU there, MediaPipe 0.5-0.98 on the same renders) and MediaPipe's otherwise
+(a real photo's border: the colour model measured 0.0-0.7 IoU on renders over photos, where MediaPipe, when it
+finds the person, gives 0.8-0.96).
 MediaPipe found all of 3 synthetic subjects x 4 yaws (0, 90, 180, 270) on white at 256^2 and at 64^2, the
 bundled samples, and no one on scikit-image's cat, coffee and rocket photos. Without the extra, ``"auto"`` falls
 back to the colour model, saying so in the note, with no check that the foreground is a person (the core
@@ -132,9 +133,10 @@ def _segment(image: LoadedImage, segmenter: Segmenter, segmentation: Segmentatio
     person = detect_person(rgb)
     if person is None:
         raise NoPersonError(
-            f"no person found in {image.source}: MediaPipe found nobody in it (full image and retry crops). Give "
-            "the person's mask with --mask (white = person, same aspect as the image) or an RGBA image whose "
-            "background is transparent; --segmentation colour reconstructs the colour model's foreground anyway")
+            f"no person found in {image.source}: MediaPipe found nobody in it (full image, padded and cropped "
+            "retries). Give the person's mask with --mask (white = person, same aspect as the image) or an RGBA "
+            "image whose background is transparent; --segmentation colour reconstructs the colour model's foreground "
+            "anyway")
     colour = None
     if segmentation == "auto":
         colour = segment_person(rgb, segmenter=segmenter)

@@ -18,7 +18,8 @@ cat, the motorcycle, immunohistochemistry) and ``--negatives`` random 256^2 crop
 the photo's height, seeded): the count each way calls a person (a false "person found" is worse than a miss).
 Also the two scikit-image photographs of real people (the astronaut, a half-body portrait; the cameraman) and the
 README's photo when given (``--photo``), found or not. Time: seconds per picture of ``foreground_mask`` (MediaPipe
-opened per call, as the pipeline does; the colour model included) and of ``detect_person`` alone.
+opened per call, as the pipeline does; the colour model included) and of ``detect_person`` alone, the two ways
+taking turns picture by picture.
 
 ``--sheet``: a contact sheet of the views the ``after`` way misses or masks with IoU below 0.5 (picture and the
 true outline), to look at.
@@ -90,31 +91,40 @@ def negatives(count: int, seed: int) -> tuple[list[np.ndarray], list[str]]:
     return pictures, labels
 
 
-def masks_found(pictures: np.ndarray, truth: np.ndarray, way: str) -> tuple[np.ndarray, float]:
-    """(IoU per view, NaN where nobody was found; seconds per view) of the pipeline's automatic mask."""
+def masks_found(pictures: np.ndarray, truth: np.ndarray) -> dict[str, tuple[np.ndarray, float]]:
+    """Per way: (IoU per view, NaN where nobody was found; seconds per view) of the pipeline's automatic mask. The
+    ways take turns view by view (alternating which goes first), so a change in the machine's load hits both."""
     from refu.inputs.image import from_array
     from refu.inputs.mask import NoPersonError, foreground_mask, mask_iou
 
-    ious = np.full(len(pictures), np.nan)
-    t0 = time.perf_counter()
-    with detection(way):
-        for k, picture in enumerate(pictures):
-            try:
-                found = foreground_mask(from_array(picture), segmentation="auto")
-            except NoPersonError:
-                continue
-            ious[k] = mask_iou(found.mask, truth[k].astype(np.float32))
-    return ious, (time.perf_counter() - t0) / len(pictures)
+    ious = {way: np.full(len(pictures), np.nan) for way in WAYS}
+    seconds = {way: 0.0 for way in WAYS}
+    for k, picture in enumerate(pictures):
+        for way in (WAYS if k % 2 == 0 else WAYS[::-1]):
+            t0 = time.perf_counter()
+            with detection(way):
+                try:
+                    found = foreground_mask(from_array(picture), segmentation="auto")
+                except NoPersonError:
+                    found = None
+            seconds[way] += time.perf_counter() - t0
+            if found is not None:
+                ious[way][k] = mask_iou(found.mask, truth[k].astype(np.float32))
+    return {way: (ious[way], seconds[way] / len(pictures)) for way in WAYS}
 
 
-def people_called(pictures: list[np.ndarray], way: str) -> tuple[list[bool], float]:
-    """Whether ``way``'s ``detect_person`` calls a person in each picture, and seconds per picture."""
-    called = []
-    t0 = time.perf_counter()
-    with detection(way) as detect:
-        for picture in pictures:
-            called.append(detect(picture) is not None)
-    return called, (time.perf_counter() - t0) / len(pictures)
+def people_called(pictures: list[np.ndarray]) -> dict[str, tuple[list[bool], float]]:
+    """Per way: whether its ``detect_person`` calls a person in each picture, and seconds per picture (the ways
+    taking turns as in :func:`masks_found`)."""
+    called: dict[str, list[bool]] = {way: [] for way in WAYS}
+    seconds = {way: 0.0 for way in WAYS}
+    for k, picture in enumerate(pictures):
+        for way in (WAYS if k % 2 == 0 else WAYS[::-1]):
+            with detection(way) as detect:
+                t0 = time.perf_counter()
+                called[way].append(detect(picture) is not None)
+                seconds[way] += time.perf_counter() - t0
+    return {way: (called[way], seconds[way] / len(pictures)) for way in WAYS}
 
 
 def save_sheet(path: Path, pictures: np.ndarray, truth: np.ndarray, ious: np.ndarray, labels: list[str]) -> int:
@@ -157,8 +167,7 @@ def main(argv: list[str] | None = None) -> int:
           "the pipeline's automatic mask (segmentation='auto')")
     for backgrounds, name in (("train", "training HDRIs"), ("heldout", "scikit-image (held out)")):
         pictures, truth, labels = views(args.data, args.split, seeds, yaws, backgrounds)
-        for way in WAYS:
-            ious, seconds = masks_found(pictures, truth, way)
+        for way, (ious, seconds) in masks_found(pictures, truth).items():
             found = ious[~np.isnan(ious)]
             print(f"  {name:>24} {way:>6}: person found in {found.size} of {len(ious)} views "
                   f"({100 * found.size / len(ious):.0f}%), mask IoU median {np.median(found):.3f}, mean "
@@ -167,11 +176,12 @@ def main(argv: list[str] | None = None) -> int:
                 sheet = args.sheet.with_name(f"{args.sheet.stem}-{backgrounds}{args.sheet.suffix}")
                 if save_sheet(sheet, pictures, truth, ious, labels):
                     print(f"    missed or IoU < 0.5: {sheet}")
+        for way, (called, seconds) in people_called(list(pictures)).items():
+            print(f"  {name:>24} {way:>6}: detect_person alone: {seconds:.2f} s per view, a person in {sum(called)}")
     pictures, labels = negatives(args.negatives, seed=99)
     print(f"no person: {len(pictures)} pictures (5 whole scikit-image photographs, {args.negatives} random crops of "
           "each bank); detect_person alone")
-    for way in WAYS:
-        called, seconds = people_called(pictures, way)
+    for way, (called, seconds) in people_called(pictures).items():
         false = [label for label, c in zip(labels, called) if c]
         print(f"  {way:>6}: a person called in {len(false)} of {len(pictures)} ({', '.join(false) or 'none'}); "
               f"{seconds:.2f} s per picture", flush=True)
@@ -179,8 +189,7 @@ def main(argv: list[str] | None = None) -> int:
               "cameraman": np.repeat(skimage.data.camera()[..., None], 3, axis=2)}
     if args.photo is not None:
         people[args.photo.name] = cv2.imread(str(args.photo), cv2.IMREAD_COLOR)[..., ::-1].copy()
-    for way in WAYS:
-        called, seconds = people_called(list(people.values()), way)
+    for way, (called, seconds) in people_called(list(people.values())).items():
         print(f"  real people, {way:>6}: " + ", ".join(f"{n} {'found' if c else 'MISSED'}" for n, c in
                                                      zip(people, called)) + f"; {seconds:.2f} s per picture")
     return 0

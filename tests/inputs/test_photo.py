@@ -190,3 +190,18 @@ def test_the_detection_before_the_padded_passes_and_checks_is_still_there():
                          check=False) is None and len(calls) == 2  # full image and centred crop, as before
     with pytest.raises(ValueError, match="pads"):
         detect_person(small_person_image(), runner=fake_runner([]), pads=(0.0,))
+
+
+def test_mediapipe_calls_nobody_in_photos_it_used_to_see_people_in():
+    """A whole scikit-image photo (the cat is test_photo_default's), and a crop of the motorcycle photo in which MediaPipe alone "finds" a person
+    (its tank and mirror read as a torso): refused by the plausibility check, called a person without it."""
+    pytest.importorskip("mediapipe", reason="the photo extra (mediapipe 0.10.14) is not installed")
+    import skimage.data
+
+    from refu.data.appearance import PhotoBank
+
+    assert detect_person(skimage.data.coffee()) is None
+    crop = np.round(PhotoBank("heldout").crop(256, np.random.default_rng([99, 16, 1]), (0.35, 1.0)) * 255)
+    crop = crop.astype(np.uint8)  # benchmarks/bench_detect.py's "heldout crop 16"
+    assert detect_person(crop, pads=(), check=False) is not None
+    assert detect_person(crop) is None

@@ -181,11 +181,12 @@ def _listed(words: tuple[str, ...]) -> str:
 def implausible_person(person: PhotoPerson) -> str | None:
     """Why ``person`` is not a plausible detection of a person (None when it is): both shoulders must lie inside
     the picture, the torso (hip midpoint to shoulder midpoint, in pixels) must lean at most
-    :data:`MAX_TORSO_TILT_DEG` from up, and at least :data:`MIN_SEEN_ON_MASK` of the seen landmarks
-    (:data:`SEEN_VISIBILITY`, inside the picture) must lie on the person mask dilated by 2 px. (A further rule, a
-    hip and a knee seen unless both lie outside the picture, refused 7 of the 18 single-pass detections in
-    person-less photographs that pass these, but changed no outcome over the sequence of pictures: the same 2
-    false persons in ``bench_detect.py``, the same people found; so it is not applied.)"""
+    :data:`MAX_TORSO_TILT_DEG` from up, a hip and a knee must be seen (:data:`SEEN_VISIBILITY`) unless both lie
+    outside the picture (a half-body portrait's legs lie below it; a motorcycle's mirror read as a head and
+    shoulders has its "knees" in the picture, unseen), and at least :data:`MIN_SEEN_ON_MASK` of the seen
+    landmarks must lie on the person mask dilated by 2 px. On the held-out renders' detections the hip and knee
+    rule refused 21 of 1847 real ones (each then found on another picture) and 7 of 18 false ones that passed the
+    other rules."""
     import cv2
 
     h, w = person.mask.shape
@@ -204,6 +205,10 @@ def implausible_person(person: PhotoPerson) -> str | None:
     seen = inside & (person.visibility >= SEEN_VISIBILITY)
     if not seen.any():
         return "no landmark seen"
+    for part in ("hip", "knee"):
+        pair = [LANDMARK_NAMES.index(f"left_{part}"), LANDMARK_NAMES.index(f"right_{part}")]
+        if inside[pair].all() and not seen[pair].any():
+            return f"both {part}s lie in the picture unseen"
     on = cv2.dilate((person.mask > 0.5).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     cols = np.clip(np.round(x[seen]).astype(int), 0, w - 1)
     rows = np.clip(np.round(y[seen]).astype(int), 0, h - 1)

@@ -144,6 +144,15 @@ def test_what_makes_a_detection_implausible():
     mask[30:70, 35:45] = 1.0
     assert implausible_person(person(mask=mask)) is None
     assert implausible_person(person(visibility=np.full(33, 0.3))) == "no landmark seen"
+    unseen_knees = np.full(33, 0.9)
+    unseen_knees[[LANDMARK_NAMES.index("left_knee"), LANDMARK_NAMES.index("right_knee")]] = (0.2, 0.4)
+    assert implausible_person(person(visibility=unseen_knees)) == "both knees lie in the picture unseen"
+    unseen_knees[LANDMARK_NAMES.index("left_knee")] = 0.5  # one seen knee is enough (the other may be hidden)
+    assert implausible_person(person(visibility=unseen_knees)) is None
+    kp = good.keypoints.copy()
+    kp[[25, 26], 1] = 100.0  # unseen below the picture: a half-body portrait
+    unseen_knees[[25, 26]] = 0.1
+    assert implausible_person(person(keypoints=kp, visibility=unseen_knees)) is None
 
 
 def test_input_checks():

@@ -184,9 +184,11 @@ def implausible_person(person: PhotoPerson) -> str | None:
     :data:`MAX_TORSO_TILT_DEG` from up, a hip and a knee must be seen (:data:`SEEN_VISIBILITY`) unless both lie
     outside the picture (a half-body portrait's legs lie below it; a motorcycle's mirror read as a head and
     shoulders has its "knees" in the picture, unseen), and at least :data:`MIN_SEEN_ON_MASK` of the seen
-    landmarks must lie on the person mask dilated by 2 px. On the held-out renders' detections the hip and knee
-    rule refused 21 of 1847 real ones (each then found on another picture) and 7 of 18 false ones that passed the
-    other rules."""
+    landmarks must lie on the person mask dilated by 2 px. The hip and knee rule refused 21 of 1847 single-pass
+    detections of people in the held-out renders (each then found on another picture) and 7 of the 18 in
+    person-less photographs that passed the other rules; in ``bench_detect.py`` it left the found counts and the
+    false persons as they were and raised the mask IoU on the training backgrounds (median 0.956 to 0.962: a
+    full-image detection with the legs unseen gave way to a padded one with a better mask)."""
     import cv2
 
     h, w = person.mask.shape

@@ -13,12 +13,19 @@ fills the whole height of a small picture (the 256^2 renders: a person 90% of th
 its edges); then a crop around the plain-background mask of :func:`~refu.inputs.segmentation.
 plain_background_segmentation` (when that mask is plausible) and a centred crop, because it also misses
 people who fill little of a cluttered picture. Every detection must pass :func:`implausible_person` (both
-shoulders in the picture, the torso within :data:`MAX_TORSO_TILT_DEG` of upright, the landmarks it sees on its
-own mask): MediaPipe alone also "finds" people in photographs of a motorcycle, a cat's face or a coffee cup.
-Measured by ``benchmarks/bench_detect.py`` on the held-out renders (6 subjects x 6 yaws, 256^2, appearance
-seed 7) and 125 person-less photographs (120 random 256^2 crops of the training HDRIs and of scikit-image's
-photos, and 5 whole scikit-image photos); see there for the figures. Results are mapped back to the full
-image's pixels (OpenCV convention: pixel (row i, column j) centred at (x, y) = (j, i)).
+shoulders in the picture, the torso within :data:`MAX_TORSO_TILT_DEG` of upright, legs in the picture seen, the
+landmarks it sees on its own mask): MediaPipe alone also "finds" people in photographs of a motorcycle, a cat's
+face or a coffee cup. Measured by ``benchmarks/bench_detect.py`` (the pipeline's automatic mask on the held-out
+subjects' photo-like renders, 6 subjects x 6 yaws, 256^2, appearance seed 7; before = the full image and the two
+crops, any detection taken): over the training HDRIs a person found in 35 -> 36 of 36 views, mask IoU median
+0.962 -> 0.962 (mean 0.942 -> 0.947); over scikit-image's photographs 29 -> 29 of 36, median 0.959 -> 0.960, mean
+0.817 -> 0.919 (before, 3 of the 29 "found" were another thing in the photo, IoU below 0.5; after, none); in 125
+person-less photographs (5 whole scikit-image photos, 60 random 256^2 crops of each bank) a person called in
+15 -> 2; the astronaut, the cameraman and the README's photograph found either way. ``detect_person`` took
+0.27 -> 0.27 s per view (HDRIs), 0.33 -> 0.38 s (scikit-image) and 0.35 -> 0.47 s per person-less picture (more
+pictures tried before giving up). The misses left are one subject over the immunohistochemistry slide (brown
+skin on brown tissue) and one with raised arms over the coffee cup. Results are mapped back to the full image's
+pixels (OpenCV convention: pixel (row i, column j) centred at (x, y) = (j, i)).
 :func:`keypoint_targets` turns a detection into the body fit's :class:`~refu.inputs.body_fit.
 KeypointTargets`: only the landmarks with a clear counterpart among the body model's COCO keypoints
 (:data:`CORRESPONDENCES`: nose, eyes, ears, shoulders, elbows, wrists, hips, knees, ankles, heels, and the

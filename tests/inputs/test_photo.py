@@ -193,8 +193,9 @@ def test_the_detection_before_the_padded_passes_and_checks_is_still_there():
 
 
 def test_mediapipe_calls_nobody_in_photos_it_used_to_see_people_in():
-    """A whole scikit-image photo (the cat is test_photo_default's), and a crop of the motorcycle photo in which MediaPipe alone "finds" a person
-    (its tank and mirror read as a torso): refused by the plausibility check, called a person without it."""
+    """A whole scikit-image photo (the cat is test_photo_default's), and a crop of the motorcycle photo in which
+    MediaPipe alone "finds" a person (its tank and mirror read as a torso): refused by the plausibility check,
+    called a person without it."""
     pytest.importorskip("mediapipe", reason="the photo extra (mediapipe 0.10.14) is not installed")
     import skimage.data
 

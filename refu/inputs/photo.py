@@ -21,7 +21,9 @@ crops, any detection taken): over the training HDRIs a person found in 35 -> 36 
 0.962 -> 0.962 (mean 0.942 -> 0.947); over scikit-image's photographs 29 -> 29 of 36, median 0.959 -> 0.960, mean
 0.817 -> 0.919 (before, 3 of the 29 "found" were another thing in the photo, IoU below 0.5; after, none); in 125
 person-less photographs (5 whole scikit-image photos, 60 random 256^2 crops of each bank) a person called in
-15 -> 2; the astronaut, the cameraman and the README's photograph found either way. ``detect_person`` took
+15 -> 2; the astronaut, the cameraman and the README's photograph found either way. With appearance seeds 8-10
+(108 views per set): HDRIs 101 -> 108, median 0.951 -> 0.951; scikit-image 78 -> 88 (13 -> 0 of them another
+thing), median 0.941 -> 0.945, mean 0.792 -> 0.921. ``detect_person`` took
 0.27 -> 0.27 s per view (HDRIs), 0.33 -> 0.38 s (scikit-image) and 0.35 -> 0.47 s per person-less picture (more
 pictures tried before giving up). The misses left are one subject over the immunohistochemistry slide (brown
 skin on brown tissue) and one with raised arms over the coffee cup. Results are mapped back to the full image's

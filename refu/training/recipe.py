@@ -80,6 +80,10 @@ class RecipeConfig:
     """torch device of every stage."""
     workers: int = 1
     """Data-loader processes of the field stages."""
+    views: int = 2
+    """Views the fusion field fuses: 2 (source and refined back, the paper's default) or 4 (supplementary C.2:
+    the refiner also trains on left and right targets, ``--targets back+sides``, and the fusion field takes
+    the back, left and right views, ``refu-train fusion --views 4``)."""
     force_resume: bool = False
     """Resume an interrupted stage even when its saved settings differ from this run's (a stage's resume
     refuses that by default, listing the differences)."""
@@ -193,12 +197,14 @@ def run_recipe(config: RecipeConfig, *, only: Sequence[str] | None = None, progr
     from refu.training.field import FieldRunConfig, train_field
     from refu.training.recipes import recipe
     from refu.training.refine import RefineRunConfig, train_refine
+    from refu.training.target_views import preset_with_views
 
     unknown = sorted(set(only or ()) - set(STEPS))
     if unknown:
         raise ValueError(f"unknown recipe steps {unknown}; choose from {', '.join(STEPS)}")
     wanted = [s for s in STEPS if only is None or s in only]
     preset, numbers = preset_named(config.preset), recipe(config.preset)
+    fusion_preset = preset_with_views(preset, config.views)  # refuses anything but 2 or 4
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "recipe.json").write_text(json.dumps({k: str(v) if isinstance(v, Path) else v
@@ -220,12 +226,13 @@ def run_recipe(config: RecipeConfig, *, only: Sequence[str] | None = None, progr
                             extra_data=(config.refine_data,) if config.refine_subjects else (),
                             init_from=out / "initial" / "initial.safetensors", seed=config.seed,
                             device=config.device, checkpoint_every=100, preview_every=500,
+                            targets="back+sides" if config.views == 4 else "back",
                             force_resume=config.force_resume),
                             resume=resume, progress=progress))
         elif step == "fusion":
             train_or_resume("fusion", out / "fusion", "fusion", numbers.fusion.iterations,
                         lambda resume: train_field(FieldRunConfig(
-                            data=config.train_data, out=out / "fusion", preset=preset, seed=config.seed,
+                            data=config.train_data, out=out / "fusion", preset=fusion_preset, seed=config.seed,
                             workers=config.workers, device=config.device, stage="fusion", checkpoint_every=100,
                             preview_every=500, init_from=out / "initial" / "initial.safetensors",
                             force_resume=config.force_resume),
@@ -237,8 +244,11 @@ def run_recipe(config: RecipeConfig, *, only: Sequence[str] | None = None, progr
                             device=config.device, force_resume=config.force_resume), resume=resume, progress=progress))
         elif step == "merge":
             tmp = out / ".checkpoint.merging.safetensors"
-            merge_checkpoints([out / "refine" / "refine.safetensors", out / "fusion" / "fusion.safetensors",
-                               out / "body" / "body.safetensors"], tmp)
+            parts = [out / "refine" / "refine.safetensors", out / "fusion" / "fusion.safetensors",
+                     out / "body" / "body.safetensors"]
+            if config.views == 4:  # the merged meta is the last file's: the 4-view fusion run's preset
+                parts = [parts[0], parts[2], parts[1]]
+            merge_checkpoints(parts, tmp)
             tmp.replace(config.checkpoint)
             _say(f"merge: {config.checkpoint} ({config.checkpoint.stat().st_size / 2**20:.1f} MiB)")
         elif step == "eval":

@@ -115,3 +115,33 @@ def test_train_all_has_force_resume():
 
     args = build_parser().parse_args(["all", "--force-resume"])
     assert args.force_resume
+
+
+def test_recipe_views_4_trains_side_targets_and_a_4_view_fusion_field(tmp_path, monkeypatch):
+    import refu.training.field
+    import refu.training.refine
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake(name):
+        def train(run, *, resume, progress):
+            seen[name] = run
+            raise Stop
+
+        return train
+
+    monkeypatch.setattr(refu.training.field, "train_field", fake("field"))
+    monkeypatch.setattr(refu.training.refine, "train_refine", fake("refine"))
+    for views, targets, target_views in ((4, "back+sides", 3), (2, "back", 1)):
+        config = RecipeConfig(out=tmp_path / f"run{views}", data=tmp_path / "data", preset="test", views=views)
+        for step in ("refine", "fusion"):
+            with pytest.raises(Stop):
+                run_recipe(config, only=[step], progress=False)
+        assert seen["refine"].targets == targets
+        assert seen["field"].stage == "fusion" and seen["field"].preset.field.target_views == target_views
+    with pytest.raises(ValueError, match="views"):
+        run_recipe(RecipeConfig(out=tmp_path / "bad", data=tmp_path / "data", preset="test", views=3),
+                   only=["fusion"], progress=False)

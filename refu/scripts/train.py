@@ -159,10 +159,15 @@ def _fail(message: str) -> int:
 def _check_run_folder(args: argparse.Namespace, name: str) -> str | None:
     if args.force_resume and not args.resume:
         return "--force-resume goes with --resume"
-    if (args.out / name).exists() and not args.resume:
+    from refu.checkpoint import training_state_path
+
+    # A run is its checkpoint or its training state: a run folder carried between sessions may hold only the
+    # training state and log (checkpoints/refine-long), and that resumes.
+    held = (args.out / name).exists() or training_state_path(args.out / name).is_file()
+    if held and not args.resume:
         return (f"{args.out} already holds a run; pass --resume to continue it, or choose a new --out "
                 "(nothing is overwritten)")
-    if args.resume and not (args.out / name).exists():
+    if args.resume and not held:
         return f"--resume, but {args.out} holds no run to continue"
     for key in ("steps", "checkpoint_every", "log_every", "cache_subjects"):
         value = getattr(args, key, None)

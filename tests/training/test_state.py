@@ -114,6 +114,18 @@ def test_cli_refuses_another_preset_in_one_line(data, two_steps, tmp_path, capsy
     assert "--force-resume goes with --resume" in capsys.readouterr().err
 
 
+def test_cli_resumes_a_folder_holding_only_the_training_state_and_log(data, two_steps, tmp_path, capsys):
+    # What a run carried between sessions keeps (checkpoints/refine-long): no stage checkpoint beside the state.
+    out = _copy(two_steps, tmp_path)
+    (out / "initial.safetensors").unlink()
+    assert main(["initial", "--data", str(data), "--out", str(out), "--preset", "test", "--steps", "2"]) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert main(["initial", "--data", str(data), "--out", str(out), "--preset", "test", "--steps", "3",
+                 "--checkpoint-every", "1", "--preview-every", "0", "--resume"]) == 0
+    assert load_checkpoint(out / "initial.safetensors").stages["initial"].info["steps"] == 3
+    assert _steps(out)[-1] == "3"
+
+
 def test_cli_recipe_options_reach_the_run_and_a_changed_one_is_refused(data, two_steps, tmp_path, capsys):
     out = _copy(two_steps, tmp_path)
     assert main(["initial", "--data", str(data), "--out", str(out), "--preset", "test", "--steps", "4",

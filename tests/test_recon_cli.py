@@ -319,8 +319,8 @@ def test_a_photo_of_a_cat_is_refused(inputs, tmp_path, capsys):
                  "--resolution", "32"]) == 2
     err = capsys.readouterr().err
     last = _last_error_line(err)
-    assert last == (f"refu-recon: no person found in {cat}: MediaPipe found nobody in it (full image and retry "
-                    "crops). Give the person's mask with --mask (white = person, same aspect as the image) or an "
+    assert last == (f"refu-recon: no person found in {cat}: MediaPipe found nobody in it (full image, padded "
+                    "and cropped retries). Give the person's mask with --mask (white = person, same aspect as the image) or an "
                     "RGBA image whose background is transparent; --segmentation colour reconstructs the colour "
                     "model's foreground anyway"), last
     assert not out.exists() and _leftovers(tmp_path) == []

@@ -8,6 +8,7 @@ error (degrees) and the stage's seconds.
                                          [--yaws 0,30,330,90,270,180] [--steps-old 50] [--steps-new 20]
                                          [--after-landmarks 0] [--away estimator] [--threads 1] [--subjects N]
                                          [--no-old] [--set lr=0.02] [--weight bones=0.0] [--cache DIR] [--save F]
+                                         [--baseline]
 
 Held-out data: ``refu-synth --out data/heldout_s1 --subjects 6 --seed 1 --test-fraction 1`` (seed 1: subjects the
 demo checkpoint never trained on). Every subject is rendered from every ``--yaws`` source yaw (the dataset's own
@@ -165,6 +166,9 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
                    help="new path: a BodyStageSettings field (repeatable), e.g. --set lr=0.02")
     p.add_argument("--weight", action="append", default=[], metavar="NAME=VALUE",
                    help="new path: a BodyFitWeights field (repeatable), e.g. --weight silhouette=2.0")
+    p.add_argument("--baseline", action="store_true",
+                   help="also a 'base' path: BodyStageSettings() with the --weight changes but none of --set, "
+                        "--away, --after-landmarks, --steps-new (before/after in one run, e.g. --set start='lifter')")
     p.add_argument("--estimator-path", action="store_true",
                    help="also the path without MediaPipe: the estimator's sectors with the new fit sampling "
                         "(--steps-old steps)")
@@ -206,6 +210,10 @@ def main(argv: list[str] | None = None) -> int:
     settings = new_settings(args)
     paths = ([] if args.no_old else [("old", LEGACY_BODY_STAGE, args.steps_old)]) + [
         ("new", settings, settings.landmark_steps)]
+    if args.baseline:
+        before = new_settings(argparse.Namespace(set=[], weight=args.weight, after_landmarks=None, steps_new=None,
+                                                 away=None))
+        paths.insert(len(paths) - 1, ("base", before, before.landmark_steps))
     if args.estimator_path:
         paths.append(("est", replace(settings, start="estimator"), args.steps_old))
     base = sample_config(rec.preset)
@@ -276,6 +284,8 @@ def run_view(rec, dataset, i: int, paths, cache: Path | None = None) -> dict:
         if name == "new":
             how = posed.notes[0].split(",")[0].replace("body: ", "")
             row["breakdown"], row["params"] = parts, posed.params.to_dict()
+        elif name == "base":
+            row["base_breakdown"] = parts
     print(f"{row['subject']:>14} {row['yaw']:4.0f} {true_facing:6.0f} {detect:5.2f} " + " ".join(cells) + f"  {how}")
     b = row["breakdown"]
     print("    new: " + " ".join(f"{k} {b[k]:.2f}" for k in BREAKDOWN), flush=True)
@@ -295,6 +305,11 @@ def summarise(rows: list[dict], paths) -> None:
                          f"(max {fe.max():.0f}, within 30: {100 * (fe <= 30).mean():.0f}%), {sec.mean():.2f} s "
                          f"(max {sec.max():.2f})")
         print(f"{label:>5} ({len(chosen)} views): " + " | ".join(parts))
+        if "base_breakdown" in chosen[0]:
+            pa = np.array([[r["base_breakdown"]["pa"], r["breakdown"]["pa"]] for r in chosen])
+            print(f"{'':>5} PA (cm): base {pa[:, 0].mean():.2f} -> new {pa[:, 1].mean():.2f} (median change "
+                  f"{np.median(pa[:, 1] - pa[:, 0]):+.2f}; new better in {(pa[:, 1] < pa[:, 0]).sum()}, worse in "
+                  f"{(pa[:, 1] > pa[:, 0]).sum()} views)")
         mean = {k: float(np.mean([r["breakdown"][k] for r in chosen])) for k in BREAKDOWN}
         print(f"{'':>5} new path's error, peeled (cm): as fitted {mean['v2v']:.2f} | centroid offset: depth "
               f"{mean['depth']:.2f}, image plane {mean['plane']:.2f} | translation removed {mean['no_t']:.2f} | "

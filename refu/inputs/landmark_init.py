@@ -29,6 +29,7 @@ Everything is a pure function of the targets, the body model and the camera; :fu
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -39,6 +40,9 @@ from refu.body.model import BodyParams
 from refu.body.rotations import frame_from_axes, matrix_to_rotvec, shortest_arc, yaw_of
 from refu.cameras import Camera
 from refu.inputs.body_fit import KeypointTargets
+
+if TYPE_CHECKING:
+    from refu.body.pose_lifter import PoseLifter
 
 TORSO = ("left_shoulder", "right_shoulder", "left_hip", "right_hip")
 """Keypoints of the torso frame (all four are needed)."""
@@ -191,11 +195,14 @@ def facing_camera(R: np.ndarray, camera: Camera, *, limit_deg: float = 90.0) -> 
 
 def landmark_body(body: AnnyBody, targets: KeypointTargets, camera: Camera, *, shape: dict[str, float] | None = None,
                   pose: dict[str, tuple[float, float, float]] | None = None, min_face_visibility: float = 0.5,
-                  unseen: bool = True) -> tuple[BodyParams, LandmarkPose] | None:
+                  unseen: bool = True, lifter: PoseLifter | None = None) -> tuple[BodyParams, LandmarkPose] | None:
     """A body posed from ``targets`` (:func:`landmark_pose`) with ``shape`` (default: the average phenotypes) and
     ``pose`` for the bones the landmarks do not set (default: rest), placed in the world box of ``camera`` so
     that its keypoints project onto the targets' 2D keypoints (:func:`placement`); None when the landmarks do
-    not give a torso."""
+    not give a torso. ``lifter``: the targets' 3D landmarks are first replaced by its lifted ones
+    (:meth:`refu.body.pose_lifter.PoseLifter.lift`), which the returned ``LandmarkPose.targets`` then carry."""
+    if lifter is not None and targets.world is not None:
+        targets = lifter.lift(targets)
     shape = dict(body.default_shape(), **(shape or {}))
     found = landmark_pose(targets, rest_keypoints(body, shape), camera, min_face_visibility=min_face_visibility,
                           unseen=unseen)

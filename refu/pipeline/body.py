@@ -73,9 +73,11 @@ def keypoints_for(inputs: FramedInputs, *, enabled: bool) -> tuple[KeypointTarge
 class BodyStageSettings:
     """How :func:`estimated_body` starts and fits the body (defaults: measured by ``benchmarks/bench_body_init.py``)."""
 
-    start: Literal["landmarks", "estimator"] = "landmarks"
+    start: Literal["landmarks", "lifter", "estimator"] = "landmarks"
     """``landmarks``: start from MediaPipe's 3D world landmarks when the keypoints carry them
-    (``refu.inputs.landmark_init``), the estimator's sectors otherwise; ``estimator``: always the estimator."""
+    (``refu.inputs.landmark_init``), the estimator's sectors otherwise; ``lifter``: the same with the 3D landmarks
+    first replaced by the learned lifter's (``refu.body.pose_lifter``, from MediaPipe's 2D and 3D landmarks; the
+    fit's ``bones`` term follows them too); ``estimator``: always the estimator."""
     sectors: int = 2
     """The estimator's most likely facing directions fitted when it starts the body (lowest energy wins)."""
     estimator_after_landmarks: int = 0
@@ -106,9 +108,10 @@ class BodyStageSettings:
     of the process runs on one thread meanwhile."""
 
     def __post_init__(self) -> None:
-        for name in ("start", "away"):
-            if getattr(self, name) not in ("landmarks", "estimator"):
-                raise ValueError(f"{name} must be 'landmarks' or 'estimator', got {getattr(self, name)!r}")
+        if self.start not in ("landmarks", "lifter", "estimator"):
+            raise ValueError(f"start must be 'landmarks', 'lifter' or 'estimator', got {self.start!r}")
+        if self.away not in ("landmarks", "estimator"):
+            raise ValueError(f"away must be 'landmarks' or 'estimator', got {self.away!r}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads must be None or >= 1, got {self.threads!r}")
         if not 1 <= self.sectors or self.estimator_after_landmarks < 0 or self.landmark_steps < 0:
@@ -197,6 +200,18 @@ def _pose_prior():
         raise ReconstructionError(str(error)) from error
 
 
+@lru_cache(maxsize=1)
+def _lifter():
+    """The tracked pose lifter (``refu/body/pose_lifter.npz``), loaded once; a missing file is a
+    :class:`ReconstructionError` that says how to remake it."""
+    from refu.body.pose_lifter import default_lifter
+
+    try:
+        return default_lifter()
+    except FileNotFoundError as error:
+        raise ReconstructionError(str(error)) from error
+
+
 def _starts(estimator: BodyEstimator | None, model: BodyModel, inputs: FramedInputs,
             keypoints: KeypointTargets | None, settings: BodyStageSettings) -> tuple[list[tuple[str, int, BodyParams]],
                                                                                       Any]:
@@ -210,8 +225,10 @@ def _starts(estimator: BodyEstimator | None, model: BodyModel, inputs: FramedInp
         guess = estimator.predict_sectors(inputs.image.to(dev), inputs.mask.to(dev), body=model,
                                           k=max(settings.sectors, settings.estimator_after_landmarks))[0]
     landmark = None
-    if settings.start == "landmarks" and keypoints is not None and keypoints.world is not None:
-        landmark = landmark_body(model, keypoints, inputs.camera, shape=None if guess is None else guess[0].shape)
+    if settings.start != "estimator" and keypoints is not None and keypoints.world is not None:
+        lifter = _lifter() if settings.start == "lifter" else None
+        landmark = landmark_body(model, keypoints, inputs.camera, shape=None if guess is None else guess[0].shape,
+                                 lifter=lifter)
     if landmark is None:
         if guess is None:
             raise ReconstructionError("no body parameters: this checkpoint has no body estimator and MediaPipe gave "
@@ -253,7 +270,8 @@ def _said(source: str, rank: int, landmark) -> str:
     """How the winning start was found, for the body note."""
     if source == "landmarks":
         lp = landmark
-        return (f"estimated from MediaPipe's 3D landmarks (facing {lp.facing_deg:.0f} degrees"
+        lifted = " lifted by refu.body.pose_lifter" if "3D lifted" in lp.targets.source else ""
+        return (f"estimated from MediaPipe's 3D landmarks{lifted} (facing {lp.facing_deg:.0f} degrees"
                 f"{', face towards the camera' if lp.face_visible else ''}"
                 f"{', its left and right swapped back' if lp.swapped else ''})")
     which = {0: "most likely", 1: "second most likely"}.get(rank, f"{rank + 1}th most likely")

@@ -258,3 +258,25 @@ def test_a_person_seen_from_behind_starts_from_an_estimator_sector_that_agrees(a
     assert "MediaPipe's 3D landmarks" in kept.notes[0]
     with pytest.raises(ValueError, match="away"):
         BodyStageSettings(away="never")
+
+
+def test_a_lifter_start_replaces_the_3d_landmarks(anny_body, stage):
+    """``landmark_body(lifter=...)`` starts from the lifted 3D landmarks (a lifter without residual: the same start),
+    and the body stage's ``start="lifter"`` uses the tracked lifter (``refu.body.pose_lifter``)."""
+    from refu.body.pose_lifter import PoseLifter, default_lifter
+    from refu.pipeline.body import BodyStageSettings, estimated_body
+
+    camera = Camera(resolution=256)
+    scene = _landmarks(anny_body, camera, yaw=30)
+    zero = PoseLifter(layers=((np.zeros((126, 63)), np.zeros(63)),), mean=np.zeros(126), std=np.ones(126))
+    plain, _ = landmark_body(anny_body, scene.targets, camera)
+    same, found = landmark_body(anny_body, scene.targets, camera, lifter=zero)
+    assert np.allclose(same.global_rotation, plain.global_rotation, atol=1e-6) and "lifted" in found.targets.source
+    for bone in plain.pose:
+        assert np.allclose(same.pose[bone], plain.pose[bone], atol=1e-6)
+    lifted, _ = landmark_body(anny_body, scene.targets, camera, lifter=default_lifter())
+    assert any(not np.allclose(lifted.pose[b], plain.pose[b], atol=1e-3) for b in plain.pose)
+    posed = estimated_body(stage.estimator, anny_body, stage.field, stage.inputs, keypoints=stage.scene.targets,
+                           steps=2, resolution=stage.preset.body_resolution,
+                           settings=BodyStageSettings(start="lifter", landmark_steps=2))
+    assert "lifted by refu.body.pose_lifter" in posed.notes[0]

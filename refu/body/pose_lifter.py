@@ -3,15 +3,17 @@
 MediaPipe's 2D landmarks of a framed view are accurate (~0.02 image units), its 3D world landmarks' depth is not,
 and the landmark start (``refu.inputs.landmark_init``) turns those 3D directions into Anny's limb rotations: on
 held-out renders the start from the true keypoints leaves 2.0 cm PA, the start from MediaPipe's ~9-10 cm. The
-lifter learns the depth: a ridge regression from one view's MediaPipe landmarks (the :data:`refu.inputs.photo.
-CORRESPONDENCES` rows of a :class:`~refu.inputs.body_fit.KeypointTargets`: 2D image coordinates centred on the
-hips' midpoint and divided by the 2D torso length, visibility, and the 3D world landmarks centred on the hips and
-divided by the 3D torso length) to the **true 3D keypoints** of the same rows (same centring and scale, in the axes
-``KeypointTargets.world`` uses: our axes of a yaw-0, pitch-0 camera). Its output replaces ``targets.world``, and the
-landmark start then sets the joint rotations from it exactly as it does from MediaPipe's (same parametrisation:
-the global rotation from the torso frame, shortest arcs for the eight limbs); the fit's ``bones`` term follows the
-lifted directions too. The regression predicts the residual ``true - MediaPipe`` (ridge shrinks towards
-MediaPipe's own 3D, not towards an average pose).
+lifter learns the depth: a small regressor from one view's MediaPipe landmarks (the :data:`refu.inputs.photo.
+CORRESPONDENCES` rows of a :class:`~refu.inputs.body_fit.KeypointTargets`: 2D image coordinates centred on the hips'
+midpoint and divided by the 2D torso length, visibility, and the 3D world landmarks centred on the hips, divided by
+the 3D torso length and turned about the vertical into the torso's own yaw frame, :func:`torso_yaw`) to the **true 3D
+keypoints** of the same rows (same centring, scale and frame; in the axes ``KeypointTargets.world`` uses: our axes of
+a yaw-0, pitch-0 camera). Its output replaces ``targets.world``, and the landmark start then sets the joint
+rotations from it exactly as it does from MediaPipe's (same parametrisation: the global rotation from the torso
+frame, shortest arcs for the eight limbs); the fit's ``bones`` term follows the lifted directions too. It predicts
+the residual ``true - MediaPipe``: a ridge regression (:func:`fit_lifter`) or a two-hidden-layer MLP
+(:func:`fit_mlp_lifter`), whichever has the lower subject-wise cross-validated limb error (the MLP: 18.96 -> 15.23
+degrees mean limb-direction error on 599 training views x 2 mirrors, ridge 30: 15.46).
 
 Training data: renders of the training subjects (``data/demo/train``, both of its splits, never ``data/demo/test``)
 at many source yaws with the dataset's own renderer and framing (as ``benchmarks/bench_body_init.py`` renders),
@@ -133,11 +135,12 @@ class PoseLifter:
     mean: np.ndarray
     """(126,) feature means."""
     std: np.ndarray
-    """(126,) feature standard deviations (at least 1e-6)."""
+    """(126,) feature standard deviations (at least :data:`MIN_STD`); standardised features are clipped to
+    +-:data:`MAX_Z`."""
 
     def predict(self, X: np.ndarray) -> np.ndarray:
         """``(N, 21, 3)`` normalised 3D keypoints (torso-yaw frame) for features ``X (N, 126)``."""
-        h = (X - self.mean) / self.std
+        h = np.clip((X - self.mean) / self.std, -MAX_Z, MAX_Z)
         for k, (W, b) in enumerate(self.layers):
             h = h @ W + b
             if k < len(self.layers) - 1:
@@ -173,8 +176,16 @@ class PoseLifter:
             return cls(layers=tuple(layers), mean=data["mean"], std=data["std"])
 
 
+MIN_STD = 0.1
+"""Floor of the features' standard deviations: MediaPipe's visibility on renders is nearly always 1, and a feature
+that hardly varies in training must not blow up on a photograph where it does (the features are torso lengths
+and visibilities, of order 1)."""
+MAX_Z = 5.0
+"""Standardised features are clipped to +-this at prediction (no extrapolation far beyond the training views)."""
+
+
 def _standardise(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    mean, std = X.mean(0), np.maximum(X.std(0), 1e-6)
+    mean, std = X.mean(0), np.maximum(X.std(0), MIN_STD)
     return (X - mean) / std, mean, std
 
 

@@ -89,8 +89,11 @@ def test_the_tracked_lifter_loads_and_lifts():
     assert lifter.layers[0][0].shape[0] == 126 and lifter.layers[-1][0].shape[1] == 63
     lifted = lifter.lift(_targets())
     assert lifted.world.shape == (21, 3) and np.isfinite(lifted.world).all()
-    # Its output stays a body: the lifted limbs are within a plausible distance of the input's.
-    assert limb_angle_error(lifted.world[None], _targets().world[None]).mean() < 60.0
+    # Its output stays a body: with MediaPipe's visibilities on renders (nearly all 1) the lifted limbs stay near
+    # the input's, and odd visibilities (a photograph) do not throw them about (the features' std floor and clip).
+    assert limb_angle_error(lifted.world[None], _targets().world[None]).mean() < 45.0
+    seen = replace(_targets(), weight=np.array([0.5] * 5 + [1.0] * 12 + [0.5] * 4))
+    assert limb_angle_error(lifter.lift(seen).world[None], seen.world[None]).mean() < 30.0
 
 
 def test_the_body_stage_accepts_the_lifter_start():

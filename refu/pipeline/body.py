@@ -1,8 +1,9 @@
 """Stage 2, the body: from given parameters (refu's own or SMPL / SMPL-X), a posed mesh, or an estimate followed
 by body reference optimisation against the initial field and the mask (with MediaPipe's keypoints when the
 ``photo`` extra finds them), to a :class:`refu.pipeline.records.PosedBody`: the body posed by the body model it
-was given and voxelised into V_O once. The estimate starts from MediaPipe's 3D world landmarks when there are
-some (``refu.inputs.landmark_init``), from the checkpoint's estimator otherwise (:class:`BodyStageSettings`).
+was given and voxelised into V_O once. The estimate starts from MediaPipe's 3D world landmarks, their depth
+corrected by a learned lifter (``refu.body.pose_lifter``), when there are some (``refu.inputs.landmark_init``), from
+the checkpoint's estimator otherwise (:class:`BodyStageSettings`).
 """
 
 from __future__ import annotations
@@ -73,11 +74,19 @@ def keypoints_for(inputs: FramedInputs, *, enabled: bool) -> tuple[KeypointTarge
 class BodyStageSettings:
     """How :func:`estimated_body` starts and fits the body (defaults: measured by ``benchmarks/bench_body_init.py``)."""
 
-    start: Literal["landmarks", "lifter", "estimator"] = "landmarks"
+    start: Literal["landmarks", "lifter", "estimator"] = "lifter"
     """``landmarks``: start from MediaPipe's 3D world landmarks when the keypoints carry them
     (``refu.inputs.landmark_init``), the estimator's sectors otherwise; ``lifter``: the same with the 3D landmarks
     first replaced by the learned lifter's (``refu.body.pose_lifter``, from MediaPipe's 2D and 3D landmarks; the
-    fit's ``bones`` term follows them too); ``estimator``: always the estimator."""
+    fit's ``bones`` term follows them too); ``estimator``: always the estimator. ``benchmarks/bench_body_init.py
+    --baseline`` on the 36 held-out views of ``data/demo/test`` (same cached inputs, one run): ``landmarks`` 13.79
+    cm (PA 9.22, facing within 30 degrees in 94%), ``lifter`` 11.31 cm (PA 7.85; 92%: one side view at 30.x
+    degrees); front views 14.55 -> 10.78 cm, away views 12.27 -> 12.36. The lifter learned the synthetic
+    sampler's poses, which the held-out subjects share and photographs do not: a photo may gain less."""
+    lift_away: bool = True
+    """With ``start="lifter"``: lift the landmarks of a person whose face is not turned towards the camera too
+    (False: such a person keeps MediaPipe's own 3D landmarks, as with ``start="landmarks"``; measured as above:
+    11.64 cm, PA 8.14, 92% within 30 degrees)."""
     sectors: int = 2
     """The estimator's most likely facing directions fitted when it starts the body (lowest energy wins)."""
     estimator_after_landmarks: int = 0
@@ -217,7 +226,7 @@ def _starts(estimator: BodyEstimator | None, model: BodyModel, inputs: FramedInp
                                                                                       Any]:
     """The starts of the body fit, ``(source, estimator rank, params)`` each, and the landmarks'
     ``LandmarkPose`` (None without 3D landmarks); see :func:`estimated_body`."""
-    from refu.inputs.landmark_init import landmark_body
+    from refu.inputs.landmark_init import face_towards_camera, landmark_body
 
     guess = None
     if estimator is not None:
@@ -227,6 +236,8 @@ def _starts(estimator: BodyEstimator | None, model: BodyModel, inputs: FramedInp
     landmark = None
     if settings.start != "estimator" and keypoints is not None and keypoints.world is not None:
         lifter = _lifter() if settings.start == "lifter" else None
+        if lifter is not None and not settings.lift_away and not face_towards_camera(keypoints, inputs.camera):
+            lifter = None  # seen from behind or the side: MediaPipe's own 3D, as start="landmarks"
         landmark = landmark_body(model, keypoints, inputs.camera, shape=None if guess is None else guess[0].shape,
                                  lifter=lifter)
     if landmark is None:

@@ -280,3 +280,10 @@ def test_a_lifter_start_replaces_the_3d_landmarks(anny_body, stage):
                            steps=2, resolution=stage.preset.body_resolution,
                            settings=BodyStageSettings(start="lifter", landmark_steps=2))
     assert "lifted by refu.body.pose_lifter" in posed.notes[0]
+    # No face seen: lifted only with lift_away (the landmark start: the estimator's sectors disagree or are absent).
+    faceless = replace(stage.scene.targets, weight=np.where(np.arange(len(NAMES)) < 5, 0.0, stage.scene.targets.weight))
+    for lift_away in (True, False):
+        settings = BodyStageSettings(start="lifter", landmark_steps=0, lift_away=lift_away, away="landmarks")
+        posed = estimated_body(None, anny_body, stage.field, stage.inputs, keypoints=faceless, steps=0,
+                               resolution=stage.preset.body_resolution, settings=settings)
+        assert ("lifted" in posed.notes[0]) == lift_away, posed.notes[0]

@@ -1,8 +1,9 @@
 """Stage 2, the body: from given parameters (refu's own or SMPL / SMPL-X), a posed mesh, or an estimate followed
 by body reference optimisation against the initial field and the mask (with MediaPipe's keypoints when the
 ``photo`` extra finds them), to a :class:`refu.pipeline.records.PosedBody`: the body posed by the body model it
-was given and voxelised into V_O once. The estimate starts from MediaPipe's 3D world landmarks when there are
-some (``refu.inputs.landmark_init``), from the checkpoint's estimator otherwise (:class:`BodyStageSettings`).
+was given and voxelised into V_O once. The estimate starts from MediaPipe's 3D world landmarks, their depth
+corrected by a learned lifter (``refu.body.pose_lifter``), when there are some (``refu.inputs.landmark_init``), from
+the checkpoint's estimator otherwise (:class:`BodyStageSettings`).
 """
 
 from __future__ import annotations
@@ -73,9 +74,19 @@ def keypoints_for(inputs: FramedInputs, *, enabled: bool) -> tuple[KeypointTarge
 class BodyStageSettings:
     """How :func:`estimated_body` starts and fits the body (defaults: measured by ``benchmarks/bench_body_init.py``)."""
 
-    start: Literal["landmarks", "estimator"] = "landmarks"
+    start: Literal["landmarks", "lifter", "estimator"] = "lifter"
     """``landmarks``: start from MediaPipe's 3D world landmarks when the keypoints carry them
-    (``refu.inputs.landmark_init``), the estimator's sectors otherwise; ``estimator``: always the estimator."""
+    (``refu.inputs.landmark_init``), the estimator's sectors otherwise; ``lifter``: the same with the 3D landmarks
+    first replaced by the learned lifter's (``refu.body.pose_lifter``, from MediaPipe's 2D and 3D landmarks; the
+    fit's ``bones`` term follows them too); ``estimator``: always the estimator. ``benchmarks/bench_body_init.py
+    --baseline`` on the 36 held-out views of ``data/demo/test`` (same cached inputs, one run): ``landmarks`` 13.79
+    cm (PA 9.22, facing within 30 degrees in 94%), ``lifter`` 11.31 cm (PA 7.85; 92%: one side view at 30.x
+    degrees); front views 14.55 -> 10.78 cm, away views 12.27 -> 12.36. The lifter learned the synthetic
+    sampler's poses, which the held-out subjects share and photographs do not: a photo may gain less."""
+    lift_away: bool = True
+    """With ``start="lifter"``: lift the landmarks of a person whose face is not turned towards the camera too
+    (False: such a person keeps MediaPipe's own 3D landmarks, as with ``start="landmarks"``; measured as above:
+    11.64 cm, PA 8.14, 92% within 30 degrees)."""
     sectors: int = 2
     """The estimator's most likely facing directions fitted when it starts the body (lowest energy wins)."""
     estimator_after_landmarks: int = 0
@@ -106,9 +117,10 @@ class BodyStageSettings:
     of the process runs on one thread meanwhile."""
 
     def __post_init__(self) -> None:
-        for name in ("start", "away"):
-            if getattr(self, name) not in ("landmarks", "estimator"):
-                raise ValueError(f"{name} must be 'landmarks' or 'estimator', got {getattr(self, name)!r}")
+        if self.start not in ("landmarks", "lifter", "estimator"):
+            raise ValueError(f"start must be 'landmarks', 'lifter' or 'estimator', got {self.start!r}")
+        if self.away not in ("landmarks", "estimator"):
+            raise ValueError(f"away must be 'landmarks' or 'estimator', got {self.away!r}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads must be None or >= 1, got {self.threads!r}")
         if not 1 <= self.sectors or self.estimator_after_landmarks < 0 or self.landmark_steps < 0:
@@ -197,12 +209,24 @@ def _pose_prior():
         raise ReconstructionError(str(error)) from error
 
 
+@lru_cache(maxsize=1)
+def _lifter():
+    """The tracked pose lifter (``refu/body/pose_lifter.npz``), loaded once; a missing file is a
+    :class:`ReconstructionError` that says how to remake it."""
+    from refu.body.pose_lifter import default_lifter
+
+    try:
+        return default_lifter()
+    except FileNotFoundError as error:
+        raise ReconstructionError(str(error)) from error
+
+
 def _starts(estimator: BodyEstimator | None, model: BodyModel, inputs: FramedInputs,
             keypoints: KeypointTargets | None, settings: BodyStageSettings) -> tuple[list[tuple[str, int, BodyParams]],
                                                                                       Any]:
     """The starts of the body fit, ``(source, estimator rank, params)`` each, and the landmarks'
     ``LandmarkPose`` (None without 3D landmarks); see :func:`estimated_body`."""
-    from refu.inputs.landmark_init import landmark_body
+    from refu.inputs.landmark_init import face_towards_camera, landmark_body
 
     guess = None
     if estimator is not None:
@@ -210,8 +234,12 @@ def _starts(estimator: BodyEstimator | None, model: BodyModel, inputs: FramedInp
         guess = estimator.predict_sectors(inputs.image.to(dev), inputs.mask.to(dev), body=model,
                                           k=max(settings.sectors, settings.estimator_after_landmarks))[0]
     landmark = None
-    if settings.start == "landmarks" and keypoints is not None and keypoints.world is not None:
-        landmark = landmark_body(model, keypoints, inputs.camera, shape=None if guess is None else guess[0].shape)
+    if settings.start != "estimator" and keypoints is not None and keypoints.world is not None:
+        lifter = _lifter() if settings.start == "lifter" else None
+        if lifter is not None and not settings.lift_away and not face_towards_camera(keypoints, inputs.camera):
+            lifter = None  # seen from behind or the side: MediaPipe's own 3D, as start="landmarks"
+        landmark = landmark_body(model, keypoints, inputs.camera, shape=None if guess is None else guess[0].shape,
+                                 lifter=lifter)
     if landmark is None:
         if guess is None:
             raise ReconstructionError("no body parameters: this checkpoint has no body estimator and MediaPipe gave "
@@ -253,7 +281,8 @@ def _said(source: str, rank: int, landmark) -> str:
     """How the winning start was found, for the body note."""
     if source == "landmarks":
         lp = landmark
-        return (f"estimated from MediaPipe's 3D landmarks (facing {lp.facing_deg:.0f} degrees"
+        lifted = " lifted by refu.body.pose_lifter" if "3D lifted" in lp.targets.source else ""
+        return (f"estimated from MediaPipe's 3D landmarks{lifted} (facing {lp.facing_deg:.0f} degrees"
                 f"{', face towards the camera' if lp.face_visible else ''}"
                 f"{', its left and right swapped back' if lp.swapped else ''})")
     which = {0: "most likely", 1: "second most likely"}.get(rank, f"{rank + 1}th most likely")

@@ -168,7 +168,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
                    help="new path: a BodyFitWeights field (repeatable), e.g. --weight silhouette=2.0")
     p.add_argument("--baseline", action="store_true",
                    help="also a 'base' path: BodyStageSettings() with the --weight changes but none of --set, "
-                        "--away, --after-landmarks, --steps-new (before/after in one run, e.g. --set start='landmarks')")
+                        "--away, --after-landmarks, --steps-new (before/after in one run, e.g. --set start='lifter')")
     p.add_argument("--estimator-path", action="store_true",
                    help="also the path without MediaPipe: the estimator's sectors with the new fit sampling "
                         "(--steps-old steps)")

@@ -42,7 +42,7 @@ MASK_RGB = (250, 210, 0)
 """RGB of MediaPipe's mask outline."""
 
 
-def reconstruct(photo: Path, ckpt: Path, resolution: int):
+def reconstruct(photo: Path, ckpt: Path, resolution: int, body_start: str = "landmarks"):
     """``(reconstructor, reconstruction, load seconds, reconstruct seconds)`` of ``photo`` with the default options
     at grid ``resolution``."""
     from refu.pipeline import Reconstructor, ReconstructOptions
@@ -50,7 +50,8 @@ def reconstruct(photo: Path, ckpt: Path, resolution: int):
     t0 = time.perf_counter()
     reconstructor = Reconstructor.from_checkpoint(ckpt)
     t1 = time.perf_counter()
-    rec = reconstructor.reconstruct(str(photo), options=ReconstructOptions(resolution=resolution))
+    options = ReconstructOptions(resolution=resolution, body_start=body_start)
+    rec = reconstructor.reconstruct(str(photo), options=options)
     return reconstructor, rec, t1 - t0, time.perf_counter() - t1
 
 
@@ -186,6 +187,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--resolution", type=int, default=256, help="occupancy grid of the reconstruction (default 256)")
     p.add_argument("--size", type=int, default=384, help="panel height in pixels (default 384)")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "photo_demo.jpg")
+    p.add_argument("--body-start", choices=("landmarks", "lifter", "estimator"), default="landmarks",
+                   help="where the estimated body starts (docs/photo_demo_lifter.jpg: --body-start lifter)")
     args = p.parse_args(argv)
 
     import cv2
@@ -197,7 +200,7 @@ def main(argv: list[str] | None = None) -> None:
     photo_bgr = cv2.imread(str(args.photo), cv2.IMREAD_COLOR)
     if photo_bgr is None:
         raise SystemExit(f"could not read {args.photo} (make it with scripts/fetch_sample_photo.py)")
-    reconstructor, rec, load_s, total_s = reconstruct(args.photo, args.ckpt, args.resolution)
+    reconstructor, rec, load_s, total_s = reconstruct(args.photo, args.ckpt, args.resolution, args.body_start)
     report(rec, load_s, total_s)
     picture = figure(cv2.cvtColor(photo_bgr, cv2.COLOR_BGR2RGB), reconstructor, rec, args.size)
     args.out.parent.mkdir(parents=True, exist_ok=True)

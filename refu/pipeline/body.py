@@ -1,9 +1,9 @@
 """Stage 2, the body: from given parameters (refu's own or SMPL / SMPL-X), a posed mesh, or an estimate followed
 by body reference optimisation against the initial field and the mask (with MediaPipe's keypoints when the
 ``photo`` extra finds them), to a :class:`refu.pipeline.records.PosedBody`: the body posed by the body model it
-was given and voxelised into V_O once. The estimate starts from MediaPipe's 3D world landmarks, their depth
-corrected by a learned lifter (``refu.body.pose_lifter``), when there are some (``refu.inputs.landmark_init``), from
-the checkpoint's estimator otherwise (:class:`BodyStageSettings`).
+was given and voxelised into V_O once. The estimate starts from MediaPipe's 3D world landmarks when there are
+some (``refu.inputs.landmark_init``; opt-in: their depth corrected by a learned lifter, ``refu.body.pose_lifter``),
+from the checkpoint's estimator otherwise (:class:`BodyStageSettings`).
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ def keypoints_for(inputs: FramedInputs, *, enabled: bool) -> tuple[KeypointTarge
 class BodyStageSettings:
     """How :func:`estimated_body` starts and fits the body (defaults: measured by ``benchmarks/bench_body_init.py``)."""
 
-    start: Literal["landmarks", "lifter", "estimator"] = "lifter"
+    start: Literal["landmarks", "lifter", "estimator"] = "landmarks"
     """``landmarks``: start from MediaPipe's 3D world landmarks when the keypoints carry them
     (``refu.inputs.landmark_init``), the estimator's sectors otherwise; ``lifter``: the same with the 3D landmarks
     first replaced by the learned lifter's (``refu.body.pose_lifter``, from MediaPipe's 2D and 3D landmarks; the
@@ -82,7 +82,10 @@ class BodyStageSettings:
     --baseline`` on the 36 held-out views of ``data/demo/test`` (same cached inputs, one run): ``landmarks`` 13.79
     cm (PA 9.22, facing within 30 degrees in 94%), ``lifter`` 11.31 cm (PA 7.85; 92%: one side view at 30.x
     degrees); front views 14.55 -> 10.78 cm, away views 12.27 -> 12.36. The lifter learned the synthetic
-    sampler's poses, which the held-out subjects share and photographs do not: a photo may gain less."""
+    sampler's poses, which the held-out subjects share and photographs do not. On the README's real photograph
+    (``scripts/make_photo_figure.py``) the lifted start folded both outstretched arms against the torso and the
+    fused mesh lost them, where ``landmarks`` fits them: so ``landmarks`` stays the default and ``lifter`` is
+    opt-in until it is trained on more than the sampler's poses."""
     lift_away: bool = True
     """With ``start="lifter"``: lift the landmarks of a person whose face is not turned towards the camera too
     (False: such a person keeps MediaPipe's own 3D landmarks, as with ``start="landmarks"``; measured as above:

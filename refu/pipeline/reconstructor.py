@@ -66,6 +66,10 @@ class ReconstructOptions:
     """``auto``: when the body is estimated and the ``photo`` extra is installed, MediaPipe's keypoints (from
     the segmentation's detection, else a detection run for them) join body reference optimisation;
     ``off``: never."""
+    body_start: Literal["landmarks", "lifter", "estimator"] = "landmarks"
+    """Where an estimated body starts (``refu.pipeline.body.BodyStageSettings.start``): MediaPipe's 3D
+    landmarks, the same with their depth from the learned lifter (opt-in: better on held-out synthetic views,
+    worse on the README's photograph), or the checkpoint's estimator."""
     smpl_dir: str | Path | None = None
     """Folder of the licensed SMPL / SMPL-X model files for SMPL bodies (None: ``$REFU_SMPL_DIR``, else
     ``~/.cache/refu/smpl``; see ``refu.body.smpl_backend``)."""
@@ -88,6 +92,8 @@ class ReconstructOptions:
     def __post_init__(self) -> None:
         if self.views not in (None, 2, 4) or isinstance(self.views, bool):
             raise ValueError(f"views must be None, 2 or 4, got {self.views!r}")
+        if self.body_start not in ("landmarks", "lifter", "estimator"):
+            raise ValueError(f"body_start must be 'landmarks', 'lifter' or 'estimator', got {self.body_start!r}")
         if self.segmentation not in ("auto", "mediapipe", "colour"):
             raise ValueError(f"segmentation must be 'auto', 'mediapipe' or 'colour', got {self.segmentation!r}")
         if self.keypoints not in ("auto", "off"):
@@ -286,7 +292,8 @@ class Reconstructor:
                                       "has no body estimator (train one with refu-train body) and MediaPipe gave no "
                                       "3D landmarks to start a body from")
         posed = estimated_body(self.estimator, self.body_model(), self.initial, inputs, steps=options.body_fit_steps,
-                               resolution=resolution, keypoints=keypoints)
+                               resolution=resolution, keypoints=keypoints,
+                               settings=BodyStageSettings(start=options.body_start))
         return replace(posed, notes=said + posed.notes)
 
     def _refit(self, params: BodyParams, inputs: FramedInputs, options: ReconstructOptions) -> PosedBody:

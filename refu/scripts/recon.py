@@ -76,6 +76,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "or auto (MediaPipe checks there is a person, refusing the image otherwise, and makes the mask "
                    "unless the background is a clean backdrop; the colour model, unchecked, without the extra)")
     p.add_argument("--no-keypoints", action="store_true", help="do not use MediaPipe's keypoints in the body fit")
+    p.add_argument("--body-start", choices=("landmarks", "lifter", "estimator"), default="landmarks",
+                   help="where an estimated body starts: MediaPipe's 3D landmarks (default), the same with their "
+                   "depth from the learned lifter (better on synthetic views, worse on a real photo so far), or "
+                   "the checkpoint's estimator")
     p.add_argument("--obj", action="store_true", help="also write OBJ meshes")
     p.add_argument("--exact", action="store_true", help="the reference paths: the back view rendered along whole "
                    "rays and mesh colours queried at every vertex (slower; default: guided by the grids)")
@@ -186,7 +190,7 @@ def _reconstruct(args: argparse.Namespace, ckpt: Path):
         reconstructor = Reconstructor.from_checkpoint(ckpt, device=args.device)
         options = ReconstructOptions(resolution=args.resolution, threshold=args.threshold,
                                      segmentation=args.segmentation,
-                                     keypoints="off" if args.no_keypoints else "auto",
+                                     keypoints="off" if args.no_keypoints else "auto", body_start=args.body_start,
                                      smpl_dir=args.smpl_dir, smpl_gender=args.smpl_gender,
                                      back_view="exact" if args.exact else "guided",
                                      mesh_colours="query" if args.exact else "grid", views=args.views)

@@ -198,3 +198,27 @@ def test_mediapipe_landmarks_start_a_body_without_an_estimator_or_fit_steps(chec
     with pytest.raises(ReconstructionError, match="no 3D landmarks"):
         rec.pose(None, module.frame_inputs(s.image, s.mask, camera=rec.camera.with_resolution(rec.preset.image_size),
                                            background=(1.0, 1.0, 1.0)), ReconstructOptions(keypoints="off"))
+
+
+def test_the_body_start_option_reaches_the_body_stage(checkpoints, monkeypatch):
+    import refu.pipeline.reconstructor as reconstructor
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def spy(*args, settings, **kw):
+        seen.append(settings.start)
+        raise Stop
+
+    monkeypatch.setattr(reconstructor, "estimated_body", spy)
+    rec = Reconstructor.from_checkpoint(checkpoints["full"])
+    s = checkpoints["sample"]
+    for start in ("landmarks", "lifter"):
+        with pytest.raises(Stop):
+            rec.reconstruct(s.image, s.mask, None, options=ReconstructOptions(resolution=32, body_start=start))
+    assert seen == ["landmarks", "lifter"]
+    assert ReconstructOptions().body_start == "landmarks"
+    with pytest.raises(ValueError, match="body_start"):
+        ReconstructOptions(body_start="guess")

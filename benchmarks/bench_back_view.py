@@ -164,9 +164,9 @@ def report(rows: list[ViewScores], split: str) -> None:
     mean = {k: (float(np.mean([r.scores[k][0] for r in rows])), float(np.mean([r.scores[k][1] for r in rows])))
             for k in ("coarse", "refined")}
     (cl1, cpsnr), (rl1, rpsnr) = mean["coarse"], mean["refined"]
+    change = f"{abs(100 * (1 - rl1 / cl1)):.1f}% {'lower' if rl1 <= cl1 else 'higher'}"
     print(f"fidelity, mean over {n} views of split {split!r}: coarse L1 {cl1:.4f} PSNR {cpsnr:.2f} dB; refined L1 "
-          f"{rl1:.4f} PSNR {rpsnr:.2f} dB; refined/coarse L1 {rl1 / cl1:.3f} ({100 * (1 - rl1 / cl1):+.1f}% lower), "
-          f"PSNR {rpsnr - cpsnr:+.2f} dB")
+          f"{rl1:.4f} PSNR {rpsnr:.2f} dB; refined/coarse L1 {rl1 / cl1:.3f} ({change}), PSNR {rpsnr - cpsnr:+.2f} dB")
     spread = np.array([r.spread for r in rows])
     leaks = {k: np.array([r.leak[k] for r in rows]) for k in KINDS}
     print(f"front leak (L1 to the true back - L1 to the mirrored source, mean over {n} views; + = closer to the "

@@ -40,10 +40,17 @@ def four(trained_test_checkpoints, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def reconstructed(four):
-    """The 4-view checkpoint's Reconstructor and its reconstruction of the fixture's sample."""
-    rec = Reconstructor.from_checkpoint(four["four"])
-    s = four["sample"]
-    return rec, rec.reconstruct(s.image, s.mask, four["body"], options=OPTIONS)
+    """The 4-view checkpoint's Reconstructor and its reconstruction of the fixture's sample, on one torch thread
+    as the tests that recompute its stages run (a module fixture is made before the per-test one_torch_thread, and
+    another thread count rounds differently)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        rec = Reconstructor.from_checkpoint(four["four"])
+        s = four["sample"]
+        return rec, rec.reconstruct(s.image, s.mask, four["body"], options=OPTIONS)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_a_4_view_checkpoint_refines_and_fuses_every_target_view(reconstructed):

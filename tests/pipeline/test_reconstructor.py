@@ -185,8 +185,9 @@ def test_mediapipe_landmarks_start_a_body_without_an_estimator_or_fit_steps(chec
         asked.append(enabled)
         return (landmarks if asked[-1] else None), ()
 
-    def fake_estimated(estimator, model, initial, inputs, *, steps, resolution, keypoints):
+    def fake_estimated(estimator, model, initial, inputs, *, steps, resolution, keypoints, settings):
         used.append((estimator, steps, keypoints))
+        assert settings.start == "landmarks"  # ReconstructOptions' default start
         return posed_body(model.pose(checkpoints["body"]), resolution, params=checkpoints["body"])
 
     monkeypatch.setattr(module, "keypoints_for", fake_keypoints)

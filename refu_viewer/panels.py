@@ -254,9 +254,8 @@ def show_reconstruction(p: Panels, rec: Any, *, histogram: np.ndarray | None, ha
     if rec.refined is not None:
         strip[2] = image_hwc(rec.refined.image)
     p.back_views.image = back_view_strip(strip)
-    side_views = tuple(getattr(rec, "side_views", ()))
-    p.target_views.visible = bool(side_views) and back is not None
-    if side_views and back is not None:
+    p.target_views.visible = bool(rec.side_views) and back is not None
+    if p.target_views.visible:
         p.target_views.image = target_view_grid(rec.target_views)
     if back is not None:
         from refu_viewer.compare import back_split_image

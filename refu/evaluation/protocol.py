@@ -110,7 +110,7 @@ def evaluate_view(rec, sample, gt_vertices: np.ndarray, gt_faces: np.ndarray, co
     if rec.refined is not None:
         views = [(rec.inputs.image, rec.inputs.camera), (rec.refined.image, back_cam)]
         # The 4-view variant's refined side views colour what they see too (the 2-view default has none).
-        views += [(v.refined.image, v.camera) for v in getattr(rec, "side_views", ()) if v.refined is not None]
+        views += [(v.refined.image, v.camera) for v in rec.side_views if v.refined is not None]
         colours["refined"] = colours_from_views(gt_vertices, gt_faces, views, initial_c, method="raycast").colors
     if rec.fusion_field is not None:
         colours["fused"] = field_colours(rec.fusion_field, gt_vertices)

@@ -4,7 +4,6 @@ chunks so reconstructions take seconds, and one framed sample with a posed body 
 
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -12,26 +11,14 @@ import torch
 import trimesh
 
 from refu.body.model import BodyMesh
-from refu.checkpoint import StageState, save_checkpoint
 from refu.configs import preset
-from refu.fields import ImplicitField
-from refu.refine.generator import RefineGenerator
 from refu_viewer.samples import Sample
+from viewer_checkpoints import untrained_checkpoint
 
 
 @pytest.fixture(scope="session")
 def viewer_checkpoint(tmp_path_factory):
-    torch.manual_seed(0)
-    p = preset("test")
-    p = dataclasses.replace(p, field=dataclasses.replace(p.field, chunk=1 << 16),
-                            renderer=dataclasses.replace(p.renderer, chunk_rays=4096))
-    stages = {}
-    for stage in ("initial", "fusion"):
-        net = ImplicitField(p.field_config(stage))
-        stages[stage] = StageState.from_module(net, config=net.config, info={"steps": 0})
-    stages["refine"] = StageState.from_module(RefineGenerator(p.refine), config=p.refine, info={"steps": 0})
-    meta = {"preset": p.name, "preset_config": dataclasses.asdict(p), "provenance": {"data": "untrained"}}
-    return save_checkpoint(tmp_path_factory.mktemp("viewer") / "viewer.safetensors", stages=stages, meta=meta)
+    return untrained_checkpoint(tmp_path_factory.mktemp("viewer") / "viewer.safetensors", preset("test"))
 
 
 def make_sample(size: int = 64, name: str = "blob") -> Sample:

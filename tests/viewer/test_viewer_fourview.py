@@ -3,22 +3,18 @@ back and left views, the 2-view default hides that picture, and the live gamma m
 
 from __future__ import annotations
 
-import dataclasses
 import socket
 
 import numpy as np
 import pytest
-import torch
 
-from refu.checkpoint import StageState, save_checkpoint
 from refu.configs import preset
-from refu.fields import ImplicitField
 from refu.pipeline import Reconstructor
-from refu.refine.generator import RefineGenerator
 from refu.training.target_views import preset_with_views
 from refu_viewer.app import ViewerApp, ViewerConfig
 from refu_viewer.frames import colour
 from refu_viewer.panels import TARGET_ORDER, target_view_grid
+from viewer_checkpoints import untrained_checkpoint
 
 
 def free_port() -> int:
@@ -30,17 +26,8 @@ def free_port() -> int:
 @pytest.fixture(scope="module")
 def four_checkpoint(tmp_path_factory):
     """An untrained test-preset checkpoint whose fusion field takes the back, left and right views."""
-    torch.manual_seed(0)
-    p = preset_with_views(preset("test"), 4)
-    p = dataclasses.replace(p, field=dataclasses.replace(p.field, chunk=1 << 16),
-                            renderer=dataclasses.replace(p.renderer, chunk_rays=4096))
-    stages = {}
-    for stage in ("initial", "fusion"):
-        net = ImplicitField(p.field_config(stage))
-        stages[stage] = StageState.from_module(net, config=net.config, info={"steps": 0})
-    stages["refine"] = StageState.from_module(RefineGenerator(p.refine), config=p.refine, info={"steps": 0})
-    meta = {"preset": p.name, "preset_config": dataclasses.asdict(p), "provenance": {"data": "untrained"}}
-    return save_checkpoint(tmp_path_factory.mktemp("four") / "four.safetensors", stages=stages, meta=meta)
+    return untrained_checkpoint(tmp_path_factory.mktemp("four") / "four.safetensors",
+                                preset_with_views(preset("test"), 4))
 
 
 @pytest.fixture(scope="module")

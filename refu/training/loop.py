@@ -47,20 +47,21 @@ class Intervals:
 def run_training(trainer: Trainer, *, out: Path, resume: bool, progress: bool, desc: str,
                  log_fields: Sequence[str], postfix: Sequence[str], every: Intervals,
                  metrics: Callable[[dict[str, float]], dict[str, float]] | None = None) -> Path:
-    """Step ``trainer`` to its ``total_steps``; ``log_fields`` are the CSV columns (``step``, ``seconds``,
-    then loss terms), ``postfix`` the terms shown on the bar, ``every`` the log, preview and checkpoint
+    """Step ``trainer`` to its ``total_steps``; ``log_fields`` are the CSV columns (``step``, ``seconds``: wall
+    seconds of training, summed over a resumed run's sessions, then loss terms), ``postfix`` the terms shown on the bar, ``every`` the log, preview and checkpoint
     intervals; ``metrics`` turns the last step's terms into the metrics a checkpoint records (default:
     those terms, rounded). Returns the checkpoint path."""
     from tqdm import tqdm
 
     log_path = out / "log.csv"
+    earlier = 0.0  # training seconds of the run's earlier sessions (a resumed log's last row)
     if trainer.rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         remove_orphan_temporaries(out, out / "cache")
-        start_log(log_path, log_fields, resume=resume, step=trainer.step_index)
+        earlier = start_log(log_path, log_fields, resume=resume, step=trainer.step_index)
     bar = tqdm(total=trainer.total_steps, initial=trainer.step_index, desc=desc, unit="step",
                disable=not progress or trainer.rank != 0)
-    start = time.perf_counter()
+    start = time.perf_counter() - earlier
     terms: dict[str, float] = {}
     while trainer.step_index < trainer.total_steps:
         terms = trainer.step()

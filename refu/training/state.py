@@ -232,9 +232,12 @@ def require_finite_weights(modules: Mapping[str, nn.Module], step: int) -> None:
 
 
 # ---------------------------------------------------------------------------------------- log
-def start_log(path: Path, fields: Sequence[str], *, resume: bool, step: int) -> None:
+def start_log(path: Path, fields: Sequence[str], *, resume: bool, step: int) -> float:
     """Make ``log.csv``: a new file holding the header, or (``resume``) the existing one cut back to the
-    rows of steps up to ``step``, the step the run resumes from (atomically rewritten)."""
+    rows of steps up to ``step``, the step the run resumes from (atomically rewritten). Returns the training
+    seconds the last kept row records (its ``seconds`` column; 0.0 for a new log or one without such a row),
+    from which a resumed run goes on counting, so the column adds up the sessions of a run split into pieces
+    (the time between that row and the checkpoint resumed from is not counted)."""
     rows: list[list[str]] = []
     if resume and path.is_file():
         with open(path, newline="") as f:
@@ -247,6 +250,16 @@ def start_log(path: Path, fields: Sequence[str], *, resume: bool, step: int) -> 
     text = io.StringIO()
     csv.writer(text).writerows(rows)
     atomic_write(path, lambda tmp: tmp.write_text(text.getvalue()))
+    return _seconds_of(rows[-1], rows[0]) if len(rows) > 1 else 0.0
+
+
+def _seconds_of(row: list[str], header: list[str]) -> float:
+    """The finite, non-negative ``seconds`` value of a log row, else 0.0."""
+    try:
+        value = float(row[header.index("seconds")])
+    except (ValueError, IndexError):
+        return 0.0
+    return value if math.isfinite(value) and value >= 0 else 0.0
 
 
 def _step_of(row: list[str]) -> int | None:

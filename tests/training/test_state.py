@@ -85,10 +85,25 @@ def test_log_is_cut_back_to_the_resumed_step(data, two_steps, tmp_path):
 def test_start_log_keeps_the_header_and_rows_up_to_the_step(tmp_path):
     path = tmp_path / "log.csv"
     path.write_text("step,seconds,total\n1,0.1,1\n2,0.2,1\n3,0.3,1\n")
-    start_log(path, ("step", "seconds", "total"), resume=True, step=2)
+    assert start_log(path, ("step", "seconds", "total"), resume=True, step=2) == 0.2  # where the clock goes on
     assert path.read_text().splitlines() == ["step,seconds,total", "1,0.1,1", "2,0.2,1"]
-    start_log(path, ("step", "seconds", "total"), resume=False, step=0)
+    assert start_log(path, ("step", "seconds", "total"), resume=False, step=0) == 0.0
     assert path.read_text().splitlines() == ["step,seconds,total"]
+    path.write_text("step,seconds,total\n1,nan,1\n")
+    assert start_log(path, ("step", "seconds", "total"), resume=True, step=1) == 0.0
+
+
+def test_a_resumed_run_goes_on_counting_its_training_seconds(data, two_steps, tmp_path):
+    out = _copy(two_steps, tmp_path)
+    with open(out / "log.csv") as f:
+        rows = list(csv.reader(f))
+    rows[-1][1] = "1000.00"  # the earlier session trained for 1000 s (far more than these steps take)
+    with open(out / "log.csv", "w", newline="") as f:
+        csv.writer(f).writerows(rows)
+    train_field(_run(data, out, steps=4), resume=True, progress=False)
+    with open(out / "log.csv") as f:
+        seconds = [float(r[1]) for r in list(csv.reader(f))[1:]]
+    assert seconds[1] == 1000.0 and 1000.0 < seconds[2] < seconds[3] < 1000.0 + 600  # not counted from 0 again
 
 
 @pytest.mark.parametrize("change,expect", [

@@ -44,11 +44,11 @@ from refu.serialization import (
 )
 
 __all__ = [
-    "CHECKPOINT_FORMAT", "FORMAT_VERSION", "MAX_UNSTORED_VALUES", "METADATA_KEY", "PIPELINE_STAGES",
-    "TRAINING_STATE_FORMAT", "Checkpoint", "CheckpointError", "LoadReport", "StageState", "TrainingState",
-    "atomic_write", "build_checked", "capture_rng", "config_from_dict", "config_to_dict", "flatten_state",
-    "git_revision", "load_checkpoint", "load_into", "load_training_state", "merge_checkpoints", "provenance",
-    "restore_rng", "save_checkpoint", "save_training_state", "training_state_path", "unflatten_state",
+    "CHECKPOINT_FORMAT", "FORMAT_VERSION", "INPUT_STAGES", "KNOWN_STAGES", "MAX_UNSTORED_VALUES", "METADATA_KEY",
+    "PIPELINE_STAGES", "TRAINING_STATE_FORMAT", "Checkpoint", "CheckpointError", "LoadReport", "StageState",
+    "TrainingState", "atomic_write", "build_checked", "capture_rng", "config_from_dict", "config_to_dict",
+    "flatten_state", "git_revision", "load_checkpoint", "load_into", "load_training_state", "merge_checkpoints",
+    "provenance", "restore_rng", "save_checkpoint", "save_training_state", "training_state_path", "unflatten_state",
 ]
 
 CHECKPOINT_FORMAT = "refu.checkpoint"
@@ -56,6 +56,10 @@ TRAINING_STATE_FORMAT = "refu.training_state"
 FORMAT_VERSION = 1
 METADATA_KEY = "refu"
 PIPELINE_STAGES = ("initial", "refine", "fusion")
+INPUT_STAGES = ("body",)
+"""Stages of the input estimators a checkpoint may carry (``refu.inputs.body_estimator.STAGE_NAME``)."""
+KNOWN_STAGES = (*PIPELINE_STAGES, *INPUT_STAGES)
+"""Every stage name refu writes: what ``refu-ckpt merge --take`` accepts."""
 _STAGE_NAME = re.compile(r"[a-z][a-z0-9_]*")
 M = TypeVar("M", bound=nn.Module)
 
@@ -192,11 +196,14 @@ class Checkpoint:
         return [s for s in required if s not in self.stages]
 
     def describe(self, required: Iterable[str] = PIPELINE_STAGES) -> str:
-        """Human summary for CLIs and the viewer: preset, each stage (steps, size, metrics, or missing),
-        training data, metrics, creation time and git revision."""
+        """Human summary for CLIs and the viewer: preset, each stage (steps, size, metrics, or missing, and
+        for a merged file the input it came from), training data, metrics, creation time and git revision."""
         required = list(required)
+        prov = self.meta.get("provenance") or {}
+        sources = prov.get("stage_sources") if isinstance(prov.get("stage_sources"), Mapping) else {}
         lines = [f"refu checkpoint {self.path} ({self.format}), preset {self.meta.get('preset', 'unknown')}"]
         for name in [*required, *(s for s in self.available if s not in required)]:
+            origin = f"; from {sources[name]}" if name in sources and name in self.available else ""
             if name in self.stages:
                 stage = self.stages[name]
                 steps = stage.info.get("steps")
@@ -204,10 +211,13 @@ class Checkpoint:
                          f"{stage.num_values:,} values"]
                 if stage.info.get("metrics"):
                     parts.append(_format_metrics(stage.info["metrics"]))
-                lines.append(f"  {name}: " + ", ".join(parts))
+                lines.append(f"  {name}: " + ", ".join(parts) + origin)
             else:
-                lines.append(f"  {name}: " + ("in the file, not loaded" if name in self.available else "missing"))
-        prov = self.meta.get("provenance") or {}
+                lines.append(f"  {name}: " + ("in the file, not loaded" if name in self.available else "missing")
+                             + origin)
+        if not sources and isinstance(prov.get("merged_from"), Mapping):  # merged before stage_sources existed
+            lines.append("  merged from (later files' stages win): " + "; ".join(
+                f"{path} ({', '.join(map(str, held))})" for path, held in prov["merged_from"].items()))
         if "data" in prov:
             lines.append(f"  data: {prov['data'] if isinstance(prov['data'], str) else json.dumps(prov['data'])}")
         if prov.get("metrics"):
@@ -286,29 +296,60 @@ def load_checkpoint(path: str | os.PathLike, *, stages: Iterable[str] | None = N
     return Checkpoint(path=path, meta=meta, stages=loaded, available=tuple(declared), format=document["format"])
 
 
-def merge_checkpoints(paths: Iterable[str | os.PathLike], out: str | os.PathLike) -> Path:
+def merge_checkpoints(paths: Iterable[str | os.PathLike], out: str | os.PathLike, *,
+                      take: Iterable[tuple[str, str | os.PathLike]] | Mapping[str, str | os.PathLike] = ()
+                      ) -> Path:
     """Write one checkpoint holding the stages of all ``paths`` (a later file's stage replaces an earlier
-    one's) with the last file's meta plus ``provenance.merged_from``; every file must be of the same preset.
-    ``out`` must not be one of the inputs (the inputs are never modified)."""
+    one's), then each ``take`` stage (``(stage, file)`` pairs or a stage -> file mapping; a stage of
+    :data:`KNOWN_STAGES`, at most once each) from its file whatever the order. The meta is the last of
+    ``paths``' (the last ``take`` file's when ``paths`` is empty), except that taking ``fusion`` takes its
+    file's meta: the preset configuration records the fusion field's views (2 or 4). ``provenance`` gains
+    ``merged_from`` (each input -> the stages it holds) and ``stage_sources`` (each stage -> the input it came
+    from). Every file must be of the same preset; ``out`` must not be one of the inputs (never modified)."""
     paths = [Path(p) for p in paths]
+    take = _take_pairs(take)
     out = Path(out)
-    if not paths:
-        raise ValueError("merge needs at least one checkpoint")
-    if any(out.resolve() == p.resolve() for p in paths if p.exists()):
+    if not paths and not take:
+        raise ValueError("merge needs at least one checkpoint (an input or a --take)")
+    if any(out.resolve() == p.resolve() for p in [*paths, *take.values()] if p.exists()):
         raise ValueError(f"the merged checkpoint {out} must not be one of its inputs")
     loaded = [load_checkpoint(p) for p in paths]
-    presets = {c.meta.get("preset") for c in loaded}
+    taken = {stage: load_checkpoint(p, stages=(stage,)) for stage, p in take.items()}
+    for stage, c in taken.items():
+        if stage not in c.available:
+            raise CheckpointError(f"--take {stage}={c.path}: the file has no {stage} stage (it has: "
+                                  f"{', '.join(c.available) or 'nothing'})")
+    everything = [*loaded, *taken.values()]
+    presets = {c.meta.get("preset") for c in everything}
     if len(presets) != 1:
-        raise CheckpointError(f"the checkpoints are of different presets ({', '.join(map(str, sorted(presets, key=str)))})"
-                              f"; merge checkpoints of one preset")
+        found = ", ".join(f"{c.path}: {c.meta.get('preset')}" for c in everything)
+        raise CheckpointError(f"the checkpoints are of different presets ({found}); merge checkpoints of one preset")
     stages: dict[str, StageState] = {}
-    for c in loaded:
+    sources: dict[str, str] = {}
+    for c in everything:
         stages.update(c.stages)
-    meta = json.loads(json.dumps(loaded[-1].meta))
+        sources.update({s: str(c.path) for s in c.stages})
+    meta_from = taken.get("fusion") or (loaded or everything)[-1]
+    meta = json.loads(json.dumps(meta_from.meta))
     prov = meta.setdefault("provenance", {})
-    prov["merged_from"] = {str(c.path): sorted(c.stages) for c in loaded}
+    prov["merged_from"] = {str(c.path): sorted(c.available) for c in everything}
+    prov["stage_sources"] = {s: sources[s] for s in stages}
     prov.pop("created", None)
     return save_checkpoint(out, stages=stages, meta=meta)
+
+
+def _take_pairs(take: Iterable[tuple[str, str | os.PathLike]] | Mapping[str, str | os.PathLike]
+                ) -> dict[str, Path]:
+    """``merge_checkpoints``' ``take`` as stage -> file, each stage known and taken once."""
+    pairs = list(take.items()) if isinstance(take, Mapping) else list(take)
+    chosen: dict[str, Path] = {}
+    for stage, path in pairs:
+        if stage not in KNOWN_STAGES:
+            raise ValueError(f"--take {stage}={path}: unknown stage {stage!r}; choose from {', '.join(KNOWN_STAGES)}")
+        if stage in chosen:
+            raise ValueError(f"--take {stage}: the stage is taken twice ({chosen[stage]} and {path}); take it once")
+        chosen[stage] = Path(path)
+    return chosen
 
 
 @dataclass(frozen=True)

@@ -403,6 +403,67 @@ def test_merge_combines_stages_later_wins_and_refuses_mixed_presets(tmp_path, ca
     assert main(["info", str(merged)]) == 0 and "fusion" in capsys.readouterr().out
 
 
+
+def test_merge_take_picks_each_stage_from_its_file_whatever_the_order(tmp_path, capsys):
+    from refu.scripts.ckpt import main
+
+    def save(name, stages, preset="test", views=2):
+        """A checkpoint of tiny stages whose weights say which file they are from (all equal to ``fill``)."""
+        fill = float(len(list(tmp_path.iterdir())) + 1)
+        path = tmp_path / name
+        modules = {s: nn.Linear(2, 2) for s in stages}
+        for m in modules.values():
+            nn.init.constant_(m.weight, fill)
+        save_checkpoint(path, stages={s: StageState.from_module(m) for s, m in modules.items()},
+                        meta={"preset": preset, "preset_config": {"views": views}})
+        return path, fill
+
+    demo, d = save("demo.safetensors", ["initial", "refine", "fusion", "body"])
+    sides, r = save("sides.safetensors", ["initial", "refine", "fusion", "body"])  # carries demo's other stages
+    four, f = save("four.safetensors", ["initial", "refine", "fusion", "body"], views=4)
+    out = tmp_path / "out.safetensors"
+    # demo last among the inputs: without --take its refine and fusion would win
+    assert main(["merge", "--out", str(out), "--take", f"fusion={four}", "--take", f"refine={sides}", str(sides),
+                 str(four), str(demo)]) == 0
+    info = capsys.readouterr().out
+    got = load_checkpoint(out)
+    weight = {s: float(got.stages[s].state_dict["weight"][0, 0]) for s in got.stages}
+    assert weight == {"initial": d, "refine": r, "fusion": f, "body": d}
+    assert got.meta["preset_config"] == {"views": 4}  # --take fusion takes its file's preset configuration
+    assert got.meta["provenance"]["stage_sources"] == {"initial": str(demo), "refine": str(sides),
+                                                       "fusion": str(four), "body": str(demo)}
+    assert f"refine: steps unknown, 6 values; from {sides}" in info
+    assert f"fusion: steps unknown, 6 values; from {four}" in info
+    assert main(["info", str(out)]) == 0 and f"initial: steps unknown, 6 values; from {demo}" in capsys.readouterr().out
+
+    # positional inputs are optional when --take gives every stage; the meta is then the last --take's
+    only = tmp_path / "only.safetensors"
+    assert main(["merge", "--out", str(only), "--take", f"refine={sides}", "--take", f"initial={demo}"]) == 0
+    capsys.readouterr()
+    got = load_checkpoint(only)
+    assert sorted(got.stages) == ["initial", "refine"] and got.meta["preset_config"] == {"views": 2}
+    assert float(got.stages["refine"].state_dict["weight"][0, 0]) == r
+
+    lacking, _ = save("lacking.safetensors", ["initial"])
+    other, _ = save("other.safetensors", ["fusion"], preset="demo")
+    for argv, words in [
+        (["--take", f"colour={sides}", str(demo)], "unknown stage 'colour'"),
+        (["--take", f"fusion={lacking}", str(demo)], "has no fusion stage (it has: initial)"),
+        (["--take", f"refine={sides}", "--take", f"refine={four}", str(demo)], "taken twice"),
+        (["--take", f"fusion={other}", str(demo)], "different presets"),
+        (["--take", f"{sides}", str(demo)], "expected STAGE=FILE"),
+        ([], "needs input checkpoints"),
+    ]:
+        assert main(["merge", "--out", str(tmp_path / "bad.safetensors"), *argv]) == 2, argv
+        err = capsys.readouterr().err
+        assert words in err and err.count("\n") == 1, (argv, err)
+    assert not (tmp_path / "bad.safetensors").exists()
+    assert main(["merge", "--out", str(only), "--take", f"refine={sides}"]) == 2
+    assert "exists; pass --overwrite" in capsys.readouterr().err
+    assert main(["merge", "--out", str(only), "--overwrite", "--take", f"fusion={four}"]) == 0
+    assert sorted(load_checkpoint(only).stages) == ["fusion"]
+
+
 # ------------------------------------------------------- building modules from a checkpoint (issue 21)
 def _field_stage(**changes):
     from refu.fields import FieldConfig, ImplicitField

@@ -1,9 +1,16 @@
 """``refu-ckpt``: look into checkpoints and assemble one from the stages of several.
 
-``refu-ckpt info CKPT`` prints the preset, each stage (steps, size, metrics, or missing), the training data
-and the provenance. ``refu-ckpt merge --out OUT A B ...`` writes one checkpoint with the stages of A, B, ...
-(a later file's stage replaces an earlier one's), e.g. an initial + refine run and a fusion run trained
-side by side; the inputs are never modified and OUT is never overwritten without ``--overwrite``."""
+``refu-ckpt info CKPT`` prints the preset, each stage (steps, size, metrics, or missing, and for a merged file
+the input it came from), the training data and the provenance. ``refu-ckpt merge --out OUT A B ...`` writes
+one checkpoint with the stages of A, B, ... (a later file's stage replaces an earlier one's), e.g. an initial +
+refine run and a fusion run trained side by side. Since every training run's checkpoint carries every stage
+of its ``--from``, ``--take STAGE=FILE`` (repeatable) takes that stage from that file whatever the order, e.g.
+``refu-ckpt merge --out four.safetensors --take refine=sides.safetensors --take fusion=fusion4.safetensors
+demo.safetensors``; the inputs A, B, ... may be left out when every stage comes from ``--take``. The meta
+(preset configuration, camera, provenance) is the last input's, or the ``--take fusion`` file's where there
+is one (:func:`refu.checkpoint.merge_checkpoints`). The inputs are never modified and OUT is never
+overwritten without ``--overwrite``; every error (an unknown stage, a file without the stage taken, a stage
+taken twice, different presets) is one line and exit status 2."""
 
 from __future__ import annotations
 
@@ -18,10 +25,26 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("info", help="describe a checkpoint")
     q.add_argument("ckpt", type=Path)
     q = sub.add_parser("merge", help="one checkpoint from the stages of several")
-    q.add_argument("inputs", type=Path, nargs="+", help="checkpoints, earlier first (later stages win)")
+    q.add_argument("inputs", type=Path, nargs="*",
+                   help="checkpoints, earlier first (later stages win); optional when --take gives every stage")
     q.add_argument("--out", type=Path, required=True)
+    q.add_argument("--take", action="append", default=[], metavar="STAGE=FILE",
+                   help="take STAGE (initial, refine, fusion, body) from FILE whatever the order; repeatable, "
+                        "once per stage; --take fusion also takes FILE's preset configuration")
     q.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     return p
+
+
+def parse_take(items: list[str]) -> list[tuple[str, Path]]:
+    """``["refine=a.safetensors", ...]`` -> ``[("refine", Path("a.safetensors")), ...]``; ValueError (one
+    line) for an item without ``=``, an empty stage or an empty file."""
+    pairs = []
+    for item in items:
+        stage, sep, file = item.partition("=")
+        if not (sep and stage.strip() and file.strip()):
+            raise ValueError(f"--take {item!r}: expected STAGE=FILE, e.g. --take refine=runs/refine/refine.safetensors")
+        pairs.append((stage.strip(), Path(file.strip())))
+    return pairs
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,10 +55,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "info":
             print(load_checkpoint(args.ckpt).describe())
             return 0
+        take = parse_take(args.take)
+        if not args.inputs and not take:
+            raise ValueError("merge needs input checkpoints, --take STAGE=FILE, or both")
         if args.out.exists() and not args.overwrite:
             print(f"refu-ckpt: {args.out} exists; pass --overwrite to replace it", file=sys.stderr)
             return 2
-        path = merge_checkpoints(args.inputs, args.out)
+        path = merge_checkpoints(args.inputs, args.out, take=take)
         print(load_checkpoint(path).describe())
         return 0
     except (CheckpointError, ValueError, FileNotFoundError) as err:

@@ -1,11 +1,19 @@
 """The unobserved view (issue 16): does the refined back view show a back, rather than a copy of the front?
 
     python benchmarks/bench_back_view.py --ckpt assets/demo.safetensors --data data/demo/test
-                                         [--split test] [--views 4] [--sheet runs/back_view_sheet.png]
+                                         [--split test] [--views 4] [--target back|left|right]
+                                         [--sheet runs/TARGET_view_sheet.png]
 
 For each held-out subject of the split and ``--views`` source yaws, the checkpoint renders the coarse back
 view and refines it as at inference (``bench_refine.back_views``), and every back view (coarse, refined,
-and the ground truth itself as a reference) is measured three ways:
+and the ground truth itself as a reference) is measured three ways (below). ``--target left`` or ``right``
+measures a side view of the 4-view variant (supplementary C.2) instead (:func:`target_views`): the coarse
+view is the initial field rendered from that target's camera (``refu.refine.warp.TARGET_VIEWS``: source yaw
++ 90 for the left, + 270 for the right, as ``refu.pipeline`` renders them for ``views=4``; footprint from a
+quarter-resolution render, rendered mask), refined by the checkpoint's generator with that view's warp and
+mask, and the truth is the ground-truth render from that camera (``TargetViewDataset``, as
+``benchmarks/bench_fourview.py``). Fidelity and faces are measured as for the back; the front leak is
+defined for the back view only (the mirror below maps the source onto the back camera, not a side one).
 
 - **Fidelity**: masked L1 and PSNR against the ground-truth back render over the ground-truth back mask
   (``bench_refine.masked_scores``); the means, and refined / coarse (L1 ratio, PSNR difference in dB).
@@ -30,12 +38,14 @@ and the ground truth itself as a reference) is measured three ways:
   views show a face, and on how many back views a face is found (all views, and those whose source shows
   one). A true back should show none: its count is the detector's false-positive rate on these renders.
 
-A contact sheet (rows: source | coarse | refined | ground truth, as ``bench_refine``) is saved.
+A contact sheet (one row per source view; columns: source | coarse | refined | ground truth of the target,
+as ``bench_refine``) is saved, by default to ``runs/back_view_sheet.png`` (``runs/left_view_sheet.png`` ...).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
@@ -50,6 +60,8 @@ from bench_refine import BackViews, back_views, masked_scores, save_sheet, sheet
 
 KINDS = ("coarse", "refined", "truth")
 """The back views measured: the initial field's, the generator's, the ground truth's."""
+TARGETS = ("back", "left", "right")
+"""The target views ``--target`` takes (``refu.refine.warp.TARGET_NAMES``); the front leak is the back's only."""
 
 
 def front_leak(view: torch.Tensor, truth: torch.Tensor, truth_mask: torch.Tensor, source: torch.Tensor,
@@ -112,6 +124,63 @@ def face_detector(*, model_selection: int = 1,
             detector.close()
 
 
+def _networks(ckpt: Path):
+    """``(preset, initial field, generator)`` of ``ckpt``, as ``bench_refine.back_views`` builds them (the
+    generator with the architecture its stage recorded, in eval mode)."""
+    from refu.checkpoint import config_from_dict, load_checkpoint, load_into
+    from refu.configs import Preset
+    from refu.refine.generator import RefineConfig, RefineGenerator
+    from refu.training.refine import load_initial_field
+
+    loaded = load_checkpoint(ckpt)
+    if not loaded.has("refine"):
+        raise SystemExit(f"{ckpt} has no refine stage (it has: {', '.join(loaded.available)})")
+    preset = Preset.from_dict(loaded.meta["preset_config"])
+    field, _ = load_initial_field(ckpt, preset, torch.device("cpu"))
+    stage = loaded.stages["refine"]
+    gen = RefineGenerator(config_from_dict(RefineConfig, stage.config) if stage.config else preset.refine)
+    load_into(gen, stage)
+    return preset, field, gen.eval()
+
+
+@torch.no_grad()
+def target_views(ckpt: Path, data: Path, *, target: str = "back", split: str = "test",
+                 views: int = 4) -> Iterator[BackViews]:
+    """Every source view of ``split`` (yaws 360 / views apart, subjects inner) with its coarse, refined and
+    true ``target`` view, as a :class:`BackViews` whose ``coarse``, ``refined``, ``truth`` and ``truth_mask``
+    are that view's (``(3, S, S)`` / ``(1, S, S)``, the target camera's pixels). The back is
+    ``bench_refine.back_views`` itself; a side (``left``, ``right``) is rendered as it does the back, from
+    ``TARGET_VIEWS[target]``'s camera (footprint from a quarter-resolution render, rendered mask, noise-free),
+    refined by the generator with that view's warp and mask and composited as the pipeline shows it; its
+    truth is ``TargetViewDataset``'s render from the same camera (the items are ``RefuDataset``'s, bit for bit)."""
+    if target not in TARGETS:
+        raise ValueError(f"target must be one of {', '.join(TARGETS)}, got {target!r}")
+    if target == "back":
+        yield from back_views(ckpt, data, split=split, views=views)
+        return
+    from refu.data.dataset import sample_config
+    from refu.refine.generator import composite_refined
+    from refu.refine.warp import TARGET_VIEWS, estimate_footprint, render_back_view
+    from refu.training.target_views import TargetViewDataset
+
+    preset, field, gen = _networks(ckpt)
+    renderer, view_of = preset.renderer.deterministic(), TARGET_VIEWS[target]
+    for yaw in (float(360 * k / views) for k in range(views)):
+        cfg = dataclasses.replace(sample_config(preset), source_yaws=(yaw,))
+        ds = TargetViewDataset(data, split=split, config=cfg, seed=0, targets=(target,))
+        for i in range(len(ds)):
+            s = ds.assemble(i)
+            q = field.query_fn(field.encode(s.image[None], s.body_volume[None], [s.source_camera]))
+            fp = estimate_footprint(q, s.source_camera, resolution=preset.image_size, config=renderer,
+                                    target=view_of)
+            view = render_back_view(q, s.source_camera, target=view_of, config=renderer, footprint=fp)
+            coarse = view.coarse_back.clamp(0, 1)
+            refined = gen(s.image[None], coarse, view.warp, view.mask, noise_mode="const")[0].clamp(0, 1)
+            refined = composite_refined(refined, coarse[0], view.mask[0])
+            yield BackViews(subject_id=s.subject_id, yaw=yaw, source=s.image, source_mask=s.mask, coarse=coarse[0],
+                            refined=refined, truth=s.target_images[0], truth_mask=s.target_masks[0])
+
+
 @dataclass(frozen=True)
 class ViewScores:
     """The measures of one source view (module docstring); per back view kind, keyed by :data:`KINDS`."""
@@ -119,23 +188,25 @@ class ViewScores:
     subject_id: str
     yaw: float
     scores: dict[str, tuple[float, float]]
-    """(L1, PSNR dB) against the true back (the truth's own: (0, inf))."""
+    """(L1, PSNR dB) against the true target view (the truth's own: (0, inf))."""
     leak: dict[str, float]
-    """Front leak."""
+    """Front leak (the back only; empty for a side view)."""
     spread: float
-    """d = L1_M(true back, mirrored source)."""
+    """d = L1_M(true back, mirrored source) (nan for a side view)."""
     faces: dict[str, dict[str, int]] | None
     """Faces found per image (``source`` and the kinds), in the whole image (``image``) and in the head box
     (``head``); None without mediapipe."""
+    target: str = "back"
+    """The target view measured (:data:`TARGETS`)."""
 
 
-def measure(v: BackViews, detect: Callable[[torch.Tensor], int] | None) -> ViewScores:
-    """Every measure of one source view's back views. Faces are looked for in the whole image and in
-    :func:`head_crop` (the source's from its mask, every back view's from the true back mask, so the three
-    back views are searched in the same box)."""
+def measure(v: BackViews, detect: Callable[[torch.Tensor], int] | None, *, target: str = "back") -> ViewScores:
+    """Every measure of one source view's ``target`` views (the front leak for the back only). Faces are
+    looked for in the whole image and in :func:`head_crop` (the source's from its mask, every target view's
+    from the true target mask, so the three views are searched in the same box)."""
     images = {"coarse": v.coarse, "refined": v.refined, "truth": v.truth}
     leak, spread = {}, math.nan
-    for kind, image in images.items():
+    for kind, image in images.items() if target == "back" else ():
         leak[kind], spread = front_leak(image, v.truth, v.truth_mask, v.source, v.source_mask)
     faces = None
     if detect is not None:
@@ -143,30 +214,46 @@ def measure(v: BackViews, detect: Callable[[torch.Tensor], int] | None) -> ViewS
                                                                   for k, im in images.items()}
         faces = {"image": {k: detect(im) for k, im in {"source": v.source, **images}.items()},
                  "head": {k: detect(im) for k, im in heads.items()}}
-    return ViewScores(subject_id=v.subject_id, yaw=v.yaw, leak=leak, spread=spread, faces=faces,
+    return ViewScores(subject_id=v.subject_id, yaw=v.yaw, leak=leak, spread=spread, faces=faces, target=target,
                       scores={k: masked_scores(im, v.truth, v.truth_mask) for k, im in images.items()})
 
 
 def view_line(r: ViewScores) -> str:
     """One source view's measures, one line."""
-    line = f"{r.subject_id} yaw {r.yaw:5.1f}: " + " | ".join(
-        f"{k} L1 {r.scores[k][0]:.4f} PSNR {r.scores[k][1]:.2f} dB leak {r.leak[k]:+.4f}"
-        for k in ("coarse", "refined"))
-    line += f" | truth leak {r.leak['truth']:+.4f} (d {r.spread:.4f})"
+    if r.target != "back":
+        line = f"{r.subject_id} yaw {r.yaw:5.1f} {r.target} view: " + " | ".join(
+            f"{k} L1 {r.scores[k][0]:.4f} PSNR {r.scores[k][1]:.2f} dB" for k in ("coarse", "refined"))
+        line += " | front leak: back view only"
+    else:
+        line = f"{r.subject_id} yaw {r.yaw:5.1f}: " + " | ".join(
+            f"{k} L1 {r.scores[k][0]:.4f} PSNR {r.scores[k][1]:.2f} dB leak {r.leak[k]:+.4f}"
+            for k in ("coarse", "refined"))
+        line += f" | truth leak {r.leak['truth']:+.4f} (d {r.spread:.4f})"
     for mode, found in (r.faces or {}).items():
         line += f" | faces ({mode}) " + " ".join(f"{k} {n}" for k, n in found.items())
     return line
 
 
 def report(rows: list[ViewScores], split: str) -> None:
-    """Print the means over ``rows`` (module docstring)."""
-    n = len(rows)
+    """Print the means over ``rows`` (module docstring): fidelity, front leak (the back only), faces."""
+    n, target = len(rows), rows[0].target
     mean = {k: (float(np.mean([r.scores[k][0] for r in rows])), float(np.mean([r.scores[k][1] for r in rows])))
             for k in ("coarse", "refined")}
     (cl1, cpsnr), (rl1, rpsnr) = mean["coarse"], mean["refined"]
     change = f"{abs(100 * (1 - rl1 / cl1)):.1f}% {'lower' if rl1 <= cl1 else 'higher'}"
-    print(f"fidelity, mean over {n} views of split {split!r}: coarse L1 {cl1:.4f} PSNR {cpsnr:.2f} dB; refined L1 "
+    what = "fidelity" if target == "back" else f"fidelity of the {target} view"
+    print(f"{what}, mean over {n} views of split {split!r}: coarse L1 {cl1:.4f} PSNR {cpsnr:.2f} dB; refined L1 "
           f"{rl1:.4f} PSNR {rpsnr:.2f} dB; refined/coarse L1 {rl1 / cl1:.3f} ({change}), PSNR {rpsnr - cpsnr:+.2f} dB")
+    if target == "back":
+        report_leak(rows)
+    else:
+        print("front leak: back view only")
+    report_faces(rows)
+
+
+def report_leak(rows: list[ViewScores]) -> None:
+    """Print the means of the front leak and of leak / d over back-view ``rows``."""
+    n = len(rows)
     spread = np.array([r.spread for r in rows])
     leaks = {k: np.array([r.leak[k] for r in rows]) for k in KINDS}
     print(f"front leak (L1 to the true back - L1 to the mirrored source, mean over {n} views; + = closer to the "
@@ -176,6 +263,11 @@ def report(rows: list[ViewScores], split: str) -> None:
     print(f"front leak / d (-1 = the true back, +1 = the mirrored front): coarse "
           f"{np.nanmean(leaks['coarse'] / spread):+.3f}, refined {np.nanmean(leaks['refined'] / spread):+.3f}; "
           f"refined lower than coarse on {int((leaks['refined'] < leaks['coarse']).sum())} of {n} views")
+
+
+def report_faces(rows: list[ViewScores]) -> None:
+    """Print on how many source views and target views (coarse, refined, true) a face was found."""
+    n, target = len(rows), rows[0].target
     if rows[0].faces is None:
         print("faces: not measured (mediapipe is not installed: pip install 'refu[photo]')")
         return
@@ -184,9 +276,9 @@ def report(rows: list[ViewScores], split: str) -> None:
         found = {k: sum(r.faces[mode][k] > 0 for r in rows) for k in KINDS}
         found_w = {k: sum(r.faces[mode][k] > 0 for r in with_face) for k in KINDS}
         print(f"faces (MediaPipe face detection, full-range model, {where}): source views with a face "
-              f"{len(with_face)} of {n}; back views with a face: coarse {found['coarse']}, refined {found['refined']}, "
-              f"truth {found['truth']} of {n}; among the {len(with_face)} whose source shows one: coarse "
-              f"{found_w['coarse']}, refined {found_w['refined']}, truth {found_w['truth']}")
+              f"{len(with_face)} of {n}; {target} views with a face: coarse {found['coarse']}, refined "
+              f"{found['refined']}, truth {found['truth']} of {n}; among the {len(with_face)} whose source shows one: "
+              f"coarse {found_w['coarse']}, refined {found_w['refined']}, truth {found_w['truth']}")
 
 
 def main() -> None:
@@ -195,8 +287,11 @@ def main() -> None:
     p.add_argument("--data", type=Path, required=True, help="refu-layout folder of held-out subjects")
     p.add_argument("--split", default="test")
     p.add_argument("--views", type=int, default=4, help="source yaws per subject (evenly spaced from 0)")
-    p.add_argument("--sheet", type=Path, default=Path("runs/back_view_sheet.png"))
+    p.add_argument("--target", choices=TARGETS, default="back",
+                   help="the view measured: the back (default) or a side view of the 4-view variant")
+    p.add_argument("--sheet", type=Path, default=None, help="contact sheet (default runs/TARGET_view_sheet.png)")
     args = p.parse_args()
+    sheet_path = args.sheet or Path(f"runs/{args.target}_view_sheet.png")
     rows, sheet = [], []
     with ExitStack() as stack:
         try:
@@ -204,16 +299,18 @@ def main() -> None:
         except ImportError as e:
             print(f"faces: not measured ({e})")
             detect = None
-        for v in back_views(args.ckpt, args.data, split=args.split, views=args.views):
-            r = measure(v, detect)
+        for v in target_views(args.ckpt, args.data, target=args.target, split=args.split, views=args.views):
+            r = measure(v, detect, target=args.target)
             rows.append(r)
             sheet.append(sheet_row(v))
             print(view_line(r), flush=True)
     if not rows:
         raise SystemExit(f"no source views in split {args.split!r} of {args.data}")
     report(rows, args.split)
-    save_sheet(sheet, args.sheet)
-    print(f"sheet: {args.sheet} (source | coarse | refined | ground truth)")
+    save_sheet(sheet, sheet_path)
+    columns = ("source | coarse | refined | ground truth" if args.target == "back" else
+               f"source | coarse {args.target} | refined {args.target} | true {args.target}")
+    print(f"sheet: {sheet_path} ({columns})")
 
 
 if __name__ == "__main__":

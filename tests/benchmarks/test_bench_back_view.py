@@ -61,3 +61,40 @@ def test_head_crop_is_the_top_quarter_of_the_silhouette_centred_on_its_top():
     assert crop.shape == (3, 24, 24)
     assert float(crop[0, 2:-2, 2:-2].min()) == pytest.approx(1.0) and float(crop[1:].abs().max()) == 0.0
     assert head_crop(image, torch.zeros(1, 64, 64), size=24).shape == (3, 24, 24)  # empty mask: whole image
+
+
+def test_the_side_target_is_the_initial_field_seen_from_that_camera_scored_without_a_front_leak(
+        trained_test_checkpoints, one_torch_thread, capsys):
+    import dataclasses
+
+    from bench_back_view import measure, report, target_views, view_line
+    from refu.configs import preset
+    from refu.data.dataset import sample_config
+    from refu.pipeline.stages import render_back
+    from refu.refine.warp import TARGET_VIEWS
+    from refu.training.refine import load_initial_field
+    from refu.training.target_views import TargetViewDataset
+
+    ckpt, data = trained_test_checkpoints["full"], trained_test_checkpoints["data"]
+    (left,) = target_views(ckpt, data, target="left", split="test", views=1)
+    (back,) = target_views(ckpt, data, target="back", split="test", views=1)
+    config = dataclasses.replace(sample_config(preset("test")), source_yaws=(0.0,))
+    sample = TargetViewDataset(data, split="test", config=config, seed=0, targets=("left",)).assemble(0)
+    assert torch.equal(left.truth, sample.target_images[0]) and torch.equal(left.truth_mask, sample.target_masks[0])
+    assert torch.equal(back.truth, sample.back_image) and not torch.equal(left.truth, back.truth)
+    assert torch.equal(left.source, back.source)
+    # the coarse view is the pipeline's exact render from the left camera (the reference twin of stage 4)
+    field, _ = load_initial_field(ckpt, preset("test"), torch.device("cpu"))
+    with torch.no_grad():
+        query = field.query_fn(field.encode(sample.image[None], sample.body_volume[None], [sample.source_camera]))
+        expected = render_back(query, sample.source_camera, preset("test").renderer, target=TARGET_VIEWS["left"])
+    assert torch.allclose(left.coarse, expected.coarse_back[0].clamp(0, 1), atol=1e-6)
+    assert left.refined.shape == left.coarse.shape == left.truth.shape
+
+    r = measure(left, None, target="left")
+    assert r.leak == {} and math.isnan(r.spread) and r.scores["truth"][0] == 0.0
+    assert "front leak: back view only" in view_line(r) and "leak +" not in view_line(r)
+    report([r], "test")
+    out = capsys.readouterr().out
+    assert "fidelity of the left view, mean over 1 views" in out and "front leak: back view only" in out
+    assert "mirrored source" not in out

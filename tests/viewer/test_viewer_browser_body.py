@@ -33,6 +33,20 @@ def number_box(page, label: str):
     return slider.locator("xpath=..").locator("input.mantine-NumberInput-input")
 
 
+def open_folder(page, folder: str, label: str, *, tries: int = 3) -> None:
+    """Click the GUI folder ``folder`` until the number box ``label`` inside it shows. A click can land before
+    the folder's contents are built, or on a folder that was already open (which closes it); the next click
+    then opens it."""
+    for attempt in range(tries):
+        page.get_by_text(folder, exact=True).dispatch_event("click")
+        try:
+            number_box(page, label).wait_for(timeout=10000)
+            return
+        except playwright_api.TimeoutError:
+            if attempt + 1 == tries:
+                raise
+
+
 def type_into(page, label: str, value: str) -> None:
     box = number_box(page, label)
     box.fill(value)
@@ -59,8 +73,7 @@ def test_two_browsers_edit_one_body_re_run_and_undo(viewer_checkpoint, anny_body
             first = app.current
             for page in pages:
                 # The folder sits below the fold of the panel's own scroll box: click it where it is.
-                page.get_by_text("Body fit", exact=True).dispatch_event("click")
-                number_box(page, "Facing (yaw)").wait_for(timeout=10000)
+                open_folder(page, "Body fit", "Facing (yaw)")
 
             type_into(pages[0], "Facing (yaw)", "45")
             wait_for(lambda: abs(facing_yaw(app.body.history.draft) - 45.0) < 1e-6, 20, "the yaw edit")

@@ -7,7 +7,7 @@
 For each held-out subject of the split and ``--views`` source yaws, the checkpoint renders the coarse back
 view and refines it as at inference (``bench_refine.back_views``), and every back view (coarse, refined,
 and the ground truth itself as a reference) is measured three ways (below). ``--target left`` or ``right``
-measures a side view of the 4-view variant (supplementary C.2) instead (:func:`target_views`): the coarse
+measures a side view of the 4-view variant (supplementary C.2) instead (``back_views(target=...)``): the coarse
 view is the initial field rendered from that target's camera (``refu.refine.warp.TARGET_VIEWS``: source yaw
 + 90 for the left, + 270 for the right, as ``refu.pipeline`` renders them for ``views=4``; footprint from a
 quarter-resolution render, rendered mask), refined by the checkpoint's generator with that view's warp and
@@ -45,7 +45,6 @@ as ``bench_refine``) is saved, by default to ``runs/back_view_sheet.png`` (``run
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
@@ -122,63 +121,6 @@ def face_detector(*, model_selection: int = 1,
             yield lambda image: len(detector.process(to_uint8(image)).detections or ())
         finally:
             detector.close()
-
-
-def _networks(ckpt: Path):
-    """``(preset, initial field, generator)`` of ``ckpt``, as ``bench_refine.back_views`` builds them (the
-    generator with the architecture its stage recorded, in eval mode)."""
-    from refu.checkpoint import config_from_dict, load_checkpoint, load_into
-    from refu.configs import Preset
-    from refu.refine.generator import RefineConfig, RefineGenerator
-    from refu.training.refine import load_initial_field
-
-    loaded = load_checkpoint(ckpt)
-    if not loaded.has("refine"):
-        raise SystemExit(f"{ckpt} has no refine stage (it has: {', '.join(loaded.available)})")
-    preset = Preset.from_dict(loaded.meta["preset_config"])
-    field, _ = load_initial_field(ckpt, preset, torch.device("cpu"))
-    stage = loaded.stages["refine"]
-    gen = RefineGenerator(config_from_dict(RefineConfig, stage.config) if stage.config else preset.refine)
-    load_into(gen, stage)
-    return preset, field, gen.eval()
-
-
-@torch.no_grad()
-def target_views(ckpt: Path, data: Path, *, target: str = "back", split: str = "test",
-                 views: int = 4) -> Iterator[BackViews]:
-    """Every source view of ``split`` (yaws 360 / views apart, subjects inner) with its coarse, refined and
-    true ``target`` view, as a :class:`BackViews` whose ``coarse``, ``refined``, ``truth`` and ``truth_mask``
-    are that view's (``(3, S, S)`` / ``(1, S, S)``, the target camera's pixels). The back is
-    ``bench_refine.back_views`` itself; a side (``left``, ``right``) is rendered as it does the back, from
-    ``TARGET_VIEWS[target]``'s camera (footprint from a quarter-resolution render, rendered mask, noise-free),
-    refined by the generator with that view's warp and mask and composited as the pipeline shows it; its
-    truth is ``TargetViewDataset``'s render from the same camera (the items are ``RefuDataset``'s, bit for bit)."""
-    if target not in TARGETS:
-        raise ValueError(f"target must be one of {', '.join(TARGETS)}, got {target!r}")
-    if target == "back":
-        yield from back_views(ckpt, data, split=split, views=views)
-        return
-    from refu.data.dataset import sample_config
-    from refu.refine.generator import composite_refined
-    from refu.refine.warp import TARGET_VIEWS, estimate_footprint, render_back_view
-    from refu.training.target_views import TargetViewDataset
-
-    preset, field, gen = _networks(ckpt)
-    renderer, view_of = preset.renderer.deterministic(), TARGET_VIEWS[target]
-    for yaw in (float(360 * k / views) for k in range(views)):
-        cfg = dataclasses.replace(sample_config(preset), source_yaws=(yaw,))
-        ds = TargetViewDataset(data, split=split, config=cfg, seed=0, targets=(target,))
-        for i in range(len(ds)):
-            s = ds.assemble(i)
-            q = field.query_fn(field.encode(s.image[None], s.body_volume[None], [s.source_camera]))
-            fp = estimate_footprint(q, s.source_camera, resolution=preset.image_size, config=renderer,
-                                    target=view_of)
-            view = render_back_view(q, s.source_camera, target=view_of, config=renderer, footprint=fp)
-            coarse = view.coarse_back.clamp(0, 1)
-            refined = gen(s.image[None], coarse, view.warp, view.mask, noise_mode="const")[0].clamp(0, 1)
-            refined = composite_refined(refined, coarse[0], view.mask[0])
-            yield BackViews(subject_id=s.subject_id, yaw=yaw, source=s.image, source_mask=s.mask, coarse=coarse[0],
-                            refined=refined, truth=s.target_images[0], truth_mask=s.target_masks[0])
 
 
 @dataclass(frozen=True)
@@ -299,7 +241,7 @@ def main() -> None:
         except ImportError as e:
             print(f"faces: not measured ({e})")
             detect = None
-        for v in target_views(args.ckpt, args.data, target=args.target, split=args.split, views=args.views):
+        for v in back_views(args.ckpt, args.data, target=args.target, split=args.split, views=args.views):
             r = measure(v, detect, target=args.target)
             rows.append(r)
             sheet.append(sheet_row(v))

@@ -16,8 +16,9 @@ the true mask: ``refu-eval``'s texture row) of:
 - ``fused/coarse``: conditioned on the coarse back view (the initial field's render, unrefined);
 - ``fused/true``: conditioned on the ground-truth back view (the training condition; an oracle).
 
-Each fused variant re-encodes the fusion field with that back view and extracts its mesh from a fresh grid at
-``--resolution`` (threshold 0.5), with the reconstruction's other records unchanged. Geometry metrics use
+The coarse and true variants re-encode the fusion field with that back view and extract its mesh from a fresh
+grid at ``--resolution`` (threshold 0.5), with the reconstruction's other records unchanged; the refined one is
+the reconstruction's own. Geometry metrics use
 ``refu.evaluation.geometry.geometry_metrics`` with refu-eval's sample count and seed.
 """
 
@@ -41,9 +42,9 @@ def fused_variants(rec, sample, reconstructor, resolution: int) -> dict[str, tup
     from refu.pipeline.records import RefinedBack
     from refu.pipeline.stages import GridSettings, build_surfaces, encode_fusion
 
-    backs = {"fused/refined": rec.refined, "fused/coarse": None,
-             "fused/true": RefinedBack(image=sample.back_image.clamp(0, 1))}
-    out = {}
+    # The refined variant is the reconstruction's own fusion field and fused mesh (what refu-recon makes).
+    out = {"fused/refined": (rec.meshes["fused"], rec.fusion_field)}
+    backs = {"fused/coarse": None, "fused/true": RefinedBack(image=sample.back_image.clamp(0, 1))}
     for name, back in backs.items():
         fusion = encode_fusion(reconstructor.fusion, rec.inputs, rec.posed, rec.back_view, back)
         surfaces = build_surfaces(rec.initial_field, fusion, rec.inputs, rec.back_view, None,

@@ -55,39 +55,53 @@ class BackViews:
 
 
 @torch.no_grad()
-def back_views(ckpt: Path, data: Path, *, split: str = "test", views: int = 4) -> Iterator[BackViews]:
+def back_views(ckpt: Path, data: Path, *, split: str = "test", views: int = 4,
+               target: str = "back") -> Iterator[BackViews]:
     """Every source view of ``split`` (yaws 360 / views apart, subjects inner) with its coarse and refined
-    back views, rendered as at inference (footprint from a quarter-resolution render, rendered mask). The
+    ``target`` view (the back; ``left`` or ``right``: a side view of the 4-view variant, from
+    ``refu.refine.warp.TARGET_VIEWS[target]``'s camera), rendered as at inference (footprint from a
+    quarter-resolution render, rendered mask, noise-free), refined by the generator with that view's warp and
+    mask and composited as the pipeline shows it. The truth is the dataset's back render, or for a side view
+    ``TargetViewDataset``'s render from the same camera (its items are ``RefuDataset``'s, bit for bit). The
     initial field and the generator (with the architecture its stage recorded) come from ``ckpt``."""
     from refu.checkpoint import config_from_dict, load_checkpoint, load_into
     from refu.configs import Preset
     from refu.data.dataset import RefuDataset, sample_config
     from refu.refine.generator import RefineConfig, RefineGenerator, composite_refined
-    from refu.refine.warp import estimate_footprint, render_back_view
+    from refu.refine.warp import TARGET_NAMES, TARGET_VIEWS, estimate_footprint, render_back_view
     from refu.training.refine import load_initial_field
+    from refu.training.target_views import TargetViewDataset
 
+    if target not in TARGET_NAMES:
+        raise ValueError(f"target must be one of {', '.join(TARGET_NAMES)}, got {target!r}")
     loaded = load_checkpoint(ckpt)
+    if not loaded.has("refine"):
+        raise SystemExit(f"{ckpt} has no refine stage (it has: {', '.join(loaded.available)})")
     preset = Preset.from_dict(loaded.meta["preset_config"])
     field, _ = load_initial_field(ckpt, preset, torch.device("cpu"))
     stage = loaded.stages["refine"]
     gen = RefineGenerator(config_from_dict(RefineConfig, stage.config) if stage.config else preset.refine)
     load_into(gen, stage)
     gen.eval()
-    renderer = preset.renderer.deterministic()
+    renderer, view_of = preset.renderer.deterministic(), TARGET_VIEWS[target]
     for yaw in (float(360 * k / views) for k in range(views)):
         cfg = dataclasses.replace(sample_config(preset), source_yaws=(yaw,))
-        ds = RefuDataset(data, split=split, config=cfg, seed=0)
+        ds = (RefuDataset(data, split=split, config=cfg, seed=0) if target == "back" else
+              TargetViewDataset(data, split=split, config=cfg, seed=0, targets=(target,)))
         for i in range(len(ds)):
             s = ds.assemble(i)
             cond = field.encode(s.image[None], s.body_volume[None], [s.source_camera])
             q = field.query_fn(cond)
-            fp = estimate_footprint(q, s.source_camera, resolution=preset.image_size, config=renderer)
-            view = render_back_view(q, s.source_camera, config=renderer, footprint=fp)
+            fp = estimate_footprint(q, s.source_camera, resolution=preset.image_size, config=renderer,
+                                    target=view_of)
+            view = render_back_view(q, s.source_camera, target=view_of, config=renderer, footprint=fp)
             coarse = view.coarse_back.clamp(0, 1)
             refined = gen(s.image[None], coarse, view.warp, view.mask, noise_mode="const")[0].clamp(0, 1)
             refined = composite_refined(refined, coarse[0], view.mask[0])  # as the pipeline shows it
+            truth, truth_mask = ((s.back_image, s.back_mask) if target == "back" else
+                                 (s.target_images[0], s.target_masks[0]))
             yield BackViews(subject_id=s.subject_id, yaw=yaw, source=s.image, source_mask=s.mask, coarse=coarse[0],
-                            refined=refined, truth=s.back_image, truth_mask=s.back_mask)
+                            refined=refined, truth=truth, truth_mask=truth_mask)
 
 
 def sheet_row(v: BackViews) -> torch.Tensor:

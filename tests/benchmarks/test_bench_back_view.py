@@ -67,7 +67,8 @@ def test_the_side_target_is_the_initial_field_seen_from_that_camera_scored_witho
         trained_test_checkpoints, one_torch_thread, capsys):
     import dataclasses
 
-    from bench_back_view import measure, report, target_views, view_line
+    from bench_back_view import measure, report, view_line
+    from bench_refine import back_views
     from refu.configs import preset
     from refu.data.dataset import sample_config
     from refu.pipeline.stages import render_back
@@ -76,8 +77,8 @@ def test_the_side_target_is_the_initial_field_seen_from_that_camera_scored_witho
     from refu.training.target_views import TargetViewDataset
 
     ckpt, data = trained_test_checkpoints["full"], trained_test_checkpoints["data"]
-    (left,) = target_views(ckpt, data, target="left", split="test", views=1)
-    (back,) = target_views(ckpt, data, target="back", split="test", views=1)
+    (left,) = back_views(ckpt, data, target="left", split="test", views=1)
+    (back,) = back_views(ckpt, data, target="back", split="test", views=1)
     config = dataclasses.replace(sample_config(preset("test")), source_yaws=(0.0,))
     sample = TargetViewDataset(data, split="test", config=config, seed=0, targets=("left",)).assemble(0)
     assert torch.equal(left.truth, sample.target_images[0]) and torch.equal(left.truth_mask, sample.target_masks[0])

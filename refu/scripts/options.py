@@ -67,10 +67,11 @@ def _field_kwargs(hint: Any, default: Any) -> dict[str, Any]:
 
 def add_options(parser: argparse.ArgumentParser, cls: type, names: Iterable[str], *,
                 flags: Mapping[str, str] | None = None, defaults: Mapping[str, Any] | None = None,
-                metavars: Mapping[str, str] | None = None) -> None:
+                metavars: Mapping[str, str] | None = None, dest_prefix: str = "") -> None:
     """Add an option for each field ``names`` of dataclass ``cls``. ``flags`` renames a field's option
     (``{"init_from": "--from"}``), ``defaults`` replaces a field's default on the command line (a field
-    without a default is a required option), ``metavars`` names a value."""
+    without a default is a required option), ``metavars`` names a value. ``dest_prefix`` keeps the fields apart
+    in the namespace from another class's of the same name (give :func:`options_from` the same)."""
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     docs = field_docs(cls)
@@ -88,19 +89,22 @@ def add_options(parser: argparse.ArgumentParser, cls: type, names: Iterable[str]
             kwargs["default"] = None if kwargs.get("action") == "append" else default
         if name in metavars:
             kwargs["metavar"] = metavars[name]
+        elif dest_prefix and kwargs.get("action") not in ("store_true", "store_false"):
+            kwargs["metavar"] = name.upper()
         help_text = _plain(docs.get(name, ""))
         if kwargs.get("action") not in ("store_true", "store_false") and default not in (dataclasses.MISSING, None):
             help_text += f" (default: {default})"
-        parser.add_argument(flag, dest=name, help=help_text.replace("%", "%%"), **kwargs)
+        parser.add_argument(flag, dest=dest_prefix + name, help=help_text.replace("%", "%%"), **kwargs)
 
 
-def options_from(args: argparse.Namespace, cls: type, names: Iterable[str]) -> dict[str, Any]:
+def options_from(args: argparse.Namespace, cls: type, names: Iterable[str], *,
+                 dest_prefix: str = "") -> dict[str, Any]:
     """The values of fields ``names`` of ``cls`` from ``args`` (repeated options as tuples; a repeatable
-    option not given takes the field's default)."""
+    option not given takes the field's default), added with ``dest_prefix``."""
     fields = {f.name: f for f in dataclasses.fields(cls)}
     out = {}
     for name in names:
-        value = getattr(args, name)
+        value = getattr(args, dest_prefix + name)
         if isinstance(value, list):
             value = tuple(value)
         elif value is None and typing.get_origin(_unwrap_optional(typing.get_type_hints(cls)[name])) is tuple:

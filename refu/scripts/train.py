@@ -45,6 +45,11 @@ RECIPE_OPTIONS = ("out", "data", "preset", "seed", "train_subjects", "test_subje
 # the step count is --steps).
 FIELD_RECIPE_OPTIONS = ("batch_size", "lr", "lr_schedule", "lr_final", "n_occupancy", "n_color", "n_rays")
 REFINE_RECIPE_OPTIONS = ("batch_size", "lr", "ema_half_life")
+# Loss weights a refine run may override (fields of RefineLossWeights, under RefineTrainingConfig.losses), with
+# the flags they take (``--l1-weight`` rather than ``--l1``); their argparse names start with ``loss_``.
+REFINE_LOSS_OPTIONS = ("l1", "adv", "adv_warmup", "feature_match")
+_LOSS_FLAGS = {"l1": "--l1-weight", "adv": "--adv-weight", "adv_warmup": "--adv-warmup",
+               "feature_match": "--feature-match-weight"}
 _FLAGS = {"init_from": "--from"}
 _METAVARS = {"init_from": "CKPT", "vgg_weights": "FILE", "extra_data": "DIR", "cache_subjects": "N"}
 
@@ -71,9 +76,16 @@ def recipe_overrides(args: argparse.Namespace, stage: str):
 
     cls, names = _recipe_options(stage)
     given = {k: v for k, v in options_from(args, cls, names).items() if v is not None}
+    base = recipe(args.preset)
+    if stage == "refine":
+        from refu.training.refine_config import RefineLossWeights
+
+        losses = options_from(args, RefineLossWeights, REFINE_LOSS_OPTIONS, dest_prefix="loss_")
+        losses = {k: v for k, v in losses.items() if v is not None}
+        if losses:
+            given["losses"] = dataclasses.replace(base.refine.losses, **losses)  # validated by __post_init__
     if not given:
         return None
-    base = recipe(args.preset)
     return dataclasses.replace(base.refine if stage == "refine" else base.field(stage), **given)
 
 
@@ -100,6 +112,14 @@ def _add_stage(q: argparse.ArgumentParser, stage: str) -> None:
     group = q.add_argument_group("training numbers", "override the preset's recipe (default: the preset's values, "
                                  "saved with the run and compared on --resume)")
     add_options(group, cls, names, defaults=dict.fromkeys(names))
+    if stage == "refine":
+        from refu.training.refine_config import RefineLossWeights
+
+        losses = q.add_argument_group("loss weights", "override the recipe's weights of eq. 11 (default: the preset "
+                                      "recipe's, refu.training.refine_config; saved with the run and compared on "
+                                      "--resume)")
+        add_options(losses, RefineLossWeights, REFINE_LOSS_OPTIONS, flags=_LOSS_FLAGS,
+                    defaults=dict.fromkeys(REFINE_LOSS_OPTIONS), dest_prefix="loss_")
     add_scan_arguments(q)
     add_options(q, PrecisionConfig, ("amp", "tf32"))
 

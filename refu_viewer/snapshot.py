@@ -41,17 +41,22 @@ def wait_for(predicate, timeout: float, what: str, *, interval: float = 0.2) -> 
     raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
-def close_notifications(page) -> None:
-    """Close the page's notifications (the software-WebGL notice among them). A notification may close
-    itself between being listed and being clicked; that one is skipped."""
+def close_notifications(page, *, rounds: int = 5) -> None:
+    """Close the page's notifications (the software-WebGL notice among them), looking again until none is
+    left (up to ``rounds`` times: on a loaded machine a click can time out and leave the notice in the
+    picture). A notification may close itself between being listed and being clicked; that one is skipped."""
     from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
-    for close in page.locator("button.mantine-Notification-closeButton").all():
-        try:
-            close.click(timeout=2000)
-        except PlaywrightTimeout:
-            pass
-    page.wait_for_timeout(500)
+    buttons = page.locator("button.mantine-Notification-closeButton")
+    for _ in range(rounds):
+        if buttons.count() == 0:
+            break
+        for close in buttons.all():
+            try:
+                close.click(timeout=5000)
+            except PlaywrightTimeout:
+                pass
+        page.wait_for_timeout(500)
 
 
 def save_page(page, out: Path) -> None:

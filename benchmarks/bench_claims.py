@@ -154,7 +154,8 @@ def report(args: argparse.Namespace) -> str:
 
     lines = ["# The paper's claims on held-out synthetic subjects", "",
              f"Regenerate: `python benchmarks/bench_claims.py --run {args.run} --data {args.data} "
-             f"--lvol-steps {args.lvol_steps} --views {args.views}` (after `refu-train all`). Test subjects: "
+             f"--lvol-steps {args.lvol_steps} --ablation-steps {args.ablation_steps} --views {args.views}` (after "
+             f"`refu-train all`). Test subjects: "
              f"`{args.data}/test` (another seed than the training subjects).", ""]
     lines += ["## Volume-rendering loss (Fig. 2): diffused occupancy with vs without L_vol", "",
               "| initial stage | steps | mean alpha 2-8 cm outside (lower = less diffused) | occupancy IoU "

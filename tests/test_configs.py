@@ -55,7 +55,7 @@ def test_every_recipes_numbers():
     demo, test = recipe("demo"), recipe("test")
     assert demo.initial == FieldTrainingConfig(batch_size=1, iterations=3000, lr=2e-3, lr_schedule="cosine",
                                                lr_final=0.05)
-    assert demo.fusion == dataclasses.replace(demo.initial, iterations=800)
+    assert demo.fusion == demo.initial  # issue 16: the fusion stage trains as long as the initial one
     assert test.initial == test.fusion == FieldTrainingConfig(batch_size=2, n_occupancy=512, n_color=256, n_rays=128,
                                                               iterations=4)
     r = recipe("paper").refine
@@ -123,8 +123,9 @@ def test_an_older_flat_preset_loads_without_its_training_numbers(name):
 
 
 def test_the_bundled_checkpoint_meta_loads_as_a_preset():
-    """``assets/demo.safetensors`` holds the older flat preset (with training numbers, without a body
-    estimator); it reads as the demo architecture, and its body stage records the estimator."""
+    """``assets/demo.safetensors`` holds the architecture alone (its meta came with its 3000-step fusion stage,
+    issue 16; the older flat preset with training numbers is read by the test above); it reads as the demo
+    architecture, and its body stage records the estimator."""
     from pathlib import Path
 
     from refu.checkpoint import config_from_dict, load_checkpoint
@@ -132,9 +133,8 @@ def test_the_bundled_checkpoint_meta_loads_as_a_preset():
 
     ckpt = load_checkpoint(Path(__file__).resolve().parents[1] / "assets" / "demo.safetensors")
     stored = ckpt.meta["preset_config"]
-    assert {"initial", "fusion", "refine_training"} <= set(stored) and "body" not in stored
-    loaded = Preset.from_dict(stored)
-    assert loaded == dataclasses.replace(preset("demo"), body=None)
+    assert not {"initial", "fusion", "refine_training"} & set(stored)  # no training numbers in it
+    assert Preset.from_dict(stored) == preset("demo")
     assert config_from_dict(BodyEstimatorConfig, ckpt.stages["body"].config) == preset("demo").body
 
 

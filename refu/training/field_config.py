@@ -4,8 +4,10 @@ with their values per preset name (:func:`field_training`; ``refu.training.recip
 ``paper``: batch 3 (initial) and 2 (fusion), 5000 + 5000 points, 1000 rays, Adam 2e-4 (0.9, 0.999), 200k
 iterations. The paper gives no loss weights; every term of L_R and L_vol is weighted 1.0 here. ``demo``
 trains the initial stage on a 2-core CPU in about an hour: batch 1 and the paper's point and ray counts,
-3000 initial and 800 fusion iterations (the fusion encoders start from the initial stage's; the whole demo
-recipe, ``refu-train all``, then fits in about two hours here); with 60x fewer steps than the paper it takes
+3000 initial and 3000 fusion iterations (the fusion encoders start from the initial stage's; the whole demo
+recipe, ``refu-train all``, then takes about four hours here). The fusion stage had 800 until issue 16: its
+fused mesh was worse than the initial one (6 held-out subjects x 4 views, 256^3: Chamfer 0.97 vs 0.87 cm);
+trained as long as the initial stage it is better (README, *Measured*); with 60x fewer steps than the paper it takes
 a 10x higher learning rate (2e-3) annealed along a cosine to 1e-4 (the paper keeps 2e-4 constant): in
 5-minute overfit trials a constant 2e-4 to 1e-3 left the occupancy clearly short of a cosine-annealed 5e-3.
 ``test``: batch 2, 512 + 256 points, 128 rays, 4 iterations, for the test suite.
@@ -89,7 +91,7 @@ def field_training(name: str, stage: FieldStage) -> FieldTrainingConfig:
     if name == "paper":
         return FieldTrainingConfig(batch_size=3 if stage == "initial" else 2)
     if name == "demo":
-        return FieldTrainingConfig(batch_size=1, iterations=3000 if stage == "initial" else 800, lr=2e-3,
+        return FieldTrainingConfig(batch_size=1, iterations=3000, lr=2e-3,
                                    lr_schedule="cosine", lr_final=0.05)
     if name == "test":
         return FieldTrainingConfig(batch_size=2, n_occupancy=512, n_color=256, n_rays=128, iterations=4)

@@ -7,9 +7,9 @@ trains the initial stage on a 2-core CPU in about an hour: batch 1 and the paper
 3000 initial and 3000 fusion iterations (the fusion encoders start from the initial stage's; the whole demo
 recipe, ``refu-train all``, then takes about four hours here). The fusion stage had 800 until issue 16: its
 fused mesh was worse than the initial one (6 held-out subjects x 4 views, 256^3: Chamfer 0.97 vs 0.87 cm);
-trained as long as the initial stage it is better (README, *Measured*); with 60x fewer steps than the paper it takes
-a 10x higher learning rate (2e-3) annealed along a cosine to 1e-4 (the paper keeps 2e-4 constant): in
-5-minute overfit trials a constant 2e-4 to 1e-3 left the occupancy clearly short of a cosine-annealed 5e-3.
+trained as long as the initial stage it is better (0.84 cm; README, *Measured*). With 60x fewer steps than the
+paper the demo takes a 10x higher learning rate (2e-3) annealed along a cosine to 1e-4 (the paper keeps 2e-4
+constant): in 5-minute overfit trials a constant 2e-4 to 1e-3 left the occupancy clearly short of a cosine-annealed 5e-3.
 ``test``: batch 2, 512 + 256 points, 128 rays, 4 iterations, for the test suite.
 """
 

@@ -110,9 +110,14 @@ def _read_document(path: Path, kind: str) -> tuple[dict[str, Any], list[str]]:
 
 
 def _load_tensors(path: Path, names: Iterable[str], map_location: str | torch.device) -> dict[str, torch.Tensor]:
+    """The tensors ``names`` of ``path``, in memory of their own. safetensors' CPU tensors are views of the
+    file's memory map: a file rewritten in place (``cp new.safetensors it.safetensors``) under a running
+    viewer or training run would change its weights, and the stages a run carries into its next checkpoint
+    (measured: a refiner run's saved initial stage became the new file's bytes at the old offsets)."""
     try:
         with safe_open(str(path), framework="pt", device=str(map_location)) as f:
-            return {name: f.get_tensor(name) for name in names}
+            tensors = {name: f.get_tensor(name) for name in names}
+        return {name: t.clone() if t.device.type == "cpu" else t for name, t in tensors.items()}
     except SafetensorError as e:
         raise CheckpointError(f"{path}: safetensors could not read it: {e}") from e
 

@@ -516,3 +516,15 @@ def test_a_config_the_module_rejects_and_oversized_buffers_are_checkpoint_errors
     assert build_checked(lambda: Table(16), StageState(state_dict={}), name="s").table.shape == (16,)
     with pytest.raises(CheckpointError, match="the config implies .* values, the file stores 0"):
         build_checked(lambda: Table(MAX_UNSTORED_VALUES + 1), StageState(state_dict={}), name="s")
+
+
+def test_loaded_weights_do_not_change_when_the_file_is_rewritten_in_place(tmp_path):
+    """safetensors maps the file; the checkpoint's tensors must not follow a later in-place rewrite of it."""
+    path, other = tmp_path / "a.safetensors", tmp_path / "b.safetensors"
+    save_checkpoint(path, stages={"initial": StageState({"w": torch.zeros(4096)}, info={"steps": 1})})
+    save_checkpoint(other, stages={"initial": StageState({"w": torch.ones(4096)}, info={"steps": 2})})
+    loaded = load_checkpoint(path).stages["initial"].state_dict["w"]
+    with open(other, "rb") as src, open(path, "r+b") as dst:  # what cp does: same file, new bytes
+        dst.write(src.read())
+    assert load_checkpoint(path).stages["initial"].state_dict["w"].sum().item() == 4096  # the file did change
+    assert loaded.sum().item() == 0

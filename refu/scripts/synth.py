@@ -21,6 +21,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--voxel-size", type=float, default=0.006,
                    help="metres per voxel of the solid the meshes are extracted from (default: 0.006)")
     p.add_argument("--test-fraction", type=float, default=0.1, help="share of subjects in the test split")
+    p.add_argument("--accessories", type=float, default=0.0, metavar="RATE",
+                   help="each subject's chance of each opt-in accessory, in [0, 1]: a backpack, whose straps show "
+                        "on the front (default: 0, none; the subjects are then exactly those of earlier versions)")
     p.add_argument("--no-contact-sheet", action="store_true", help="skip contact_sheet.png")
     return p
 
@@ -41,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         result = synthesise(args.out, subjects=args.subjects, seed=args.seed, workers=args.workers,
                             voxel_size=args.voxel_size, test_fraction=args.test_fraction,
-                            progress=lambda n, total: bar.update(1))
+                            accessory_rate=args.accessories, progress=lambda n, total: bar.update(1))
     except (FileExistsError, ValueError) as err:
         bar.close()
         print(f"refu-synth: {err}", file=sys.stderr)

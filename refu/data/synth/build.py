@@ -8,6 +8,8 @@ voxel's rest-pose position (inverse skinning through the nearest vertex's blende
 skirts, long hair and buns add analytic solids in the pelvis' or head's rest frame. The union is
 meshed by marching cubes at 0, so the surface is watertight. Each vertex then takes the colour of the
 layer whose field is lowest there (the outermost), from `refu.data.textures` at its rest position.
+Opt-in accessories (a backpack: `refu.data.synth.accessories`) come from their own random stream, so a
+subject built without them is the same as before they existed.
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ from refu.body.sampling import sample_body
 from refu.body.voxelize import winding_volume
 from refu.data import textures as tx
 from refu.data.mesh import TexturedMesh
+from refu.data.synth.accessories import (Accessories, backpack_back_z, backpack_colors, pack_sdf,
+                                         sample_accessories, strap_layer)
 from refu.data.synth.garments import (Outfit, garment_layer, hair_layer, sample_outfit, shoe_layer,
                                       smoothstep)
 from refu.data.synth.distance import grid_band_distance
@@ -82,8 +86,11 @@ def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 
 def build_subject(model: AnnyBody, seed: int, *, subject_id: str | None = None,
-                  voxel_size: float = 0.006) -> SyntheticSubject:
-    """One clothed subject from ``seed`` (everything it draws comes from this seed)."""
+                  voxel_size: float = 0.006, accessory_rate: float = 0.0) -> SyntheticSubject:
+    """One clothed subject from ``seed`` (everything it draws comes from this seed).
+
+    ``accessory_rate``: the chance of each opt-in accessory (a backpack); 0, the default, draws none and
+    leaves the subject exactly as without the option."""
     rng = np.random.default_rng(seed)
     pose_name, params = sample_body(rng)
     rest = model.rest(params)
@@ -91,8 +98,10 @@ def build_subject(model: AnnyBody, seed: int, *, subject_id: str | None = None,
     regions = body_regions(rest.vertices, dict(zip(rest.joint_names, rest.joints)), rest.joint_names,
                            bone_index, bone_weight, dict(zip(rest.keypoint_names, rest.keypoints)))
     outfit = sample_outfit(rng, regions, gender=params.shape["gender"])
+    tops = [g for g in outfit.garments if g.kind not in ("trousers", "jeans", "shorts", "skirt")]
+    extras = sample_accessories(seed, regions, tops[-1].look.colors[0] if tops else tx.GREY, rate=accessory_rate)
     posed = _pose_body(model, params)
-    mesh_metric, labels = _solidify(posed, regions, outfit, voxel_size=voxel_size, seed=seed)
+    mesh_metric, labels = _solidify(posed, regions, outfit, voxel_size=voxel_size, seed=seed, extras=extras)
     norm = fit_normalisation(mesh_metric.vertices)
     mesh = mesh_metric.transformed(norm.scale, norm.translation)
     sid = subject_id or f"synth_{seed:06d}"
@@ -107,6 +116,9 @@ def build_subject(model: AnnyBody, seed: int, *, subject_id: str | None = None,
         "vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces)),
         "layer_vertex_counts": {k: int(v) for k, v in labels.items()},
     }
+    if accessory_rate > 0:  # absent without the option: those subjects' meta stays as it was
+        meta["accessory_rate"] = float(accessory_rate)
+        meta["accessories"] = extras.names
     return SyntheticSubject(sid, mesh, params.with_normalisation(norm), meta)
 
 
@@ -129,12 +141,12 @@ class _Solid:
 
 
 def _solidify(posed: _Posed, regions: BodyRegions, outfit: Outfit, *, voxel_size: float,
-              seed: int) -> tuple[TexturedMesh, dict[str, int]]:
+              seed: int, extras: Accessories = Accessories()) -> tuple[TexturedMesh, dict[str, int]]:
     h = voxel_size
     v = posed.vertices
-    layers = _layers(outfit, regions)  # name -> (coverage (V,), thickness (V,), wrinkle amplitude)
+    layers = _layers(outfit, regions, extras)  # name -> (coverage (V,), thickness (V,), wrinkle amplitude)
     max_t = max(float(np.max(t * (c > 0))) + amp for c, t, amp in layers.values()) + 2.0 * h
-    solids = _solids(outfit, regions, posed)
+    solids = _solids(outfit, regions, posed, extras)
     lo, hi = v.min(0) - max_t - 2 * h, v.max(0) + max_t + 2 * h
     for solid in solids:
         a, b = solid.posed_bounds()
@@ -199,7 +211,7 @@ def _solidify(posed: _Posed, regions: BodyRegions, outfit: Outfit, *, voxel_size
     _, nearest = cKDTree(v).query(mesh_verts, workers=-1)
     rest_mesh = _apply(posed.inv_vertex_T[nearest], mesh_verts)
     eyeball = regions.part[nearest] == PARTS.index("eye")
-    colors = _colours(label, names, rest_mesh, outfit, regions.landmarks, eyeball)
+    colors = _colours(label, names, rest_mesh, outfit, regions, eyeball, extras)
     counts = {n: int((label == i).sum()) for i, n in enumerate(names)}
     return TexturedMesh(mesh_verts, faces, vertex_colors=colors), counts
 
@@ -219,11 +231,17 @@ def _band(occ: np.ndarray, reach: float, coarse: int = 2) -> np.ndarray:
     return np.argwhere(fine[: occ.shape[0], : occ.shape[1], : occ.shape[2]])
 
 
-def _layers(outfit: Outfit, regions: BodyRegions) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
+def _layers(outfit: Outfit, regions: BodyRegions,
+            extras: Accessories = Accessories()) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
     out: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
     for g in outfit.garments:
         cov, thick = garment_layer(g, regions)
         out[g.kind] = (cov, thick, g.wrinkle)
+    if extras.backpack is not None:  # over every garment (the layers stack in this order)
+        where = regions.is_part("torso") & (regions.rest[:, 1] > extras.backpack.bottom)  # under the straps
+        over = max((float(np.max(t[where] * (c[where] > 0.5))) for c, t, _ in out.values()), default=0.0)
+        cov, thick = strap_layer(extras.backpack, regions, over)
+        out["backpack"] = (cov, thick, 0.0005)
     cov, thick = shoe_layer(outfit.shoes, regions)
     out["shoes"] = (cov, thick, 0.0008)
     cov, thick = hair_layer(outfit.hair, regions)
@@ -231,11 +249,18 @@ def _layers(outfit: Outfit, regions: BodyRegions) -> dict[str, tuple[np.ndarray,
     return out
 
 
-def _solids(outfit: Outfit, regions: BodyRegions, posed: _Posed) -> list[_Solid]:
-    """Skirt cones (pelvis rest frame), long-hair curtains and buns (head rest frame)."""
+def _solids(outfit: Outfit, regions: BodyRegions, posed: _Posed,
+            extras: Accessories = Accessories()) -> list[_Solid]:
+    """Skirt cones (pelvis rest frame), long-hair curtains and buns (head rest frame), a backpack
+    (upper torso rest frame)."""
     lm = regions.landmarks
     rest = regions.rest
     out: list[_Solid] = []
+    pack = extras.backpack
+    if pack is not None:
+        sdf, lower, upper = pack_sdf(pack, backpack_back_z(regions, pack))
+        upper_torso = regions.is_part("torso") & (rest[:, 1] > pack.bottom - 0.05)
+        out.append(_Solid("backpack", posed.T_posed_rest(rest, upper_torso), lower, upper, sdf))
     skirt = next((g for g in outfit.garments if g.skirt_hem_t > 0), None)
     if skirt is not None:
         top_y = lm.hip_y + (0.06 if skirt.kind == "dress" else 0.03)
@@ -296,7 +321,8 @@ def _solids(outfit: Outfit, regions: BodyRegions, posed: _Posed) -> list[_Solid]
 
 # -------------------------------------------------------------------------------------- colour
 def _colours(label: np.ndarray, names: list[str], rest: np.ndarray, outfit: Outfit,
-             lm: tx.Landmarks, eyeball: np.ndarray) -> np.ndarray:
+             regions: BodyRegions, eyeball: np.ndarray, extras: Accessories = Accessories()) -> np.ndarray:
+    lm = regions.landmarks
     colors = np.zeros((len(label), 3), dtype=np.float32)
     garments = {g.kind: g for g in outfit.garments}
     for i, name in enumerate(names):
@@ -310,6 +336,8 @@ def _colours(label: np.ndarray, names: list[str], rest: np.ndarray, outfit: Outf
             colors[sel] = tx.hair_colors(outfit.hair.look, p, lm)
         elif name == "shoes":
             colors[sel] = tx.shoe_colors(outfit.shoes.look, p, lm)
+        elif name == "backpack":
+            colors[sel] = backpack_colors(extras.backpack, p, lm, backpack_back_z(regions, extras.backpack))
         else:
             colors[sel] = tx.garment_colors(garments[name].look, p, lm)
     return colors

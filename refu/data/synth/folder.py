@@ -2,7 +2,8 @@
 
 Layout (read back by `refu.data.scans`):
 
-    DIR/index.json                  {"format": "refu.synth/1", "seed", "subjects": [...], "splits": {...}}
+    DIR/index.json                  {"format": "refu.synth/1", "seed", "accessory_rate", "subjects": [...],
+                                     "splits": {...}}
     DIR/contact_sheet.png           front/back renders of every subject
     DIR/<id>/mesh.ply               watertight, vertex colours, normalised into the world box
     DIR/<id>/body.json              exact body parameters (refu.body/1) with the same normalisation
@@ -91,14 +92,15 @@ def _worker_init() -> None:
 _MODEL = None  # one body model per worker process, set by _worker_init (never in the parent)
 
 
-def _build_and_write(out: str, index: int, seed: int, voxel_size: float) -> tuple[str, float]:
+def _build_and_write(out: str, index: int, seed: int, voxel_size: float,
+                     accessory_rate: float = 0.0) -> tuple[str, float]:
     import time
 
     from refu.data.synth.build import build_subject
 
     start = time.perf_counter()
     sid = subject_id(index)
-    subject = build_subject(_MODEL, seed, subject_id=sid, voxel_size=voxel_size)
+    subject = build_subject(_MODEL, seed, subject_id=sid, voxel_size=voxel_size, accessory_rate=accessory_rate)
     final = Path(out) / sid
     tmp = Path(out) / f".{sid}.partial-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -113,10 +115,14 @@ def _build_and_write(out: str, index: int, seed: int, voxel_size: float) -> tupl
 
 
 def synthesise(out: str | Path, *, subjects: int, seed: int, workers: int = 2, voxel_size: float = 0.006,
-               test_fraction: float = 0.1, progress: Callable[[int, int], None] | None = None) -> SynthResult:
-    """Make (or complete) a folder of ``subjects`` synthetic subjects from ``seed``."""
+               test_fraction: float = 0.1, progress: Callable[[int, int], None] | None = None,
+               accessory_rate: float = 0.0) -> SynthResult:
+    """Make (or complete) a folder of ``subjects`` synthetic subjects from ``seed``; ``accessory_rate`` is
+    each subject's chance of each opt-in accessory (`refu.data.synth.accessories`; 0 draws none)."""
     if subjects < 1:
         raise ValueError("--subjects must be at least 1")
+    if not 0.0 <= accessory_rate <= 1.0:
+        raise ValueError(f"--accessories must be a rate in [0, 1], got {accessory_rate}")
     out = Path(out)
     check_output_folder(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -125,6 +131,9 @@ def synthesise(out: str | Path, *, subjects: int, seed: int, workers: int = 2, v
         if int(old.get("seed", seed)) != seed:
             raise FileExistsError(f"{out} was made with --seed {old['seed']}; use that seed to extend it, "
                                   "or another --out")
+        if float(old.get("accessory_rate", 0.0)) != accessory_rate:  # folders from before the option have none
+            raise FileExistsError(f"{out} was made with --accessories {float(old.get('accessory_rate', 0.0)):g}; "
+                                  "use that rate to extend it, or another --out")
     todo = [i for i in range(subjects) if not is_complete(out / subject_id(i))]
     kept = [subject_id(i) for i in range(subjects) if i not in todo]
     built: list[str] = []
@@ -135,7 +144,8 @@ def synthesise(out: str | Path, *, subjects: int, seed: int, workers: int = 2, v
 
         with ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo))), mp_context=mp.get_context("spawn"),
                                  initializer=_worker_init) as pool:
-            futures = {pool.submit(_build_and_write, str(out), i, subject_seed(seed, i), voxel_size): i for i in todo}
+            futures = {pool.submit(_build_and_write, str(out), i, subject_seed(seed, i), voxel_size, accessory_rate): i
+                       for i in todo}
             for n, fut in enumerate(as_completed(futures), 1):
                 try:
                     sid, dt = fut.result()
@@ -153,7 +163,7 @@ def synthesise(out: str | Path, *, subjects: int, seed: int, workers: int = 2, v
     for sid in ids:
         splits[split_of(int(sid.split("_")[1]), seed, test_fraction)].append(sid)
     index = {"format": INDEX_FORMAT, "seed": seed, "test_fraction": test_fraction, "voxel_size_m": voxel_size,
-             "subjects": ids, "splits": splits}
+             "accessory_rate": accessory_rate, "subjects": ids, "splits": splits}
     tmp = out / ".index.json.tmp"
     tmp.write_text(json.dumps(index, indent=1))
     tmp.replace(out / "index.json")

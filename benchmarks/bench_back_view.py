@@ -45,6 +45,7 @@ as ``bench_refine``) is saved, by default to ``runs/back_view_sheet.png`` (``run
 from __future__ import annotations
 
 import argparse
+import json
 import math
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
@@ -176,16 +177,37 @@ def view_line(r: ViewScores) -> str:
     return line
 
 
-def report(rows: list[ViewScores], split: str) -> None:
-    """Print the means over ``rows`` (module docstring): fidelity, front leak (the back only), faces."""
+def fidelity_line(rows: list[ViewScores], where: str) -> str:
+    """Mean L1 and PSNR of the coarse and refined views over ``rows``, and the refined/coarse change."""
     n, target = len(rows), rows[0].target
     mean = {k: (float(np.mean([r.scores[k][0] for r in rows])), float(np.mean([r.scores[k][1] for r in rows])))
             for k in ("coarse", "refined")}
     (cl1, cpsnr), (rl1, rpsnr) = mean["coarse"], mean["refined"]
     change = f"{abs(100 * (1 - rl1 / cl1)):.1f}% {'lower' if rl1 <= cl1 else 'higher'}"
     what = "fidelity" if target == "back" else f"fidelity of the {target} view"
-    print(f"{what}, mean over {n} views of split {split!r}: coarse L1 {cl1:.4f} PSNR {cpsnr:.2f} dB; refined L1 "
-          f"{rl1:.4f} PSNR {rpsnr:.2f} dB; refined/coarse L1 {rl1 / cl1:.3f} ({change}), PSNR {rpsnr - cpsnr:+.2f} dB")
+    return (f"{what}, mean over {n} views {where}: coarse L1 {cl1:.4f} PSNR {cpsnr:.2f} dB; refined L1 "
+            f"{rl1:.4f} PSNR {rpsnr:.2f} dB; refined/coarse L1 {rl1 / cl1:.3f} ({change}), PSNR {rpsnr - cpsnr:+.2f} dB")
+
+
+def report_accessories(rows: list[ViewScores], data: Path) -> None:
+    """For a folder made with ``refu-synth --accessories``: the fidelity of the views of the subjects with
+    each set of accessories (their ``meta.json``), e.g. with a backpack and without."""
+    groups: dict[str, list[ViewScores]] = {}
+    for r in rows:
+        meta_path = data / r.subject_id / "meta.json"
+        meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+        if "accessories" not in meta:
+            return  # made without the option: nothing to split by
+        key = "with " + " and ".join(meta["accessories"]) if meta["accessories"] else "without accessories"
+        groups.setdefault(key, []).append(r)
+    for key in sorted(groups):
+        print(fidelity_line(groups[key], f"of subjects {key}"))
+
+
+def report(rows: list[ViewScores], split: str) -> None:
+    """Print the means over ``rows`` (module docstring): fidelity, front leak (the back only), faces."""
+    target = rows[0].target
+    print(fidelity_line(rows, f"of split {split!r}"))
     if target == "back":
         report_leak(rows)
     else:
@@ -249,6 +271,7 @@ def main() -> None:
     if not rows:
         raise SystemExit(f"no source views in split {args.split!r} of {args.data}")
     report(rows, args.split)
+    report_accessories(rows, args.data)
     save_sheet(sheet, sheet_path)
     columns = ("source | coarse | refined | ground truth" if args.target == "back" else
                f"source | coarse {args.target} | refined {args.target} | true {args.target}")

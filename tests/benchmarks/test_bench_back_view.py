@@ -99,3 +99,28 @@ def test_the_side_target_is_the_initial_field_seen_from_that_camera_scored_witho
     out = capsys.readouterr().out
     assert "fidelity of the left view, mean over 1 views" in out and "front leak: back view only" in out
     assert "mirrored source" not in out
+
+
+def test_views_are_also_reported_by_the_accessories_their_subject_carries(tmp_path, capsys):
+    import json
+
+    from bench_back_view import ViewScores, report_accessories
+
+    def row(sid, coarse, refined):
+        return ViewScores(subject_id=sid, yaw=0.0, scores={"coarse": (coarse, 15.0), "refined": (refined, 16.0),
+                                                           "truth": (0.0, math.inf)}, leak={}, spread=math.nan,
+                          faces=None)
+
+    for sid, extras in (("a", ["backpack"]), ("b", []), ("c", ["backpack"])):
+        (tmp_path / sid).mkdir()
+        (tmp_path / sid / "meta.json").write_text(json.dumps({"accessories": extras}))
+    rows = [row("a", 0.1, 0.08), row("b", 0.1, 0.1), row("c", 0.2, 0.1)]
+    report_accessories(rows, tmp_path)
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 2
+    assert out[0].startswith("fidelity, mean over 2 views of subjects with backpack: coarse L1 0.1500")
+    assert "refined L1 0.0900" in out[0] and "(40.0% lower)" in out[0]
+    assert out[1].startswith("fidelity, mean over 1 views of subjects without accessories: coarse L1 0.1000")
+    (tmp_path / "b" / "meta.json").write_text("{}")  # a folder made without the option: no split
+    report_accessories(rows, tmp_path)
+    assert capsys.readouterr().out == ""

@@ -16,11 +16,13 @@ belong to one layer, ``backpack``, and take its colours from :func:`backpack_col
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from refu.data import textures as tx
+from refu.data.synth.garments import smoothstep
 from refu.data.synth.regions import BodyRegions
 
 ACCESSORY_STREAM = 0xACCE55
@@ -53,6 +55,8 @@ class BackpackSpec:
     """Height where the straps end on the front (a buckle)."""
     chest_strap: float
     """Height of the strap across the chest joining the two (front)."""
+    back_z: float = 0.0
+    """z of the rest body's back where the pack rests (:func:`backpack_back_z`, set by :func:`sample_accessories`)."""
 
     @property
     def bottom(self) -> float:
@@ -90,16 +94,12 @@ def sample_accessories(seed: int, regions: BodyRegions, outer_top: tx.RGB, *, ra
     color = tx.common._jitter(rng, _distinct(rng, _PACK_COLOURS, outer_top))
     trim = tuple(float(c) for c in np.clip(np.asarray(color) * u(0.35, 0.6) + u(0.0, 0.05), 0, 1))
     top = lm.neck_y - u(0.03, 0.08)
-    return Accessories(BackpackSpec(
+    pack = BackpackSpec(
         color=color, trim=trim, half_width=lm.torso_half_width * u(0.62, 0.8), top=top,
         height=min(u(0.3, 0.42), top - lm.waist_y + 0.06), depth=u(0.08, 0.14),
         strap_x=lm.torso_half_width * u(0.42, 0.55), strap_half_width=u(0.02, 0.028),
-        strap_end=lm.chest_y - u(0.06, 0.13), chest_strap=lm.chest_y + u(0.0, 0.05)))
-
-
-def _smoothstep(x: np.ndarray) -> np.ndarray:
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)
+        strap_end=lm.chest_y - u(0.06, 0.13), chest_strap=lm.chest_y + u(0.0, 0.05))
+    return Accessories(dataclasses.replace(pack, back_z=backpack_back_z(regions, pack)))
 
 
 def backpack_back_z(regions: BodyRegions, pack: BackpackSpec) -> float:
@@ -118,19 +118,19 @@ def strap_layer(pack: BackpackSpec, regions: BodyRegions, over: float) -> tuple[
     upper = regions.is_part("torso") & (y > pack.bottom)
     front = z > lm.axis_z
     edge = 0.006
-    across = _smoothstep((pack.strap_half_width - np.abs(np.abs(x) - pack.strap_x)) / edge + 0.5)
-    shoulder = np.where(front, _smoothstep((y - pack.strap_end) / edge + 0.5), 1.0)
-    chest = _smoothstep((0.5 * pack.strap_half_width - np.abs(y - pack.chest_strap)) / edge + 0.5) \
+    across = smoothstep((pack.strap_half_width - np.abs(np.abs(x) - pack.strap_x)) / edge + 0.5)
+    shoulder = np.where(front, smoothstep((y - pack.strap_end) / edge + 0.5), 1.0)
+    chest = smoothstep((0.5 * pack.strap_half_width - np.abs(y - pack.chest_strap)) / edge + 0.5) \
         * (np.abs(x) < pack.strap_x) * front
     cov = np.where(upper, np.maximum(across * shoulder, chest), 0.0)
     return cov, np.full(len(rest), over + 0.004)
 
 
-def pack_sdf(pack: BackpackSpec, back_z: float):
+def pack_sdf(pack: BackpackSpec):
     """Signed distance (rest points (N, 3) -> (N,), negative inside) of the pack: a rounded box standing
-    ``depth`` off the back from 1 cm inside it, a little narrower at the top."""
+    ``depth`` off the back (``pack.back_z``) from 1 cm inside it, a little narrower at the top."""
     r = 0.03
-    z0, z1 = back_z - pack.depth, back_z + 0.01
+    z0, z1 = pack.back_z - pack.depth, pack.back_z + 0.01
     centre = np.array([0.0, pack.bottom + 0.5 * pack.height, 0.5 * (z0 + z1)])
 
     def sdf(q: np.ndarray) -> np.ndarray:
@@ -145,7 +145,7 @@ def pack_sdf(pack: BackpackSpec, back_z: float):
     return sdf, lower, upper
 
 
-def backpack_colors(pack: BackpackSpec, rest: np.ndarray, lm: tx.Landmarks, back_z: float) -> np.ndarray:
+def backpack_colors(pack: BackpackSpec, rest: np.ndarray, lm: tx.Landmarks) -> np.ndarray:
     """sRGB (N, 3) of the backpack layer at rest points (N, 3): the pack's colour with a darker front pocket
     on its lower half and a zipper line round it; buckles at the straps' ends; slight fabric noise."""
     x, y, z = rest[:, 0], rest[:, 1], rest[:, 2]
@@ -153,8 +153,8 @@ def backpack_colors(pack: BackpackSpec, rest: np.ndarray, lm: tx.Landmarks, back
     trim = np.asarray(pack.trim, np.float32)
     noise = tx.common._grain(rest.T.astype(np.float32), 0.012, seed=17)
     colors = np.clip(base[None] * (0.94 + 0.08 * noise[:, None]), 0, 1).astype(np.float32)
-    on_pack = z < back_z - 0.02
-    outer = on_pack & (z < back_z - 0.6 * pack.depth)  # the face away from the back
+    on_pack = z < pack.back_z - 0.02
+    outer = on_pack & (z < pack.back_z - 0.6 * pack.depth)  # the face away from the back
     pocket_top = pack.bottom + 0.45 * pack.height
     pocket = outer & (y < pocket_top) & (np.abs(x) < 0.75 * pack.half_width)
     zipper = outer & (np.abs(y - pocket_top) < 0.006) & (np.abs(x) < 0.75 * pack.half_width)

@@ -28,8 +28,7 @@ from refu.body.sampling import sample_body
 from refu.body.voxelize import winding_volume
 from refu.data import textures as tx
 from refu.data.mesh import TexturedMesh
-from refu.data.synth.accessories import (Accessories, backpack_back_z, backpack_colors, pack_sdf,
-                                         sample_accessories, strap_layer)
+from refu.data.synth.accessories import Accessories, backpack_colors, pack_sdf, sample_accessories, strap_layer
 from refu.data.synth.garments import (Outfit, garment_layer, hair_layer, sample_outfit, shoe_layer,
                                       smoothstep)
 from refu.data.synth.distance import grid_band_distance
@@ -258,7 +257,7 @@ def _solids(outfit: Outfit, regions: BodyRegions, posed: _Posed,
     out: list[_Solid] = []
     pack = extras.backpack
     if pack is not None:
-        sdf, lower, upper = pack_sdf(pack, backpack_back_z(regions, pack))
+        sdf, lower, upper = pack_sdf(pack)
         upper_torso = regions.is_part("torso") & (rest[:, 1] > pack.bottom - 0.05)
         out.append(_Solid("backpack", posed.T_posed_rest(rest, upper_torso), lower, upper, sdf))
     skirt = next((g for g in outfit.garments if g.skirt_hem_t > 0), None)
@@ -337,7 +336,7 @@ def _colours(label: np.ndarray, names: list[str], rest: np.ndarray, outfit: Outf
         elif name == "shoes":
             colors[sel] = tx.shoe_colors(outfit.shoes.look, p, lm)
         elif name == "backpack":
-            colors[sel] = backpack_colors(extras.backpack, p, lm, backpack_back_z(regions, extras.backpack))
+            colors[sel] = backpack_colors(extras.backpack, p, lm)
         else:
             colors[sel] = tx.garment_colors(garments[name].look, p, lm)
     return colors

@@ -193,16 +193,66 @@ def facing_camera(R: np.ndarray, camera: Camera, *, limit_deg: float = 90.0) -> 
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]) @ R
 
 
+FOLLOWERS: dict[str, tuple[str, ...]] = {"left_ankle": ("left_heel", "left_big_toe"),
+                                         "right_ankle": ("right_heel", "right_big_toe")}
+"""Keypoints carried along, unchanged relative to it, when :func:`limbs_in_image` moves a limb's end keypoint."""
+
+
+def limbs_in_image(targets: KeypointTargets, *, min_plane: float = 1e-3, max_elevation: float = 0.97
+                   ) -> KeypointTargets:
+    """``targets`` with each :data:`LIMBS` direction of its 3D ``world`` turned to point where the 2D keypoints
+    point in the image, keeping its elevation out of the image plane and its length.
+
+    The 2D landmarks are accurate; the 3D ones are not (in depth, but in the image plane too: on the 36 held-out
+    views of ``benchmarks/bench_body_init.py`` MediaPipe's limb directions were 15.9 degrees off on average, 14.7
+    with their image-plane part taken from the 2D landmarks; the lifter's 12.0 -> 10.8). ``world`` is in our axes of
+    a yaw-0, pitch-0 camera (:class:`~refu.inputs.body_fit.KeypointTargets`), so a limb's image-plane direction is
+    ``(du, -dv)`` of its 2D keypoints and its elevation its ``z`` over its length. Limbs are rebuilt from the torso
+    outwards (a forearm starts at the moved elbow); the torso's keypoints (the facing), the head's and any limb whose
+    2D length is under ``min_plane`` image units or whose elevation's sine is over ``max_elevation`` (pointing at or
+    away from the camera, where the image says little about its direction) keep their 3D."""
+    if targets.world is None:
+        return targets
+    index = {n: i for i, n in enumerate(targets.names)}
+    world = np.array(targets.world, dtype=np.float64)
+    original = np.array(targets.world, dtype=np.float64)
+    for _, _, head, tail in LIMBS:
+        if head not in index or tail not in index:
+            continue
+        h, t = index[head], index[tail]
+        limb = original[t] - original[h]
+        length = float(np.linalg.norm(limb))
+        du = targets.uv[t] - targets.uv[h]
+        plane = np.array([du[0], -du[1]])
+        norm = float(np.linalg.norm(plane))
+        if length < 1e-9 or norm < min_plane or abs(limb[2]) / length > max_elevation:
+            moved = limb
+        else:
+            e = limb[2] / length
+            moved = length * np.concatenate([np.sqrt(max(1.0 - e * e, 0.0)) * plane / norm, [e]])
+        shift = world[h] + moved - world[t]
+        world[t] += shift
+        for follower in FOLLOWERS.get(tail, ()):
+            if follower in index:
+                world[index[follower]] += shift
+    return replace(targets, world=world, source=f"{targets.source}, limbs turned to the 2D keypoints")
+
+
 def landmark_body(body: AnnyBody, targets: KeypointTargets, camera: Camera, *, shape: dict[str, float] | None = None,
                   pose: dict[str, tuple[float, float, float]] | None = None, min_face_visibility: float = 0.5,
-                  unseen: bool = True, lifter: PoseLifter | None = None) -> tuple[BodyParams, LandmarkPose] | None:
+                  unseen: bool = True, lifter: PoseLifter | None = None, limbs_from_image: bool = False
+                  ) -> tuple[BodyParams, LandmarkPose] | None:
     """A body posed from ``targets`` (:func:`landmark_pose`) with ``shape`` (default: the average phenotypes) and
     ``pose`` for the bones the landmarks do not set (default: rest), placed in the world box of ``camera`` so
     that its keypoints project onto the targets' 2D keypoints (:func:`placement`); None when the landmarks do
     not give a torso. ``lifter``: the targets' 3D landmarks are first replaced by its lifted ones
-    (:meth:`refu.body.pose_lifter.PoseLifter.lift`), which the returned ``LandmarkPose.targets`` then carry."""
+    (:meth:`refu.body.pose_lifter.PoseLifter.lift`), which the returned ``LandmarkPose.targets`` then carry;
+    ``limbs_from_image``: then the limbs' image-plane directions are taken from the 2D keypoints
+    (:func:`limbs_in_image`)."""
     if lifter is not None and targets.world is not None:
         targets = lifter.lift(targets)
+    if limbs_from_image:
+        targets = limbs_in_image(targets)
     shape = dict(body.default_shape(), **(shape or {}))
     found = landmark_pose(targets, rest_keypoints(body, shape), camera, min_face_visibility=min_face_visibility,
                           unseen=unseen)

@@ -92,7 +92,20 @@ person and 2 false ones among the 125 person-less photographs (0 before the padd
 MAX_TORSO_TILT_DEG = 40.0
 """A person's torso (hip midpoint to shoulder midpoint) leans at most this far from the picture's up direction.
 Renders of standing people: 98% within 14 degrees; scikit-image's cameraman (leaning) 19-29; false people found in
-photographs: half beyond 80 (a motorcycle's tank read as a lying torso)."""
+photographs: half beyond 80 (a motorcycle's tank read as a lying torso). A detection whose body is clearly seen may
+lean further (:data:`LEANING_TILT_DEG`)."""
+LEANING_TILT_DEG = 65.0
+"""The torso may lean this far from up when the mean visibility of the body's 12 limb and torso landmarks
+(shoulders, elbows, wrists, hips, knees, ankles) is at least :data:`LEANING_MIN_VISIBILITY`. Real people bend
+further than renders do: in Pose2Sim's four-camera demo (``benchmarks/bench_real_multiview.py``; a man side-bending
+on a force plate, 10 frames x 4 cameras) 18 of 40 crops lean 40-63 degrees, each with mean visibility 0.88-0.99, and
+40 degrees refused them all; the false people among ``benchmarks/bench_detect.py``'s 125 person-less pictures that
+lean 40-75 degrees had mean visibility 0.62-0.81. Both sets chose these values; there is no third to confirm them."""
+LEANING_MIN_VISIBILITY = 0.85
+"""See :data:`LEANING_TILT_DEG`."""
+BODY_LANDMARKS = ("left_shoulder", "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist",
+                  "left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle")
+"""The landmarks whose mean visibility lets a torso lean up to :data:`LEANING_TILT_DEG`."""
 SEEN_VISIBILITY = 0.5
 """A landmark is *seen* when its visibility is at least this and it lies inside the picture."""
 MIN_SEEN_ON_MASK = 0.8
@@ -190,7 +203,7 @@ def _listed(words: tuple[str, ...]) -> str:
 def implausible_person(person: PhotoPerson) -> str | None:
     """Why ``person`` is not a plausible detection of a person (None when it is): both shoulders must lie inside
     the picture, the torso (hip midpoint to shoulder midpoint, in pixels) must lean at most
-    :data:`MAX_TORSO_TILT_DEG` from up, a hip and a knee must be seen (:data:`SEEN_VISIBILITY`) unless both lie
+    :data:`MAX_TORSO_TILT_DEG` from up (:data:`LEANING_TILT_DEG` when its body is clearly seen), a hip and a knee must be seen (:data:`SEEN_VISIBILITY`) unless both lie
     outside the picture (a half-body portrait's legs lie below it; a motorcycle's mirror read as a head and
     shoulders has its "knees" in the picture, unseen), and at least :data:`MIN_SEEN_ON_MASK` of the seen
     landmarks must lie on the person mask dilated by 2 px. The hip and knee rule refused 21 of 1847 single-pass
@@ -211,7 +224,8 @@ def implausible_person(person: PhotoPerson) -> str | None:
     if not np.hypot(*axis) > 0.0:
         return "no torso (shoulders and hips at one point)"
     tilt = float(np.degrees(np.arctan2(abs(axis[0]), -axis[1])))
-    if tilt > MAX_TORSO_TILT_DEG:
+    body_seen = float(person.visibility[[LANDMARK_NAMES.index(n) for n in BODY_LANDMARKS]].mean())
+    if tilt > (LEANING_TILT_DEG if body_seen >= LEANING_MIN_VISIBILITY else MAX_TORSO_TILT_DEG):
         return f"torso {tilt:.0f} deg from upright"
     seen = inside & (person.visibility >= SEEN_VISIBILITY)
     if not seen.any():

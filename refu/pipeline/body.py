@@ -84,23 +84,39 @@ class BodyStageSettings:
     degrees); front views 14.55 -> 10.78 cm, away views 12.27 -> 12.36. The lifter learned the synthetic
     sampler's poses, which the held-out subjects share and photographs do not. On the README's real photograph
     (``scripts/make_photo_figure.py``) the lifted start folded both outstretched arms against the torso and the
-    fused mesh lost them, where ``landmarks`` fits them: so ``landmarks`` stays the default and ``lifter`` is
-    opt-in until it is trained on more than the sampler's poses."""
+    fused mesh lost them, where ``landmarks`` fits them (with ``limbs_from_image``, now the default, it keeps
+    them). On the 19 real views with a face towards the camera of ``benchmarks/bench_real_multiview.py`` the
+    lifter is worse than the landmarks: limbs 14.0 -> 23.0 degrees off (16.7 with ``limbs_from_image``), facing
+    8.2 -> 17.0 degrees, PA-MPJPE 6.9 -> 10.8 cm (8.0). So ``landmarks`` stays the default and ``lifter`` is opt-in
+    until it is trained on more than the sampler's poses."""
     lift_away: bool = True
     """With ``start="lifter"``: lift the landmarks of a person whose face is not turned towards the camera too
     (False: such a person keeps MediaPipe's own 3D landmarks, as with ``start="landmarks"``; measured as above:
     11.64 cm, PA 8.14, 92% within 30 degrees)."""
+    limbs_from_image: bool = True
+    """Turn the 3D landmarks' limb directions (MediaPipe's or the lifter's) to point where the 2D keypoints point in
+    the image, keeping their elevation out of the image plane (:func:`refu.inputs.landmark_init.limbs_in_image`).
+    On the 40 real views of ``benchmarks/bench_real_multiview.py`` (with ``away="landmarks"``): limbs 17.8 -> 17.1
+    degrees off, PA-MPJPE 7.5 -> 7.3 cm, facing within 30 degrees 98% both; on the 36 held-out renders of
+    ``bench_body_init.py`` 14.85 -> 14.92 cm (with ``away="estimator"``: 13.39 -> 13.47). With the lifter it is
+    what keeps the lifted limbs on the photograph: on the README's photo the lifted start without it folded the
+    arms against the torso, with it the arms lie on the picture's."""
     sectors: int = 2
     """The estimator's most likely facing directions fitted when it starts the body (lowest energy wins)."""
     estimator_after_landmarks: int = 0
     """Estimator sectors fitted too after a landmark start (0: the landmark start alone; on held-out renders the
     landmark start always had the lower energy, so extra sectors only cost time)."""
-    away: Literal["landmarks", "estimator"] = "estimator"
+    away: Literal["landmarks", "estimator"] = "landmarks"
     """A person whose face is not turned towards the camera (seen from behind or the side) starts from
     ``landmarks``, or from the ``estimator``'s sectors that face within 90 degrees of the landmarks' facing
-    (the landmarks when none does). On held-out renders MediaPipe's facing stayed reliable from behind, its limbs
-    did not (15-50 degrees off): on 18 side and back views the estimator's agreeing sectors fitted to 13.8 cm,
-    the landmark start to 17.5 cm."""
+    (the landmarks when none does). ``landmarks`` since the eighth session: on real photographs
+    (``benchmarks/bench_real_multiview.py``, Pose2Sim's four-camera demo, 21 views with no face towards the
+    camera) the estimator's sectors fitted to limbs 39.4 degrees off, facing 41.5 degrees off (33% within 30) and
+    PA-MPJPE 15.9 cm, the landmarks to 21.2 degrees, 15.8 (95%) and 8.1 cm: the estimator, trained on renders, does
+    not carry over to photographs, as issue 15 asks (the estimator only where MediaPipe is absent or finds nobody).
+    On the held-out renders the estimator was the better one (``bench_body_init.py``, 12 views facing away: 12.32
+    cm against 17.35, facing within 30 degrees 83% against 100%; all 36 views 13.39 -> 14.85 cm): it learned
+    those renders' bodies."""
     landmark_steps: int = 20
     """At most this many fit steps after a landmark start (it starts close: 50 steps fitted no better than 20)."""
     occupancy_vertices: int = 500
@@ -242,7 +258,7 @@ def _starts(estimator: BodyEstimator | None, model: BodyModel, inputs: FramedInp
         if lifter is not None and not settings.lift_away and not face_towards_camera(keypoints, inputs.camera):
             lifter = None  # seen from behind or the side: MediaPipe's own 3D, as start="landmarks"
         landmark = landmark_body(model, keypoints, inputs.camera, shape=None if guess is None else guess[0].shape,
-                                 lifter=lifter)
+                                 lifter=lifter, limbs_from_image=settings.limbs_from_image)
     if landmark is None:
         if guess is None:
             raise ReconstructionError("no body parameters: this checkpoint has no body estimator and MediaPipe gave "

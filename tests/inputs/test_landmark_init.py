@@ -17,7 +17,7 @@ from refu.body.sampling import sample_body
 from refu.cameras import Camera
 from refu.inputs.body_fit import KeypointTargets
 from refu.inputs.landmark_init import (LIMBS, face_towards_camera, facing_camera, landmark_body, landmark_pose,
-                                       rest_keypoints, swap_sides)
+                                       limbs_in_image, rest_keypoints, swap_sides)
 from refu.inputs.photo import CORRESPONDENCES
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -53,6 +53,59 @@ def _landmarks(anny_body, camera, *, yaw, pitch=0.0, pose="walking_l", seed=4, f
     world = world @ to_cam.T + noise * np.random.default_rng(seed).normal(size=world.shape)
     targets = KeypointTargets(names=NAMES, uv=uv, weight=weight, world=world, source="synthetic")
     return types.SimpleNamespace(truth=truth, mesh=mesh, targets=targets, yaw=_yaw(R.as_matrix()))
+
+
+def _limb_angles(world: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    out = {}
+    for bone, _, head, tail in LIMBS:
+        a = world[NAMES.index(tail)] - world[NAMES.index(head)]
+        b = truth[NAMES.index(tail)] - truth[NAMES.index(head)]
+        out[bone] = float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
+    return out
+
+
+@pytest.mark.parametrize("yaw", [0, 60, 180])
+def test_limbs_in_image_take_their_image_plane_direction_from_the_2d_keypoints(anny_body, yaw):
+    camera = Camera(resolution=256)
+    scene = _landmarks(anny_body, camera, yaw=yaw, pose="arms_forward")
+    exact = scene.targets.world
+    # Spoil the 3D the way a detector does in the image plane: every limb's end swung by 25 degrees about the
+    # camera's axis, its elevation and length kept.
+    spoilt = exact.copy()
+    c, s = np.cos(np.radians(25.0)), np.sin(np.radians(25.0))
+    turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    for _, _, head, tail in LIMBS:
+        h, t = NAMES.index(head), NAMES.index(tail)
+        spoilt[t] = spoilt[h] + turn @ (exact[t] - exact[h])
+    before = _limb_angles(spoilt, exact)
+    fixed = limbs_in_image(replace(scene.targets, world=spoilt))
+    after = _limb_angles(fixed.world, exact)
+    assert min(before.values()) > 5.0
+    # Back within a few degrees (the perspective camera bends image directions a little).
+    assert max(after.values()) < 4.0, after
+    # Lengths kept; torso and head rows untouched; the 2D keypoints are not changed.
+    for _, _, head, tail in LIMBS:
+        h, t = NAMES.index(head), NAMES.index(tail)
+        assert np.linalg.norm(fixed.world[t] - fixed.world[h]) == pytest.approx(np.linalg.norm(spoilt[t] - spoilt[h]))
+    for n in ("nose", "left_ear", "left_shoulder", "right_shoulder", "left_hip", "right_hip"):
+        assert np.array_equal(fixed.world[NAMES.index(n)], spoilt[NAMES.index(n)])
+    assert np.array_equal(fixed.uv, scene.targets.uv)
+    # The feet travel with their ankles.
+    heel, ankle = NAMES.index("left_heel"), NAMES.index("left_ankle")
+    assert np.allclose(fixed.world[heel] - fixed.world[ankle], spoilt[heel] - spoilt[ankle])
+
+
+def test_limbs_in_image_keep_a_limb_that_points_at_the_camera(anny_body):
+    camera = Camera(resolution=256)
+    scene = _landmarks(anny_body, camera, yaw=0, pose="arms_forward")
+    world = scene.targets.world.copy()
+    e, w = NAMES.index("left_elbow"), NAMES.index("left_wrist")
+    uv = scene.targets.uv.copy()
+    uv[w] = uv[e]  # the forearm is foreshortened to nothing in the image
+    world[w] = world[e] + np.array([0.0, 0.0, 0.25])
+    fixed = limbs_in_image(replace(scene.targets, uv=uv, world=world))
+    assert np.allclose(fixed.world[w] - fixed.world[e], world[w] - world[e])
+    assert limbs_in_image(replace(scene.targets, world=None)).world is None
 
 
 @pytest.mark.parametrize("yaw,pitch", [(0, 0), (90, 0), (180, 0), (270, 0), (30, 15), (200, -10)])
@@ -241,21 +294,22 @@ def test_mediapipe_world_axes_on_renders_of_known_bodies(anny_body, sample):
 
 
 def test_a_person_seen_from_behind_starts_from_an_estimator_sector_that_agrees(anny_body, stage):
-    """No face towards the camera: the estimator's sectors facing within 90 degrees of MediaPipe's facing start
-    the fit (``away="estimator"``), the landmarks when none does or with ``away="landmarks"``."""
+    """No face towards the camera: with ``away="estimator"`` the estimator's sectors facing within 90 degrees of
+    MediaPipe's facing start the fit (the landmarks when none does); by default (``away="landmarks"``) the
+    landmarks do."""
     from refu.pipeline.body import BodyStageSettings, estimated_body
 
     camera = stage.inputs.camera
     back = _landmarks(anny_body, camera, yaw=180, face=False)
     common = dict(steps=1, resolution=stage.preset.body_resolution, keypoints=back.targets)
-    posed = estimated_body(stage.estimator, anny_body, stage.field, stage.inputs, **common)
+    posed = estimated_body(stage.estimator, anny_body, stage.field, stage.inputs,
+                           settings=BodyStageSettings(away="estimator"), **common)
     if "agreeing with MediaPipe's facing" in posed.notes[0]:
         assert _wrapped(_yaw(Rotation.from_rotvec(posed.estimated.global_rotation).as_matrix()), 180.0) <= 90.0
     else:
         assert "MediaPipe's 3D landmarks" in posed.notes[0]
-    kept = estimated_body(stage.estimator, anny_body, stage.field, stage.inputs,
-                          settings=BodyStageSettings(away="landmarks"), **common)
-    assert "MediaPipe's 3D landmarks" in kept.notes[0]
+    kept = estimated_body(stage.estimator, anny_body, stage.field, stage.inputs, **common)  # the default
+    assert BodyStageSettings().away == "landmarks" and "MediaPipe's 3D landmarks" in kept.notes[0]
     with pytest.raises(ValueError, match="away"):
         BodyStageSettings(away="never")
 

@@ -132,9 +132,13 @@ def test_what_makes_a_detection_implausible():
     assert implausible_person(person(keypoints=kp)) == "a shoulder lies outside the picture"
     kp = good.keypoints.copy()
     kp[[23, 24]] = (60.0, 55.0)  # 20 px right of and 20 px below the shoulders: 45 degrees
-    assert implausible_person(person(keypoints=kp)) == "torso 45 deg from upright"
+    dim = np.full(33, 0.8)  # seen, but not clearly enough to lean past 40 degrees
+    assert implausible_person(person(keypoints=kp, visibility=dim)) == "torso 45 deg from upright"
+    assert implausible_person(person(keypoints=kp)) is None  # visibility 0.9: a clearly seen body may lean to 65
     kp[[23, 24]] = (55.0, 53.0)  # 15 right, 18 below: 40 degrees, the limit
-    assert implausible_person(person(keypoints=kp)) is None
+    assert implausible_person(person(keypoints=kp, visibility=dim)) is None
+    kp[[23, 24]] = (80.0, 44.0)  # 40 right, 9 below: 77 degrees, too far even for a clearly seen body
+    assert implausible_person(person(keypoints=kp)) == "torso 77 deg from upright"
     kp = good.keypoints.copy()
     kp[[23, 24]] = kp[[11, 12]]
     assert implausible_person(person(keypoints=kp)).startswith("no torso")

@@ -95,11 +95,11 @@ Renders of standing people: 98% within 14 degrees; scikit-image's cameraman (lea
 photographs: half beyond 80 (a motorcycle's tank read as a lying torso). A detection whose body is clearly seen may
 lean further (:data:`LEANING_TILT_DEG`)."""
 LEANING_TILT_DEG = 65.0
-"""The torso may lean this far from up when the mean visibility of the body's 12 limb and torso landmarks
-(shoulders, elbows, wrists, hips, knees, ankles) is at least :data:`LEANING_MIN_VISIBILITY`. Real people bend
-further than renders do: in Pose2Sim's four-camera demo (``benchmarks/bench_real_multiview.py``; a man side-bending
-on a force plate, 10 frames x 4 cameras) 18 of 40 crops lean 40-63 degrees, each with mean visibility 0.88-0.99, and
-40 degrees refused them all; the false people among ``benchmarks/bench_detect.py``'s 125 person-less pictures that
+"""The torso may lean this far from up when the mean visibility of the body's 12 limb and torso landmarks (shoulders,
+elbows, wrists, hips, knees, ankles) is at least :data:`LEANING_MIN_VISIBILITY`. Real people bend further than
+renders do: in Pose2Sim's four-camera demo (``benchmarks/bench_real_multiview.py``; a man side-bending on a force
+plate, 10 frames x 4 cameras) 13 of 40 crops lean 40-63 degrees, each with mean visibility 0.88-0.99, and 40 degrees
+refused 12 of them as nobody; the false people among ``benchmarks/bench_detect.py``'s 125 person-less pictures that
 lean 40-75 degrees had mean visibility 0.62-0.81. Both sets chose these values; there is no third to confirm them."""
 LEANING_MIN_VISIBILITY = 0.85
 """See :data:`LEANING_TILT_DEG`."""
@@ -201,16 +201,16 @@ def _listed(words: tuple[str, ...]) -> str:
 
 
 def implausible_person(person: PhotoPerson) -> str | None:
-    """Why ``person`` is not a plausible detection of a person (None when it is): both shoulders must lie inside
-    the picture, the torso (hip midpoint to shoulder midpoint, in pixels) must lean at most
-    :data:`MAX_TORSO_TILT_DEG` from up (:data:`LEANING_TILT_DEG` when its body is clearly seen), a hip and a knee must be seen (:data:`SEEN_VISIBILITY`) unless both lie
-    outside the picture (a half-body portrait's legs lie below it; a motorcycle's mirror read as a head and
-    shoulders has its "knees" in the picture, unseen), and at least :data:`MIN_SEEN_ON_MASK` of the seen
-    landmarks must lie on the person mask dilated by 2 px. The hip and knee rule refused 21 of 1847 single-pass
-    detections of people in the held-out renders (each then found on another picture) and 7 of the 18 in
-    person-less photographs that passed the other rules; in ``bench_detect.py`` it left the found counts and the
-    false persons as they were and raised the mask IoU on the training backgrounds (median 0.956 to 0.962: a
-    full-image detection with the legs unseen gave way to a padded one with a better mask)."""
+    """Why ``person`` is not a plausible detection of a person (None when it is): both shoulders must lie inside the
+    picture, the torso (hip midpoint to shoulder midpoint, in pixels) must lean at most :data:`MAX_TORSO_TILT_DEG`
+    from up (:data:`LEANING_TILT_DEG` when its body is clearly seen), a hip and a knee must be seen
+    (:data:`SEEN_VISIBILITY`) unless both lie outside the picture (a half-body portrait's legs lie below it; a
+    motorcycle's mirror read as a head and shoulders has its "knees" in the picture, unseen), and at least
+    :data:`MIN_SEEN_ON_MASK` of the seen landmarks must lie on the person mask dilated by 2 px. The hip and knee
+    rule refused 21 of 1847 single-pass detections of people in the held-out renders (each then found on another
+    picture) and 7 of the 18 in person-less photographs that passed the other rules; in ``bench_detect.py`` it left
+    the found counts and the false persons as they were and raised the mask IoU on the training backgrounds (median
+    0.956 to 0.962: a full-image detection with the legs unseen gave way to a padded one with a better mask)."""
     import cv2
 
     h, w = person.mask.shape

@@ -32,6 +32,11 @@ degrees), leaving 9.22 cm after Procrustes: articulated pose 9.14 (true shape), 
 from MediaPipe's 3D landmarks is 15.55 cm (PA 9.72); the same start from the true keypoints, 2.02 cm PA: the error
 is MediaPipe's 3D limb directions (depth), which no term of the fit (2D keypoints, silhouette, field conditioned on
 the start) corrects (``oracle_pa``). The settings tried and their numbers: ``docs/body_fit_breakdown.md``.
+
+With the defaults of the eighth session (a person whose face is not seen starts from the landmarks, not the
+estimator; limbs turned to the 2D keypoints), same 36 views: 14.92 cm (PA 9.93), facing within 30 degrees 97%
+(the old defaults 13.39 cm, 94%, in the same run); the real-photo benchmark that chose them is
+``bench_real_multiview.py``.
 """
 
 from __future__ import annotations

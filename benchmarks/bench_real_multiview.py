@@ -8,6 +8,7 @@ force plate, filmed by four calibrated cameras (Qualisys calibration, 1080 x 192
 
     PYTHONPATH=$PWD python benchmarks/bench_real_multiview.py [--wheel pose2sim-0.10.49-py3-none-any.whl]
         [--frames 0,10,...,90] [--ckpt assets/demo.safetensors] [--set "NAME=VALUE;NAME=VALUE" ...]
+        [--sheet runs/real_multiview.png]
 
 **Reference.** MediaPipe Pose (the photo extra) on each camera's full frame; its 2D landmarks triangulated by DLT
 over the four cameras (the sides MediaPipe calls left and right taken per camera as the labelling with the lowest
@@ -28,6 +29,9 @@ the face (:func:`refu.inputs.landmark_init.face_towards_camera`), ``away`` the o
 The reference is MediaPipe's own 2D triangulated, so it shares MediaPipe's joint definitions and some of its
 errors; it is independent of the single view's 3D (MediaPipe's world landmarks, the lifter) which is what the body
 stage has to get right. A view refused by the input stage ("nobody found") is counted and not scored.
+
+``--sheet``: every view's framed input with the reference's joints projected into it (red) and the default
+setting's fitted body (blue), to check the reference and to see the fits.
 
 ``--set`` adds one setting to compare with the default ``BodyStageSettings()``: its fields joined by ``;``, e.g.
 ``--set "away='estimator';limbs_from_image=False"`` (the defaults before the eighth session).
@@ -231,6 +235,35 @@ def pa_mpjpe(P: np.ndarray, T: np.ndarray) -> float:
     return float(np.linalg.norm(s * Pc @ R.T - Tc, axis=1).mean())
 
 
+BONES = (("left_shoulder", "right_shoulder"), ("left_hip", "right_hip"), ("left_shoulder", "left_hip"),
+         ("right_shoulder", "right_hip")) + LIMBS
+
+
+def draw_skeleton(image: np.ndarray, uv: dict[str, np.ndarray], colour: tuple[int, int, int]) -> None:
+    """Draw ``uv`` (normalised [-1, 1] coordinates by joint name) onto ``image (S, S, 3)`` uint8, in place."""
+    import cv2
+
+    S = image.shape[0]
+    px = {n: (int(round((p[0] + 1) * 0.5 * S - 0.5)), int(round((p[1] + 1) * 0.5 * S - 0.5))) for n, p in uv.items()}
+    for a, b in BONES:
+        cv2.line(image, px[a], px[b], colour, 2, cv2.LINE_AA)
+    for n in ("left_wrist", "left_ankle", "left_elbow", "left_knee"):  # the left side marked
+        cv2.circle(image, px[n], 3, colour, -1, cv2.LINE_AA)
+
+
+def save_sheet(path: Path, tiles: list[np.ndarray], columns: int = len(CAMERAS)) -> None:
+    import imageio.v3 as iio
+
+    S = tiles[0].shape[0]
+    rows = -(-len(tiles) // columns)
+    sheet = np.full((rows * S, columns * S, 3), 255, np.uint8)
+    for k, tile in enumerate(tiles):
+        r, c = divmod(k, columns)
+        sheet[r * S:(r + 1) * S, c * S:(c + 1) * S] = tile
+    path.parent.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(path, sheet)
+
+
 def settings_from(items: list[str]):
     from refu.pipeline.body import BodyStageSettings
 
@@ -251,6 +284,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
                    help="one more setting to compare with the default: BodyStageSettings fields (values as Python "
                         "literals) joined by ';'; repeat --set for more settings")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--sheet", type=Path, default=None, help="write a contact sheet of the views (PNG)")
     return p.parse_args(argv)
 
 
@@ -283,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     model = rec.body_model()
     camera = rec.camera.with_resolution(rec.preset.image_size)
     background = tuple(rec.preset.renderer.background or (1.0, 1.0, 1.0))
-    rows = []
+    rows, tiles = [], []
     print(f"{'frame':>5} {'cam':>5} {'face':>4} | " + " | ".join(f"{name[:28]:>28}" for name, _ in paths))
     print(f"{'':>17} | " + " | ".join(f"{'limb deg  facing  PA cm   s':>28}" for _ in paths))
     for k in frames:
@@ -305,6 +339,8 @@ def main(argv: list[str] | None = None) -> int:
             except Exception as err:  # a refusal (nobody found) counts as a miss
                 print(f"{k:5d} {c:>5}  refused: {err}")
                 rows.append({"frame": k, "cam": c, "refused": True})
+                if args.sheet is not None:
+                    tiles.append(np.full((camera.resolution, camera.resolution, 3), 200, np.uint8))
                 continue
             keypoints, _ = keypoints_for(inputs, enabled=True)
             front = keypoints is not None and face_towards_camera(keypoints, inputs.camera)
@@ -321,10 +357,21 @@ def main(argv: list[str] | None = None) -> int:
                 face = abs((facing(pred) - facing(truth) + 180.0) % 360.0 - 180.0)
                 pa = pa_mpjpe(np.array([pred[n] for n in JOINTS]), np.array([truth[n] for n in JOINTS])) / 10.0
                 row[name] = (float(limbs.mean()), face, pa, seconds)
+                if args.sheet is not None and name == "default":
+                    tile = np.ascontiguousarray(np.round(inputs.image.permute(1, 2, 0).numpy() * 255), np.uint8)
+                    ref_px = cam.project(np.array([X[j] for j in JOINTS.values()])) - np.array(box[:2])
+                    draw_skeleton(tile, dict(zip(JOINTS, inputs.to_uv(ref_px))), (220, 40, 40))
+                    fit_uv = np.asarray(inputs.camera.project(np.array([pred[n] for n in JOINTS]))[0])
+                    draw_skeleton(tile, dict(zip(JOINTS, fit_uv)), (40, 80, 230))
+                    tiles.append(tile)
                 cells.append(f"{limbs.mean():8.1f} {face:7.1f} {pa:5.1f} {seconds:5.1f}")
             rows.append(row)
             print(f"{k:5d} {c:>5} {'yes' if front else 'no':>4} | " + " | ".join(cells), flush=True)
     summarise(rows, paths)
+    if args.sheet is not None and tiles:
+        save_sheet(args.sheet, tiles)
+        print(f"sheet: {args.sheet} (rows: frames, columns: {', '.join(CAMERAS)}; red: reference, blue: fitted "
+              "body, dots: the left side)")
     return 0
 
 

@@ -44,19 +44,16 @@ PA-MPJPE): the defaults 17.1 degrees / 98% / 7.3 cm; the old defaults 27.3 / 65%
 from __future__ import annotations
 
 import argparse
-import ast
-import base64
-import hashlib
 import itertools
 import sys
 import tempfile
 import time
 import xml.etree.ElementTree as ET
-import zipfile
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from bench_body_init import overrides, similarity
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = "Pose2Sim/Demo_SinglePerson"
@@ -107,26 +104,14 @@ def read_calibration(text: str) -> dict[str, CalibratedCamera]:
     return out
 
 
-def wheel_members(wheel: Path) -> dict[str, bytes]:
+def demo_members(wheel: Path) -> dict[str, bytes]:
     """The demo's calibration and four videos from ``wheel``, each checked against the wheel's RECORD, and the
     wheel against the SHA-256 :mod:`scripts.fetch_sample_photo` pins."""
     sys.path.insert(0, str(ROOT))
-    from scripts.fetch_sample_photo import PhotoSource, sha256_hex
+    from scripts.fetch_sample_photo import PhotoSource, wheel_members
 
-    source = PhotoSource()
-    if sha256_hex(wheel.read_bytes()) != source.wheel_sha256:
-        raise SystemExit(f"{wheel} is not {source.wheel} (SHA-256 differs)")
     names = [f"{DEMO}/calibration/Calib.qca.txt"] + [f"{DEMO}/videos/{c}.mp4" for c in CAMERAS]
-    out = {}
-    with zipfile.ZipFile(wheel) as z:
-        record = z.read(f"{source.package}-{source.version}.dist-info/RECORD").decode()
-        for name in names:
-            data = z.read(name)
-            listed = base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b"=").decode()
-            if f"{name},sha256={listed}," not in record:
-                raise SystemExit(f"{name} in {wheel} does not match the wheel's RECORD")
-            out[name] = data
-    return out
+    return wheel_members(wheel, PhotoSource(), names)
 
 
 def video_frames(data: bytes, wanted: set[int]) -> dict[int, np.ndarray]:
@@ -150,16 +135,14 @@ def video_frames(data: bytes, wanted: set[int]) -> dict[int, np.ndarray]:
     return out
 
 
-def mediapipe_2d(rgb: np.ndarray) -> np.ndarray | None:
-    """MediaPipe Pose's 33 landmarks on ``rgb``: ``(33, 3)`` pixel x, y and visibility, or None."""
-    from mediapipe.python import solutions
-
-    with solutions.pose.Pose(static_image_mode=True, model_complexity=1) as pose:
-        found = pose.process(rgb)
-    if not found.pose_landmarks:
+def mediapipe_2d(rgb: np.ndarray, run) -> np.ndarray | None:
+    """MediaPipe Pose's 33 landmarks on ``rgb`` (uint8) by ``run`` (:func:`refu.inputs.photo.mediapipe_pose`):
+    ``(33, 3)`` pixel x, y and visibility, or None."""
+    found = run(rgb)
+    if found is None:
         return None
     h, w = rgb.shape[:2]
-    return np.array([[p.x * w, p.y * h, p.visibility] for p in found.pose_landmarks.landmark])
+    return np.stack([found.landmarks[:, 0] * w, found.landmarks[:, 1] * h, found.landmarks[:, 3]], axis=1)
 
 
 def triangulate(cams: list[CalibratedCamera], uvs: list[np.ndarray], weights: list[float]) -> np.ndarray:
@@ -218,21 +201,17 @@ def limb_errors(pred: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> np
 
 
 def facing(points: dict[str, np.ndarray]) -> float:
-    """Yaw (degrees) of the torso's forward direction (left x up) in our axes; 0 = towards the camera."""
-    left = (points["left_shoulder"] - points["right_shoulder"]) + (points["left_hip"] - points["right_hip"])
-    up = 0.5 * (points["left_shoulder"] + points["right_shoulder"] - points["left_hip"] - points["right_hip"])
-    fwd = np.cross(left, up)
-    return float(np.degrees(np.arctan2(fwd[0], fwd[2])))
+    """Yaw (degrees) of the torso's forward direction (:func:`refu.inputs.landmark_init.torso_rotation`) in our
+    axes; 0 = towards the camera."""
+    from refu.inputs.landmark_init import torso_rotation
+
+    F = torso_rotation(points)
+    return float(np.degrees(np.arctan2(F[0, 2], F[2, 2])))
 
 
 def pa_mpjpe(P: np.ndarray, T: np.ndarray) -> float:
-    """Mean distance after the best similarity of ``P`` onto ``T`` (units of ``T``)."""
-    Pc, Tc = P - P.mean(0), T - T.mean(0)
-    U, S, Vt = np.linalg.svd(Tc.T @ Pc)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ D @ Vt
-    s = np.trace(np.diag(S) @ D) / (Pc * Pc).sum()
-    return float(np.linalg.norm(s * Pc @ R.T - Tc, axis=1).mean())
+    """Mean distance after the best similarity of ``P`` onto ``T`` (units of ``T``; ``bench_body_init.similarity``)."""
+    return similarity(P, T)[2]
 
 
 BONES = (("left_shoulder", "right_shoulder"), ("left_hip", "right_hip"), ("left_shoulder", "left_hip"),
@@ -264,16 +243,6 @@ def save_sheet(path: Path, tiles: list[np.ndarray], columns: int = len(CAMERAS))
     iio.imwrite(path, sheet)
 
 
-def settings_from(items: list[str]):
-    from refu.pipeline.body import BodyStageSettings
-
-    values = {}
-    for item in items:
-        name, _, value = item.partition("=")
-        values[name] = ast.literal_eval(value)
-    return replace(BodyStageSettings(), **values)
-
-
 def parse(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--wheel", type=Path, default=None, help="a downloaded pose2sim-0.10.49 wheel (default: pip "
@@ -294,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     from refu.inputs.landmark_init import face_towards_camera
+    from refu.inputs.photo import mediapipe_pose
     from refu.pipeline import Reconstructor
     from refu.pipeline.body import BodyStageSettings, estimated_body, keypoints_for
     from refu.pipeline.stages import frame_inputs
@@ -306,22 +276,24 @@ def main(argv: list[str] | None = None) -> int:
         wheel = download_wheel(PhotoSource(), Path(tmp.name))
     else:
         wheel = args.wheel
-    members = wheel_members(wheel)
+    members = demo_members(wheel)
     cams = read_calibration(members[f"{DEMO}/calibration/Calib.qca.txt"].decode())
     frames = [int(k) for k in args.frames.split(",")]
     videos = {c: video_frames(members[f"{DEMO}/videos/{c}.mp4"], set(frames)) for c in CAMERAS}
 
     paths = [("default", BodyStageSettings())] + [
-        (s, settings_from(s.split(";"))) for s in args.sets]
+        (s, overrides(s.split(";"), BodyStageSettings)) for s in args.sets]
     rec = Reconstructor.from_checkpoint(args.ckpt)
     model = rec.body_model()
     camera = rec.camera.with_resolution(rec.preset.image_size)
     background = tuple(rec.preset.renderer.background or (1.0, 1.0, 1.0))
+    with mediapipe_pose() as run:  # the reference's 2D landmarks, every camera of every frame, one detector
+        landmarks = {k: {c: mediapipe_2d(videos[c][k], run) for c in CAMERAS if k in videos[c]} for k in frames}
     rows, tiles = [], []
     print(f"{'frame':>5} {'cam':>5} {'face':>4} | " + " | ".join(f"{name[:28]:>28}" for name, _ in paths))
     print(f"{'':>17} | " + " | ".join(f"{'limb deg  facing  PA cm   s':>28}" for _ in paths))
     for k in frames:
-        found = {c: mediapipe_2d(videos[c][k]) for c in CAMERAS if k in videos[c]}
+        found = landmarks[k]
         if sum(v is not None for v in found.values()) < 2:
             print(f"{k:5d}: fewer than two cameras found him; skipped")
             continue

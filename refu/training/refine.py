@@ -365,14 +365,25 @@ class RefineTrainer:
                              device=image.device).view(1, -1, 1, 1)
         return image * mask + bg * (1 - mask)
 
+    @property
+    def discriminator_used(self) -> bool:
+        """Whether the discriminator reaches the generator's loss: an adversarial weight (its ramp included) or
+        feature matching above 0. Without either (an L1-only recipe such as ``--adv-weight 0
+        --feature-match-weight 0``), :meth:`step` skips the discriminator altogether: it could not change the
+        generator, and it cost more than half of each step. It then stays as loaded (or initialised)."""
+        return self.weights.adv > 0 or self.weights.feature_match > 0
+
     def step(self) -> dict[str, float]:
-        """One discriminator step and one generator step; returns the loss terms (this rank's)."""
+        """One discriminator step and one generator step (the generator alone where
+        :attr:`discriminator_used` is false); returns the loss terms (this rank's)."""
         batch = self._next_batch()
         if self.train.mirror:
             flips = torch.rand(len(batch), generator=torch.Generator().manual_seed(
                 self.run.seed * 1_000_003 + 7919 * self.rank + self.step_index)) < 0.5
             batch = mirror_views(batch, flips.to(self.device))
         mask, target, coarse = batch.target_mask, batch.target, batch.coarse
+        if not self.discriminator_used:
+            return self._step_generator_only(batch, mask, target)
         real = self._composite(target, mask)
         self.generator.train()
         self.discriminator.train()
@@ -416,6 +427,26 @@ class RefineTrainer:
         if r1 is not None:
             out["r1"] = r1
         return {k: float(v.detach()) for k, v in out.items()}
+
+    def _step_generator_only(self, batch, mask: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+        """The generator step of :meth:`step` without a discriminator: L1 (and the perceptual term where it is
+        on). ``adv``, ``d_adv`` and ``fm`` are not computed: they are absent from the terms, and ``log.csv``
+        writes them as ``nan``."""
+        self.generator.train()
+        with self.precision.autocast():
+            fake = self.refine(batch, mask, generator=self.noise)
+            vgg = None if self.perceptual is None else self.perceptual(fake, target, mask)
+            terms = generator_total(l1=masked_l1(fake, target, mask), adv=fake.new_zeros(()), vgg=vgg,
+                                    weights=self.weights, adv_weight=0.0)
+        self.opt_g.zero_grad(set_to_none=True)
+        self.precision.backward(terms["total"])
+        dist_utils.average_gradients(self.generator)
+        self.precision.step(self.opt_g)
+        self.precision.update()
+        self.step_index += 1
+        self._update_ema()
+        out = {("g_total" if k == "total" else k): float(v.detach()) for k, v in terms.items() if k != "adv"}
+        return out
 
     @torch.no_grad()
     def _update_ema(self) -> None:

@@ -241,3 +241,33 @@ def test_a_run_saved_before_feature_matching_resumes(initial, tmp_path, monkeypa
     weighted = dataclasses.replace(r, losses=dataclasses.replace(r.losses, feature_match=1.0))
     with pytest.raises(CheckpointError, match=r"recipe.losses.feature_match: saved 0.0, now 1.0"):
         RefineTrainer(dataclasses.replace(_run(data, ckpt, out, steps=4), training=weighted), resume=True)
+
+
+def test_an_l1_only_recipe_skips_the_discriminator_and_trains_the_same_generator(initial, tmp_path):
+    import dataclasses
+
+    data, ckpt = initial
+    r = recipe("test").refine
+    l1_only = dataclasses.replace(r, losses=dataclasses.replace(r.losses, adv=0.0, feature_match=0.0))
+    trainer = RefineTrainer(dataclasses.replace(_run(data, ckpt, tmp_path / "l1", steps=2), training=l1_only))
+    assert not trainer.discriminator_used
+    d_before = {k: v.clone() for k, v in trainer.discriminator.state_dict().items()}
+    terms = trainer.step()
+    assert set(terms) == {"g_total", "l1"} and terms["g_total"] == pytest.approx(terms["l1"])
+    assert all(torch.equal(v, trainer.discriminator.state_dict()[k]) for k, v in d_before.items())
+    # The generator's update is the one the full step makes with the same zero weights: the discriminator
+    # cannot reach it. (The full step draws the noise once more, so both use the stored noise images here.)
+    full = RefineTrainer(dataclasses.replace(_run(data, ckpt, tmp_path / "full", steps=2), training=l1_only))
+    fast = RefineTrainer(dataclasses.replace(_run(data, ckpt, tmp_path / "fast", steps=2), training=l1_only))
+    for t in (full, fast):
+        t.refine = lambda batch, mask, t=t, **kw: t.generator(batch.source, batch.coarse, batch.warp, mask,
+                                                              noise_mode="const")
+    full.__class__ = type("Always", (RefineTrainer,), {"discriminator_used": property(lambda self: True)})
+    a, b = full.step(), fast.step()
+    assert a["l1"] == pytest.approx(b["l1"]) and set(a) >= {"adv", "d_adv", "fm"}
+    ga, gb = full.generator.state_dict(), fast.generator.state_dict()
+    assert all(torch.allclose(ga[k], gb[k], atol=1e-6) for k in ga)
+    rows_out = tmp_path / "log"
+    train_refine(dataclasses.replace(_run(data, ckpt, rows_out, steps=1), training=l1_only), progress=False)
+    row = next(csv.DictReader(open(rows_out / "log.csv")))
+    assert row["d_adv"] == "nan" and row["fm"] == "nan" and float(row["l1"]) > 0

@@ -225,6 +225,10 @@ class RefineSettings:
                                                              ("preset_config.field.target_views", 1))
     """Settings gained after runs were saved, with the value those runs trained with (filled into their
     saved settings on resume, ``refu.training.state.fill_added_settings``)."""
+    NOT_COMPARED: ClassVar[tuple[str, ...]] = ("recipe.iterations",)
+    """Saved but not compared: the recipe's step count is only the default of ``--steps``, and the refiner's
+    learning rate is constant, so it does not change what a step does (the demo recipe went 1500 -> 30000
+    steps in issue 16; the runs saved before resume as they were)."""
 
 
 class RefineTrainer:

@@ -143,7 +143,7 @@ def check_settings(state: TrainingState, now: Any, *, force: bool, legacy_recipe
     """Compare the saved run's settings with ``now`` (a settings record), field by field; settings of an
     older layout are first brought to today's (:func:`upgrade_settings`, when ``legacy_recipe`` says where
     their training numbers were), and fields the record gained since take their older value
-    (:func:`fill_added_settings`). A mismatch raises :class:`CheckpointError` (which settings differ, how to
+    (:func:`fill_added_settings`); the keys of the record's ``NOT_COMPARED`` (dotted) are left out. A mismatch raises :class:`CheckpointError` (which settings differ, how to
     override) unless ``force``; returns the differences (empty when they agree or the state predates saved
     settings)."""
     saved = state.extra.get(SETTINGS_KEY)
@@ -152,7 +152,8 @@ def check_settings(state: TrainingState, now: Any, *, force: bool, legacy_recipe
     if legacy_recipe is not None:
         saved = upgrade_settings(saved, now, legacy_recipe=legacy_recipe)
     saved = fill_added_settings(saved, getattr(now, "ADDED_SINCE", ()))
-    differences = settings_differences(saved, now)
+    ignored = tuple(getattr(now, "NOT_COMPARED", ()))
+    differences = [d for d in settings_differences(saved, now) if d.split(":", 1)[0] not in ignored]
     if differences and not force:
         shown = "; ".join(differences[:_SHOWN]) + (f"; and {len(differences) - _SHOWN} more"
                                                      if len(differences) > _SHOWN else "")

@@ -271,3 +271,17 @@ def test_an_l1_only_recipe_skips_the_discriminator_and_trains_the_same_generator
     train_refine(dataclasses.replace(_run(data, ckpt, rows_out, steps=1), training=l1_only), progress=False)
     row = next(csv.DictReader(open(rows_out / "log.csv")))
     assert row["d_adv"] == "nan" and row["fm"] == "nan" and float(row["l1"]) > 0
+
+
+def test_resume_does_not_compare_the_recipes_default_step_count(initial, tmp_path):
+    import dataclasses
+
+    data, ckpt = initial
+    out = tmp_path / "it"
+    train_refine(_run(data, ckpt, out, steps=2), progress=False)
+    longer = dataclasses.replace(recipe("test").refine, iterations=40)
+    train_refine(dataclasses.replace(_run(data, ckpt, out, steps=3), training=longer), resume=True, progress=False)
+    assert load_checkpoint(out / "refine.safetensors").stages["refine"].info["steps"] == 3
+    other = dataclasses.replace(longer, lr=1e-3)  # a training number that does change a step is still refused
+    with pytest.raises(CheckpointError, match="recipe.lr"):
+        train_refine(dataclasses.replace(_run(data, ckpt, out, steps=4), training=other), resume=True, progress=False)

@@ -62,8 +62,8 @@ def test_every_recipes_numbers():
     assert (r.batch_size, r.lr, r.iterations, r.views_per_subject, r.mirror) == (1, 2e-3, 100_000, 8, False)
     assert (r.losses.l1, r.losses.adv, r.losses.adv_warmup) == (1.0, 1.0, 0)
     r = demo.refine
-    assert (r.iterations, r.views_per_subject, r.mirror, r.losses.l1, r.losses.adv, r.losses.adv_warmup) == (
-        1500, 4, True, 10.0, 0.1, 500)
+    assert (r.iterations, r.views_per_subject, r.mirror, r.losses.l1, r.losses.adv, r.losses.feature_match) == (
+        30000, 4, True, 10.0, 0.0, 0.0)
     assert (test.refine.iterations, test.refine.views_per_subject) == (4, 2)
     b = recipe("paper").body
     assert (b.batch_size, b.lr, b.iterations, b.cache_views) == (32, 5e-4, 100_000, 0)

@@ -62,6 +62,10 @@ class RecipeConfig:
     refine_subjects: int = 80
     """Subjects (seed + 2) that only the refiner trains on, beside the training folder's: the initial stage
     never saw them, so their coarse back views have the errors it makes at test time (0: none)."""
+    refine_accessories: float = 0.6
+    """Each refiner-only subject's chance of each accessory (``refu-synth --accessories``: backpacks so far), so
+    the refiner sees backs that differ from their fronts (issue 16). A folder made at another rate is refused
+    rather than mixed: pass the rate it was made with, or another ``--data``."""
     synth_workers: int = 2
     """Processes building synthetic subjects."""
     voxel_size: float = 0.006
@@ -146,14 +150,20 @@ def make_data(config: RecipeConfig) -> None:
     """The training and test folders (each completed if it exists)."""
     from refu.data.synth.folder import synthesise
 
-    folders = [(config.train_data, config.train_subjects, config.seed, 0.1),
-               (config.test_data, config.test_subjects, config.seed + 1, 1.0)]
+    folders = [(config.train_data, config.train_subjects, config.seed, 0.1, 0.0),
+               (config.test_data, config.test_subjects, config.seed + 1, 1.0, 0.0)]
     if config.refine_subjects:
-        folders.append((config.refine_data, config.refine_subjects, config.seed + 2, 0.0))
-    for folder, count, seed, fraction in folders:
-        _say(f"data: {count} subjects in {folder} (seed {seed})")
-        result = synthesise(folder, subjects=count, seed=seed, workers=config.synth_workers, test_fraction=fraction,
-                            voxel_size=config.voxel_size)
+        folders.append((config.refine_data, config.refine_subjects, config.seed + 2, 0.0, config.refine_accessories))
+    for folder, count, seed, fraction, accessories in folders:
+        _say(f"data: {count} subjects in {folder} (seed {seed}" + (f", accessories {accessories:g})" if accessories
+                                                                  else ")"))
+        try:
+            result = synthesise(folder, subjects=count, seed=seed, workers=config.synth_workers,
+                                test_fraction=fraction, voxel_size=config.voxel_size, accessory_rate=accessories)
+        except FileExistsError as err:
+            if folder != config.refine_data or "--accessories" not in str(err):
+                raise
+            raise ValueError(f"{err} (refu-train all: --refine-accessories)") from None
         if result.failed:
             raise RuntimeError(f"data: {len(result.failed)} subjects failed: {result.failed}")
 

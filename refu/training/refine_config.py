@@ -130,21 +130,26 @@ def refine_training(name: str) -> RefineTrainingConfig:
 
 
 def demo_refine_training() -> RefineTrainingConfig:
-    """The demo's refinement numbers. Deviations from the paper's recipe, for 1500 steps on ~120 subjects
-    without VGG weights: the masked L1 weighs 10 (not 1) and the adversarial term 0.1 (not 1), ramped in
-    over the first 500 generator steps, and half the views are mirrored. With the paper's weights the
-    adversarial term (~0.7 with the discriminator at chance) outweighed L1 (~0.05) and the refined back
-    view came out worse than the coarse one (issue 4); at weight 1 after the L1 change, sharp texture that
-    did not line up with the ground truth still cost more L1 than it saved (24 held-out views: L1 0.0924
-    against the coarse 0.0875); at 0.1 the refined view is better on both L1 and PSNR (0.0867 / 16.63 dB
-    against 0.0875 / 16.41; README, *Measured*), but by 1% only: the refiner stays close to the coarse view
-    (issue 16).
+    """The demo's refinement numbers (issue 16): the masked L1 alone (weight 10; adversarial term and feature
+    matching 0) for 30000 steps on 4 cached views per subject, half of them mirrored. Deviations from the
+    paper's recipe (eq. 11 with adversarial weight 1 and the VGG term, 100k iterations), measured on 24 held-out
+    views (``benchmarks/bench_back_view.py``; README, *The back view*):
 
-    Since issue 16 the generator also matches the discriminator's features (``feature_match`` 40, our
-    perceptual term without VGG weights). The weight makes the term the size of the weighted L1 at the
-    start: over the first 30 steps of this recipe from the bundled checkpoint (demo preset, 6 cached views of
-    3 synthetic subjects of seed 5) the raw term was 0.019-0.059 (mean 0.033), 0.019-0.034 times (mean 0.026)
-    the weighted L1 (10 x 0.079-0.288), so 40 puts it at 0.8-1.4 times (mean 1.0). In our normalisation (a
-    mean over the layers) pix2pixHD's lambda_FM 10 on a sum over its 4 maps is the same 40."""
-    return RefineTrainingConfig(iterations=1500, views_per_subject=4, mirror=True,
-                                losses=RefineLossWeights(l1=10.0, adv=0.1, adv_warmup=500, feature_match=40.0))
+    - **No adversarial term, no feature matching.** With the paper's weights the adversarial term (~0.7 with the
+      discriminator at chance) outweighed L1 (~0.05) and the refined view came out worse than the coarse one
+      (issue 4: L1 0.0924 against 0.0875). At adversarial weight 0.1 (the recipe until issue 16, 1500 steps)
+      it was better by 1% (0.0867 / 16.63 dB against 0.0875 / 16.41). With feature matching (weight 40) the
+      refiner copied less of the front but was 4.5% worse than the coarse view at 10800 steps. The L1 term alone
+      is the variant that optimises the measure, and it kept improving with length: -1.8% at 3000 steps, -3.1%
+      at 7000, -5.2% at 17000. The discriminator, which could no longer reach the generator, is skipped
+      (``RefineTrainer.discriminator_used``), so a step costs half.
+    - **30000 steps** (the paper's 100k at batch 1 on a GPU): about 63 passes over the 476 cached views,
+      ~3.5 h on one core of this CPU.
+    - **Mirrored views** (our addition for small data sets).
+    - **L1 weight 10** (not 1), left from the adversarial recipe; alone, it only scales the step.
+
+    ``adv_warmup`` stays 500, so a run that turns the adversarial term back on (``--adv-weight 0.1``) ramps it
+    in as the earlier recipe did. The recipe's refiner-only subjects carry accessories
+    (``refu.training.recipe.RecipeConfig.refine_accessories``)."""
+    return RefineTrainingConfig(iterations=30000, views_per_subject=4, mirror=True,
+                                losses=RefineLossWeights(l1=10.0, adv=0.0, adv_warmup=500, feature_match=0.0))

@@ -36,6 +36,7 @@ def test_recipe_makes_a_split_by_subject(recipe_run):
     # The refiner's own subjects: a third seed, all in the training split, and they joined its cache.
     extra = json.loads((recipe_run.refine_data / "index.json").read_text())
     assert extra["seed"] == train["seed"] + 2 and extra["splits"]["train"] == extra["subjects"]
+    assert extra["accessory_rate"] == 0.6 and train["accessory_rate"] == test["accessory_rate"] == 0.0
     manifest = json.loads((recipe_run.out / "refine" / "cache" / "manifest.json").read_text())
     assert manifest["extra_data"] == [str(recipe_run.refine_data.resolve())]
     assert len(manifest["subjects"]) == len(train["subjects"]) + len(extra["subjects"])
@@ -108,6 +109,23 @@ def test_recipe_passes_force_resume_to_every_stage(tmp_path, monkeypatch, force)
         with pytest.raises(Stop):
             run_recipe(config, only=[step], progress=False)
     assert seen == {"train_field": force, "train_refine": force, "train_body": force}
+
+
+def test_a_refine_folder_made_at_another_accessory_rate_is_refused_with_the_option_to_pass(tmp_path, monkeypatch):
+    import types
+
+    import refu.data.synth.folder as folder
+
+    config = RecipeConfig(out=tmp_path / "run", data=tmp_path / "data", preset="test", refine_subjects=2)
+    config.refine_data.mkdir(parents=True)
+    (config.refine_data / "index.json").write_text(json.dumps({"format": folder.INDEX_FORMAT, "seed": 2, "accessory_rate": 0.0, "subjects": []}))
+    real = folder.synthesise
+    monkeypatch.setattr(folder, "synthesise", lambda out, **kw: real(out, **kw) if out == config.refine_data
+                        else types.SimpleNamespace(failed={}))
+    with pytest.raises(ValueError, match="--accessories 0.*--refine-accessories"):
+        run_recipe(config, only=["data"], progress=False)
+    assert json.loads((config.refine_data / "index.json").read_text())["accessory_rate"] == 0.0  # left as it was
+    run_recipe(dataclasses.replace(config, refine_accessories=0.0, refine_subjects=0), only=["data"], progress=False)
 
 
 def test_train_all_has_force_resume():

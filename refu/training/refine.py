@@ -432,7 +432,7 @@ class RefineTrainer:
             out["r1"] = r1
         return {k: float(v.detach()) for k, v in out.items()}
 
-    def _step_generator_only(self, batch, mask: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+    def _step_generator_only(self, batch: RefineInputs, mask: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
         """The generator step of :meth:`step` without a discriminator: L1 (and the perceptual term where it is
         on). ``adv``, ``d_adv`` and ``fm`` are not computed: they are absent from the terms, and ``log.csv``
         writes them as ``nan``."""
@@ -449,8 +449,7 @@ class RefineTrainer:
         self.precision.update()
         self.step_index += 1
         self._update_ema()
-        out = {("g_total" if k == "total" else k): float(v.detach()) for k, v in terms.items() if k != "adv"}
-        return out
+        return {("g_total" if k == "total" else k): float(v.detach()) for k, v in terms.items() if k != "adv"}
 
     @torch.no_grad()
     def _update_ema(self) -> None:

@@ -144,7 +144,7 @@ def demo_refine_training() -> RefineTrainingConfig:
       at 7000, -5.2% at 17000. The discriminator, which could no longer reach the generator, is skipped
       (``RefineTrainer.discriminator_used``), so a step costs half.
     - **30000 steps** (the paper's 100k at batch 1 on a GPU): about 63 passes over the 476 cached views,
-      ~3.5 h on one core of this CPU.
+      2.5-3.8 h on one core of this CPU (2.2-3.3 steps/s beside another job).
     - **Mirrored views** (our addition for small data sets).
     - **L1 weight 10** (not 1), left from the adversarial recipe; alone, it only scales the step.
 

@@ -143,9 +143,9 @@ def check_settings(state: TrainingState, now: Any, *, force: bool, legacy_recipe
     """Compare the saved run's settings with ``now`` (a settings record), field by field; settings of an
     older layout are first brought to today's (:func:`upgrade_settings`, when ``legacy_recipe`` says where
     their training numbers were), and fields the record gained since take their older value
-    (:func:`fill_added_settings`); the keys of the record's ``NOT_COMPARED`` (dotted) are left out. A mismatch raises :class:`CheckpointError` (which settings differ, how to
-    override) unless ``force``; returns the differences (empty when they agree or the state predates saved
-    settings)."""
+    (:func:`fill_added_settings`); the record's ``NOT_COMPARED`` keys (dotted) are left out. A mismatch raises
+    :class:`CheckpointError` (which settings differ, how to override) unless ``force``; returns the differences
+    (empty when they agree or the state predates saved settings)."""
     saved = state.extra.get(SETTINGS_KEY)
     if not isinstance(saved, Mapping):
         return []

@@ -118,7 +118,8 @@ def test_a_refine_folder_made_at_another_accessory_rate_is_refused_with_the_opti
 
     config = RecipeConfig(out=tmp_path / "run", data=tmp_path / "data", preset="test", refine_subjects=2)
     config.refine_data.mkdir(parents=True)
-    (config.refine_data / "index.json").write_text(json.dumps({"format": folder.INDEX_FORMAT, "seed": 2, "accessory_rate": 0.0, "subjects": []}))
+    index = {"format": folder.INDEX_FORMAT, "seed": 2, "accessory_rate": 0.0, "subjects": []}
+    (config.refine_data / "index.json").write_text(json.dumps(index))
     real = folder.synthesise
     monkeypatch.setattr(folder, "synthesise", lambda out, **kw: real(out, **kw) if out == config.refine_data
                         else types.SimpleNamespace(failed={}))

@@ -417,14 +417,8 @@ class RefineTrainer:
             vgg = None if self.perceptual is None else self.perceptual(fake, target, mask)
             terms = generator_total(l1=masked_l1(fake, target, mask), adv=generator_adv_loss(fake_logits), vgg=vgg,
                                     weights=self.weights, adv_weight=self.weights.adv_at(self.step_index), fm=fm)
-        self.opt_g.zero_grad(set_to_none=True)
-        self.precision.backward(terms["total"])
+        self._generator_update(terms["total"])
         self.discriminator.requires_grad_(True)
-        dist_utils.average_gradients(self.generator)
-        self.precision.step(self.opt_g)
-        self.precision.update()
-        self.step_index += 1
-        self._update_ema()
         out = {"g_total": terms["total"], "l1": terms["l1"], "adv": terms["adv"], "d_adv": d_adv, "fm": fm}
         if vgg is not None:
             out["vgg"] = vgg
@@ -442,14 +436,19 @@ class RefineTrainer:
             vgg = None if self.perceptual is None else self.perceptual(fake, target, mask)
             terms = generator_total(l1=masked_l1(fake, target, mask), adv=fake.new_zeros(()), vgg=vgg,
                                     weights=self.weights, adv_weight=0.0)
+        self._generator_update(terms["total"])
+        return {("g_total" if k == "total" else k): float(v.detach()) for k, v in terms.items() if k != "adv"}
+
+    def _generator_update(self, loss: torch.Tensor) -> None:
+        """Backpropagate ``loss`` into the generator, average across ranks, take the optimiser and scaler
+        steps, count the step and update G_ema (the end of either kind of :meth:`step`)."""
         self.opt_g.zero_grad(set_to_none=True)
-        self.precision.backward(terms["total"])
+        self.precision.backward(loss)
         dist_utils.average_gradients(self.generator)
         self.precision.step(self.opt_g)
         self.precision.update()
         self.step_index += 1
         self._update_ema()
-        return {("g_total" if k == "total" else k): float(v.detach()) for k, v in terms.items() if k != "adv"}
 
     @torch.no_grad()
     def _update_ema(self) -> None:

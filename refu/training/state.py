@@ -25,7 +25,7 @@ import io
 import math
 import os
 import re
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Collection, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -59,12 +59,13 @@ def _flat(value: Any, prefix: str = "") -> dict[str, Any]:
 _CONFIG_OF_PRESET = ("preset_config.", "recipe.")  # decided by the preset's name
 
 
-def settings_differences(saved: Any, now: Any) -> list[str]:
+def settings_differences(saved: Any, now: Any, *, ignore: Collection[str] = ()) -> list[str]:
     """``"key: saved X, now Y"`` for every setting that differs, field by field (``saved`` and ``now`` are
-    settings records or their saved dicts; nested keys dotted); a differing ``preset`` name hides the
-    differences of the architecture and the recipe it names (``preset_config.*``, ``recipe.*``)."""
+    settings records or their saved dicts; nested keys dotted), except the dotted keys of ``ignore``; a
+    differing ``preset`` name hides the differences of the architecture and the recipe it names
+    (``preset_config.*``, ``recipe.*``)."""
     a, b = _flat(_to_plain(saved)), _flat(_to_plain(now))
-    keys = [k for k in dict.fromkeys([*a, *b]) if a.get(k, "<unset>") != b.get(k, "<unset>")]
+    keys = [k for k in dict.fromkeys([*a, *b]) if a.get(k, "<unset>") != b.get(k, "<unset>") and k not in ignore]
     if "preset" in keys:
         keys = [k for k in keys if not k.startswith(_CONFIG_OF_PRESET)]
     return [f"{k}: saved {a.get(k, '<unset>')!r}, now {b.get(k, '<unset>')!r}" for k in keys]
@@ -152,8 +153,7 @@ def check_settings(state: TrainingState, now: Any, *, force: bool, legacy_recipe
     if legacy_recipe is not None:
         saved = upgrade_settings(saved, now, legacy_recipe=legacy_recipe)
     saved = fill_added_settings(saved, getattr(now, "ADDED_SINCE", ()))
-    ignored = tuple(getattr(now, "NOT_COMPARED", ()))
-    differences = [d for d in settings_differences(saved, now) if d.split(":", 1)[0] not in ignored]
+    differences = settings_differences(saved, now, ignore=getattr(now, "NOT_COMPARED", ()))
     if differences and not force:
         shown = "; ".join(differences[:_SHOWN]) + (f"; and {len(differences) - _SHOWN} more"
                                                      if len(differences) > _SHOWN else "")

@@ -101,6 +101,11 @@ class RefineRunConfig:
     """Architecture (``preset.refine``; the initial field of ``init_from`` is ``preset.field``)."""
     init_from: Path
     """Checkpoint holding the trained initial stage (same preset); its stages are carried into ours."""
+    warm_start: Path | None = None
+    """Checkpoint whose refinement stage (same preset and architecture) starts the generator and its running
+    average, instead of the seed's initialisation (None). The optimisers and the discriminator start afresh.
+    For going on from a trained refiner on other or more data (issue 16: the bundled refiner continued on 3x
+    the subjects); the starting weights' digest is part of the run's settings."""
     extra_data: tuple[Path, ...] = ()
     """More refu-layout folders whose training split joins ``data``'s (module docstring: subjects the initial
     stage never saw give coarse views with its test-time errors)."""
@@ -151,6 +156,17 @@ class RefineRunConfig:
 
 
 # ------------------------------------------------------------------------------------------ inputs
+def weights_sha1(weights: dict[str, torch.Tensor]) -> str:
+    """SHA-1 over a state dict's names and tensor bytes (sorted by name): which weights these are."""
+    import hashlib
+
+    digest = hashlib.sha1()
+    for name in sorted(weights):
+        digest.update(name.encode())
+        digest.update(weights[name].detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
 def load_initial_field(path: Path, preset: Preset, device: torch.device) -> tuple[ImplicitField, dict]:
     """The frozen initial field of checkpoint ``path`` and every stage the file holds (to carry over)."""
     ckpt = load_init_from(path, preset.name)
@@ -219,10 +235,13 @@ class RefineSettings:
     """How the cached coarse views were rendered (``guided`` or ``exact``)."""
     targets: str = "back"
     """The cached views' target views (``back`` or ``back+sides``)."""
+    warm_start: str = ""
+    """SHA-1 of the refine weights the generator started from (``--warm-start``); empty: from the seed."""
 
     ADDED_SINCE: ClassVar[tuple[tuple[str, object], ...]] = (("recipe.losses.feature_match", 0.0),
                                                              ("cache_renderer", "exact"), ("targets", "back"),
-                                                             ("preset_config.field.target_views", 1))
+                                                             ("preset_config.field.target_views", 1),
+                                                             ("warm_start", ""))
     """Settings gained after runs were saved, with the value those runs trained with (filled into their
     saved settings on resume, ``refu.training.state.fill_added_settings``)."""
     NOT_COMPARED: ClassVar[tuple[str, ...]] = ("recipe.iterations",)
@@ -246,6 +265,7 @@ class RefineTrainer:
         torch.manual_seed(run.seed)
         self.generator = RefineGenerator(preset.refine).to(self.device)
         self.discriminator = Discriminator(preset.refine.discriminator).to(self.device)
+        self.warm_start_sha1 = "" if run.warm_start is None else self._warm_start(Path(run.warm_start))
         self.generator_ema = copy.deepcopy(self.generator).eval().requires_grad_(False)
         self.precision = MixedPrecision.for_device(run.precision, self.device)
         lr_g, betas_g = self.train.adam("generator")
@@ -318,17 +338,11 @@ class RefineTrainer:
     def _check_cache_manifest(self) -> None:
         """The cache's files are only valid for the views and the initial field they were rendered with:
         record those, and refuse a cache made with others."""
-        import hashlib
         import json
 
-        weights = self.initial.state_dict()
-        digest = hashlib.sha1()
-        for name in sorted(weights):
-            digest.update(name.encode())
-            digest.update(weights[name].detach().cpu().contiguous().numpy().tobytes())
         manifest = {"data": str(Path(self.run.data).resolve()), "seed": self.run.seed,
                     "views_per_subject": self.views_per_subject, "subjects": [s.id for s in self.dataset.subjects],
-                    "initial_weights_sha1": digest.hexdigest(), "footprint_dilation": self.run.footprint_dilation,
+                    "initial_weights_sha1": weights_sha1(self.initial.state_dict()), "footprint_dilation": self.run.footprint_dilation,
                     "preset": self.run.preset.name, "cache_renderer": self.run.cache_renderer}
         if self.run.targets != "back":  # only then, so caches made before the option stay valid
             manifest["targets"] = self.run.targets
@@ -350,6 +364,28 @@ class RefineTrainer:
         elif self.rank == 0:
             self.cache.folder.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(manifest, indent=1))
+
+    def _warm_start(self, path: Path) -> str:
+        """Load the refine stage of checkpoint ``path`` into the generator (refusing another preset or
+        architecture, or a file without the stage); returns the weights' SHA-1."""
+        from refu.checkpoint import load_checkpoint
+        from refu.serialization import config_to_dict
+
+        ckpt = load_checkpoint(path)
+        if ckpt.meta.get("preset") != self.run.preset.name:
+            raise CheckpointError(f"--warm-start {path} is a {ckpt.meta.get('preset')!r} checkpoint, this run "
+                                  f"trains the {self.run.preset.name!r} preset; pass a checkpoint of the same preset")
+        if not ckpt.has("refine"):
+            raise CheckpointError(f"--warm-start {path} holds no refine stage ({', '.join(ckpt.available) or 'nothing'});"
+                                  " pass a checkpoint with a trained refiner, or leave --warm-start out")
+        stage = ckpt.stages["refine"]
+        wanted = config_to_dict(self.run.preset.refine)
+        if stage.config and dict(stage.config) != wanted:
+            keys = sorted(k for k in {**stage.config, **wanted} if stage.config.get(k) != wanted.get(k))
+            raise CheckpointError(f"--warm-start {path}: its refiner was built with other settings "
+                                  f"(differs in {', '.join(keys)}); pass one of this architecture")
+        load_into(self.generator, stage, name=f"--warm-start {path} refine stage")
+        return weights_sha1(self.generator.state_dict())
 
     def _epoch_order(self, epoch: int) -> list[list[int]]:
         """Global batches of view indices for ``epoch`` (the same on every rank)."""
@@ -477,6 +513,7 @@ class RefineTrainer:
                            f"ramp-up {self.train.ema_rampup})",
                 "perceptual_message": self.perceptual_message, "metrics": metrics or {},
                 "views_per_subject": self.views_per_subject, "init_from": str(self.run.init_from),
+                "warm_start": None if self.run.warm_start is None else str(self.run.warm_start),
                 "recipe": self.train}
         meta = run_meta(self.run.preset, data=self.run.data, metrics=metrics, steps=self.step_index,
                         seed=self.run.seed)
@@ -502,7 +539,8 @@ class RefineTrainer:
         return RefineSettings(preset=self.run.preset.name, seed=self.run.seed, views_per_subject=self.views_per_subject,
                               perceptual=self.perceptual is not None, extra_data=len(self.run.extra_data),
                               preset_config=self.run.preset, recipe=self.train,
-                              cache_renderer=self.run.cache_renderer, targets=self.run.targets)
+                              cache_renderer=self.run.cache_renderer, targets=self.run.targets,
+                              warm_start=self.warm_start_sha1)
 
     # -------------------------------------------------------------------------------- previews
     @torch.no_grad()

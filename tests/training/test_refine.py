@@ -285,3 +285,30 @@ def test_resume_does_not_compare_the_recipes_default_step_count(initial, tmp_pat
     other = dataclasses.replace(longer, lr=1e-3)  # a training number that does change a step is still refused
     with pytest.raises(CheckpointError, match="recipe.lr"):
         train_refine(dataclasses.replace(_run(data, ckpt, out, steps=4), training=other), resume=True, progress=False)
+
+
+def test_warm_start_begins_from_a_trained_refiner_and_is_compared_on_resume(initial, tmp_path):
+    import dataclasses
+
+    data, ckpt = initial
+    first = train_refine(_run(data, ckpt, tmp_path / "a", steps=2), progress=False)
+    trained = load_checkpoint(first).stages["refine"].state_dict
+    run = dataclasses.replace(_run(data, ckpt, tmp_path / "w", steps=2), warm_start=first)
+    warm = RefineTrainer(run)
+    for module in (warm.generator, warm.generator_ema):
+        got = module.state_dict()
+        assert all(torch.equal(got[k], trained[k]) for k in trained)
+    cold = RefineTrainer(_run(data, ckpt, tmp_path / "c", steps=2))
+    assert warm.settings().warm_start and not cold.settings().warm_start
+    assert any(not torch.equal(cold.generator.state_dict()[k], trained[k]) for k in trained)
+    train_refine(run, progress=False)
+    assert load_checkpoint(tmp_path / "w" / "refine.safetensors").stages["refine"].info["warm_start"] == str(first)
+    train_refine(dataclasses.replace(run, steps=3), resume=True, progress=False)  # the same start resumes
+    with pytest.raises(CheckpointError, match="warm_start"):  # without it, the run is not the same run
+        RefineTrainer(dataclasses.replace(run, steps=4, warm_start=None), resume=True)
+    with pytest.raises(CheckpointError, match="no refine stage"):
+        RefineTrainer(dataclasses.replace(run, out=tmp_path / "x", warm_start=ckpt))
+    p = preset("test")
+    other = dataclasses.replace(p, refine=dataclasses.replace(p.refine, modulation="adain"))
+    with pytest.raises(CheckpointError, match="modulation"):
+        RefineTrainer(dataclasses.replace(run, out=tmp_path / "y", preset=other))

@@ -207,6 +207,7 @@ def test_older_settings_are_brought_to_todays_layout():
     expected = plain_settings(refine)
     expected.pop("cache_renderer")  # added since (RefineSettings.ADDED_SINCE): filled in by check_settings
     expected.pop("targets")  # likewise
+    expected.pop("warm_start")  # likewise
     assert upgrade_settings(old, refine, legacy_recipe="refine_training") == expected
     # A body run kept its numbers (without the step count) as "training" and no preset configuration.
     from refu.training.body import BodySettings

@@ -309,8 +309,8 @@ def merge_checkpoints(paths: Iterable[str | os.PathLike], out: str | os.PathLike
     :data:`KNOWN_STAGES`, at most once each) from its file whatever the order. The meta is the last of
     ``paths``' (the last ``take`` file's when ``paths`` is empty), except that taking ``fusion`` takes its
     file's meta: the preset configuration records the fusion field's views (2 or 4). ``provenance`` gains
-    ``merged_from`` (each input -> the stages it holds) and ``stage_sources`` (each stage -> the input it came
-    from). Every file must be of the same preset; ``out`` must not be one of the inputs (never modified)."""
+    ``merged_from`` (each input -> the stages it holds), ``stage_sources`` (each stage -> the input it came
+    from) and ``merged_by`` (the git revision of the code that merged; ``git`` stays the meta file's). Every file must be of the same preset; ``out`` must not be one of the inputs (never modified)."""
     paths = [Path(p) for p in paths]
     take = _take_pairs(take)
     out = Path(out)
@@ -339,6 +339,7 @@ def merge_checkpoints(paths: Iterable[str | os.PathLike], out: str | os.PathLike
     prov = meta.setdefault("provenance", {})
     prov["merged_from"] = {str(c.path): sorted(c.available) for c in everything}
     prov["stage_sources"] = {s: sources[s] for s in stages}
+    prov["merged_by"] = git_revision()
     prov.pop("created", None)
     return save_checkpoint(out, stages=stages, meta=meta)
 

@@ -23,7 +23,7 @@ from torch import nn
 from refu.cameras import Camera
 from refu.checkpoint import (CheckpointError, StageState, atomic_write, capture_rng, config_from_dict,
                              config_to_dict, flatten_state, load_checkpoint, load_into, load_training_state,
-                             provenance, restore_rng, save_checkpoint, save_training_state, training_state_path,
+                             git_revision, provenance, restore_rng, save_checkpoint, save_training_state, training_state_path,
                              unflatten_state)
 from refu.nets.hourglass import HourglassConfig, StackedHourglass
 from refu.nets.implicit_mlp import ImplicitMLPConfig
@@ -394,6 +394,7 @@ def test_merge_combines_stages_later_wins_and_refuses_mixed_presets(tmp_path, ca
     later = load_checkpoint(b).stages["refine"].state_dict
     assert all(torch.equal(got.stages["refine"].state_dict[k], later[k]) for k in later)
     assert sorted(got.meta["provenance"]["merged_from"]) == [str(a), str(b)]
+    assert got.meta["provenance"]["merged_by"] == git_revision()  # which code merged (None outside git)
     with pytest.raises(CheckpointError, match="different presets"):
         merge_checkpoints([a, save("c.safetensors", ["fusion"], preset="paper")], tmp_path / "x.safetensors")
     with pytest.raises(ValueError, match="must not be one of its inputs"):

@@ -310,7 +310,8 @@ def merge_checkpoints(paths: Iterable[str | os.PathLike], out: str | os.PathLike
     ``paths``' (the last ``take`` file's when ``paths`` is empty), except that taking ``fusion`` takes its
     file's meta: the preset configuration records the fusion field's views (2 or 4). ``provenance`` gains
     ``merged_from`` (each input -> the stages it holds), ``stage_sources`` (each stage -> the input it came
-    from) and ``merged_by`` (the git revision of the code that merged; ``git`` stays the meta file's). Every file must be of the same preset; ``out`` must not be one of the inputs (never modified)."""
+    from) and ``merged_by`` (the git revision of the code that merged; ``git`` stays the meta file's).
+    Every file must be of the same preset; ``out`` must not be one of the inputs (never modified)."""
     paths = [Path(p) for p in paths]
     take = _take_pairs(take)
     out = Path(out)

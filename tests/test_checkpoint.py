@@ -23,8 +23,8 @@ from torch import nn
 from refu.cameras import Camera
 from refu.checkpoint import (CheckpointError, StageState, atomic_write, capture_rng, config_from_dict,
                              config_to_dict, flatten_state, load_checkpoint, load_into, load_training_state,
-                             git_revision, provenance, restore_rng, save_checkpoint, save_training_state, training_state_path,
-                             unflatten_state)
+                             git_revision, provenance, restore_rng, save_checkpoint, save_training_state,
+                             training_state_path, unflatten_state)
 from refu.nets.hourglass import HourglassConfig, StackedHourglass
 from refu.nets.implicit_mlp import ImplicitMLPConfig
 from refu.rendering.volume import VolumeRendererConfig

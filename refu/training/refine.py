@@ -342,7 +342,8 @@ class RefineTrainer:
 
         manifest = {"data": str(Path(self.run.data).resolve()), "seed": self.run.seed,
                     "views_per_subject": self.views_per_subject, "subjects": [s.id for s in self.dataset.subjects],
-                    "initial_weights_sha1": weights_sha1(self.initial.state_dict()), "footprint_dilation": self.run.footprint_dilation,
+                    "initial_weights_sha1": weights_sha1(self.initial.state_dict()),
+                    "footprint_dilation": self.run.footprint_dilation,
                     "preset": self.run.preset.name, "cache_renderer": self.run.cache_renderer}
         if self.run.targets != "back":  # only then, so caches made before the option stay valid
             manifest["targets"] = self.run.targets
@@ -376,8 +377,9 @@ class RefineTrainer:
             raise CheckpointError(f"--warm-start {path} is a {ckpt.meta.get('preset')!r} checkpoint, this run "
                                   f"trains the {self.run.preset.name!r} preset; pass a checkpoint of the same preset")
         if not ckpt.has("refine"):
-            raise CheckpointError(f"--warm-start {path} holds no refine stage ({', '.join(ckpt.available) or 'nothing'});"
-                                  " pass a checkpoint with a trained refiner, or leave --warm-start out")
+            held = ", ".join(ckpt.available) or "nothing"
+            raise CheckpointError(f"--warm-start {path} holds no refine stage ({held}); pass a checkpoint with a "
+                                  "trained refiner, or leave --warm-start out")
         stage = ckpt.stages["refine"]
         wanted = config_to_dict(self.run.preset.refine)
         if stage.config and dict(stage.config) != wanted:

@@ -47,8 +47,14 @@ def open_folder(page, folder: str, label: str, *, tries: int = 3) -> None:
                 raise
 
 
-def type_into(page, label: str, value: str) -> None:
+def type_into(page, label: str, value: str, *, folder: str = "Body fit") -> None:
+    """Type ``value`` into the number box ``label``, opening ``folder`` again where the box is hidden: under
+    load the panel's update after a reconstruction can reach the page after the folder was opened and
+    rebuild it closed (a fresh-clone CI run beside a training job failed so, the box found but not visible)."""
     box = number_box(page, label)
+    if not box.is_visible():
+        open_folder(page, folder, label)
+        box = number_box(page, label)
     box.fill(value)
     box.press("Enter")
 

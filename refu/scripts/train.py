@@ -34,8 +34,8 @@ FIELD_STAGES = {
 FIELD_OPTIONS = ("data", "out", "steps", "init_from", "force_resume", "seed", "workers", "cache_subjects", "device",
                  "checkpoint_every", "log_every", "volume_loss", "preview_every", "preview_size")
 REFINE_OPTIONS = ("data", "out", "steps", "init_from", "force_resume", "seed", "device", "checkpoint_every",
-                  "log_every", "vgg_weights", "warm_start", "views_per_subject", "extra_data", "footprint_dilation", "cache_renderer",
-                  "cache_workers", "preview_every", "targets")
+                  "log_every", "vgg_weights", "warm_start", "views_per_subject", "extra_data", "footprint_dilation",
+                  "cache_renderer", "cache_workers", "preview_every", "targets")
 BODY_OPTIONS = ("data", "out", "preset", "steps", "lr", "batch", "init_from", "force_resume", "seed", "device",
                 "checkpoint_every", "log_every", "cache_views", "workers", "threads", "cache_subjects", "appearance")
 RECIPE_OPTIONS = ("out", "data", "preset", "seed", "train_subjects", "test_subjects", "refine_subjects",
@@ -51,7 +51,8 @@ REFINE_LOSS_OPTIONS = ("l1", "adv", "adv_warmup", "feature_match")
 _LOSS_FLAGS = {"l1": "--l1-weight", "adv": "--adv-weight", "adv_warmup": "--adv-warmup",
                "feature_match": "--feature-match-weight"}
 _FLAGS = {"init_from": "--from"}
-_METAVARS = {"init_from": "CKPT", "warm_start": "CKPT", "vgg_weights": "FILE", "extra_data": "DIR", "cache_subjects": "N"}
+_METAVARS = {"init_from": "CKPT", "warm_start": "CKPT", "vgg_weights": "FILE", "extra_data": "DIR",
+             "cache_subjects": "N"}
 
 
 def _add_resume(q: argparse.ArgumentParser) -> None:

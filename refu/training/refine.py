@@ -369,13 +369,9 @@ class RefineTrainer:
     def _warm_start(self, path: Path) -> str:
         """Load the refine stage of checkpoint ``path`` into the generator (refusing another preset or
         architecture, or a file without the stage); returns the weights' SHA-1."""
-        from refu.checkpoint import load_checkpoint
         from refu.serialization import config_to_dict
 
-        ckpt = load_checkpoint(path)
-        if ckpt.meta.get("preset") != self.run.preset.name:
-            raise CheckpointError(f"--warm-start {path} is a {ckpt.meta.get('preset')!r} checkpoint, this run "
-                                  f"trains the {self.run.preset.name!r} preset; pass a checkpoint of the same preset")
+        ckpt = load_init_from(path, self.run.preset.name, option="--warm-start", stages=("refine",))
         if not ckpt.has("refine"):
             held = ", ".join(ckpt.available) or "nothing"
             raise CheckpointError(f"--warm-start {path} holds no refine stage ({held}); pass a checkpoint with a "

@@ -95,11 +95,13 @@ class RunParts:
     """A model missing from an older state -> the saved model that starts it."""
 
 
-def load_init_from(path: Path, preset_name: str) -> Checkpoint:
-    """The ``--from`` checkpoint ``path``, refused when it was trained for another preset."""
-    ckpt = load_checkpoint(path)
+def load_init_from(path: Path, preset_name: str, *, option: str = "--from", stages: Iterable[str] | None = None
+                   ) -> Checkpoint:
+    """The checkpoint ``path`` given by ``option`` (its ``stages``, default all), refused when it was trained
+    for another preset."""
+    ckpt = load_checkpoint(path, stages=stages)
     if ckpt.meta.get("preset") != preset_name:
-        raise CheckpointError(f"--from {path} is a {ckpt.meta.get('preset')!r} checkpoint, this run trains the "
+        raise CheckpointError(f"{option} {path} is a {ckpt.meta.get('preset')!r} checkpoint, this run trains the "
                               f"{preset_name!r} preset; pass a checkpoint of the same preset")
     return ckpt
 

@@ -10,7 +10,12 @@ demo.safetensors``; the inputs A, B, ... may be left out when every stage comes 
 (preset configuration, camera, provenance) is the last input's, or the ``--take fusion`` file's where there
 is one (:func:`refu.checkpoint.merge_checkpoints`). The inputs are never modified and OUT is never
 overwritten without ``--overwrite``; every error (an unknown stage, a file without the stage taken, a stage
-taken twice, different presets) is one line and exit status 2."""
+taken twice, different presets) is one line and exit status 2.
+
+``refu-ckpt export RUN/STAGE.training.safetensors --out OUT`` remakes, from a run's training state alone, the
+one-stage checkpoint the run wrote at that step (the refiner's running average; the architecture from the
+state's recorded preset, checked), e.g. for a run committed part-way as its training state only
+(:mod:`refu.training.export`); merge it with ``--take STAGE=OUT``."""
 
 from __future__ import annotations
 
@@ -31,6 +36,14 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--take", action="append", default=[], metavar="STAGE=FILE",
                    help="take STAGE (initial, refine, fusion, body) from FILE whatever the order; repeatable, "
                         "once per stage; --take fusion also takes FILE's preset configuration")
+    q.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    q = sub.add_parser("export", help="the stage checkpoint a run's training state holds",
+                       description="Write the one-stage checkpoint (initial, refine, fusion or body) that a run "
+                                   "wrote at the step of its training state STATE (RUN/<stage>.training"
+                                   ".safetensors), without the run's data or cache; put it into a pipeline with "
+                                   "refu-ckpt merge --take STAGE=OUT.")
+    q.add_argument("state", type=Path, help="a run's <stage>.training.safetensors")
+    q.add_argument("--out", type=Path, required=True)
     q.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     return p
 
@@ -55,12 +68,17 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "info":
             print(load_checkpoint(args.ckpt).describe())
             return 0
-        take = parse_take(args.take)
-        if not args.inputs and not take:
-            raise ValueError("merge needs input checkpoints, --take STAGE=FILE, or both")
         if args.out.exists() and not args.overwrite:
             print(f"refu-ckpt: {args.out} exists; pass --overwrite to replace it", file=sys.stderr)
             return 2
+        if args.command == "export":
+            from refu.training.export import export_training_state
+
+            print(load_checkpoint(export_training_state(args.state, args.out)).describe())
+            return 0
+        take = parse_take(args.take)
+        if not args.inputs and not take:
+            raise ValueError("merge needs input checkpoints, --take STAGE=FILE, or both")
         path = merge_checkpoints(args.inputs, args.out, take=take)
         print(load_checkpoint(path).describe())
         return 0

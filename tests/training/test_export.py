@@ -32,7 +32,8 @@ def test_the_exported_stage_is_the_runs_own_for_the_field_and_the_refiner(initia
     assert any(not torch.equal(live[k], exported.stages["refine"].state_dict[k]) for k in live)
 
     out = tmp_path / "merged.safetensors"
-    assert ckpt_main(["merge", "--out", str(out), "--take", f"refine={tmp_path / 'refine.safetensors'}", str(ckpt)]) == 0
+    take = f"refine={tmp_path / 'refine.safetensors'}"
+    assert ckpt_main(["merge", "--out", str(out), "--take", take, str(ckpt)]) == 0
     _same_stage(load_checkpoint(out).stages["refine"], written.stages["refine"])
 
 

@@ -16,7 +16,10 @@ mask, and the truth is the ground-truth render from that camera (``TargetViewDat
 defined for the back view only (the mirror below maps the source onto the back camera, not a side one).
 
 - **Fidelity**: masked L1 and PSNR against the ground-truth back render over the ground-truth back mask
-  (``bench_refine.masked_scores``); the means, and refined / coarse (L1 ratio, PSNR difference in dB).
+  (``bench_refine.masked_scores``); the means, and refined / coarse (L1 ratio, PSNR difference in dB). Beside
+  them, a perfect refiner's scores: the true view where the rendered mask is on and the coarse view elsewhere,
+  composited as the refined view is (``BackViews.perfect``). No refiner can pass them, since it only paints
+  inside the rendered silhouette; the gap from the coarse view is what refinement can gain at most.
 - **Front leak**: with the mirrored source ``flip(I)`` (the source image flipped left-right) and the mask
   ``M = (M_back > 0.5) and (flip(M_src) > 0.5)``, ``leak(V) = L1_M(V, I_back) - L1_M(V, flip(I))``, both
   L1s the mean absolute difference over M's pixels and the 3 channels. Why the mirror: the back camera sits
@@ -28,7 +31,8 @@ defined for the back view only (the mirror below maps the source onto the back c
   Positive leak: ``V`` is closer to a copy of the front than to the true back. The range is set by
   ``d = L1_M(I_back, flip(I))``, how much the subject's back differs from its mirrored front (the dataset
   renders both as unlit albedo over the same background, ``refu.data.render``, so the source at yaw 180
-  gives the same d as at yaw 0): the true back scores ``-d`` (the floor), the mirrored source itself ``+d``. The means of ``leak`` for coarse, refined and the
+  gives the same d as at yaw 0): the true back scores ``-d`` (the floor), the mirrored source itself ``+d``.
+  The means of ``leak`` for coarse, refined and the
   truth are printed, with the mean of ``leak / d`` (-1 = the true back, +1 = the mirrored front).
 - **Faces on the back**: with the photo extra installed (``import mediapipe``), MediaPipe's face detector
   (``mp.solutions.face_detection``, the full-range model ``model_selection=1`` that mediapipe 0.10.14 ships
@@ -157,8 +161,11 @@ def measure(v: BackViews, detect: Callable[[torch.Tensor], int] | None, *, targe
                                                                   for k, im in images.items()}
         faces = {"image": {k: detect(im) for k, im in {"source": v.source, **images}.items()},
                  "head": {k: detect(im) for k, im in heads.items()}}
+    scores = {k: masked_scores(im, v.truth, v.truth_mask) for k, im in images.items()}
+    if v.perfect is not None:
+        scores["perfect"] = masked_scores(v.perfect, v.truth, v.truth_mask)
     return ViewScores(subject_id=v.subject_id, yaw=v.yaw, leak=leak, spread=spread, faces=faces, target=target,
-                      scores={k: masked_scores(im, v.truth, v.truth_mask) for k, im in images.items()})
+                      scores=scores)
 
 
 def view_line(r: ViewScores) -> str:
@@ -185,8 +192,14 @@ def fidelity_line(rows: list[ViewScores], where: str) -> str:
     (cl1, cpsnr), (rl1, rpsnr) = mean["coarse"], mean["refined"]
     change = f"{abs(100 * (1 - rl1 / cl1)):.1f}% {'lower' if rl1 <= cl1 else 'higher'}"
     what = "fidelity" if target == "back" else f"fidelity of the {target} view"
-    return (f"{what}, mean over {n} views {where}: coarse L1 {cl1:.4f} PSNR {cpsnr:.2f} dB; refined L1 "
-            f"{rl1:.4f} PSNR {rpsnr:.2f} dB; refined/coarse L1 {rl1 / cl1:.3f} ({change}), PSNR {rpsnr - cpsnr:+.2f} dB")
+    line = (f"{what}, mean over {n} views {where}: coarse L1 {cl1:.4f} PSNR {cpsnr:.2f} dB; refined L1 "
+            f"{rl1:.4f} PSNR {rpsnr:.2f} dB; refined/coarse L1 {rl1 / cl1:.3f} ({change}), "
+            f"PSNR {rpsnr - cpsnr:+.2f} dB")
+    if all("perfect" in r.scores for r in rows):
+        tl1, tpsnr = (float(np.mean([r.scores["perfect"][i] for r in rows])) for i in (0, 1))
+        line += (f"; a perfect refiner (the true view inside the rendered mask, the coarse one outside) "
+                 f"L1 {tl1:.4f} ({tl1 / cl1:.3f} of coarse) PSNR {tpsnr:.2f} dB ({tpsnr - cpsnr:+.2f})")
+    return line
 
 
 def report_accessories(rows: list[ViewScores], data: Path) -> None:

@@ -52,6 +52,16 @@ class BackViews:
     """The ground-truth back render."""
     truth_mask: torch.Tensor
     """The ground-truth back silhouette (the scoring mask)."""
+    mask: torch.Tensor | None = None
+    """The rendered mask the refined view is composited with (``composite_refined``)."""
+
+    @property
+    def perfect(self) -> torch.Tensor | None:
+        """What a perfect refiner would show: the true view where the rendered mask is on, the coarse view
+        elsewhere, composited as the refined view is; its scores bound any refiner's."""
+        from refu.refine.generator import composite_refined
+
+        return None if self.mask is None else composite_refined(self.truth, self.coarse, self.mask)
 
 
 @torch.no_grad()
@@ -101,7 +111,7 @@ def back_views(ckpt: Path, data: Path, *, split: str = "test", views: int = 4,
             truth, truth_mask = ((s.back_image, s.back_mask) if target == "back" else
                                  (s.target_images[0], s.target_masks[0]))
             yield BackViews(subject_id=s.subject_id, yaw=yaw, source=s.image, source_mask=s.mask, coarse=coarse[0],
-                            refined=refined, truth=truth, truth_mask=truth_mask)
+                            refined=refined, truth=truth, truth_mask=truth_mask, mask=view.mask[0])
 
 
 def sheet_row(v: BackViews) -> torch.Tensor:

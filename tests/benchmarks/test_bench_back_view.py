@@ -92,12 +92,19 @@ def test_the_side_target_is_the_initial_field_seen_from_that_camera_scored_witho
     assert torch.allclose(left.coarse, expected.coarse_back[0].clamp(0, 1), atol=1e-6)
     assert left.refined.shape == left.coarse.shape == left.truth.shape
 
+    # a perfect refiner: the truth inside the rendered mask, the coarse view outside; it bounds the refined view
+    inside = left.mask > 0.5
+    assert torch.equal(left.perfect[inside.expand_as(left.truth)], left.truth[inside.expand_as(left.truth)])
+    assert torch.equal(left.perfect[~inside.expand_as(left.truth)], left.coarse[~inside.expand_as(left.truth)])
     r = measure(left, None, target="left")
+    assert r.scores["perfect"][0] <= r.scores["refined"][0] and r.scores["perfect"][0] <= r.scores["coarse"][0]
     assert r.leak == {} and math.isnan(r.spread) and r.scores["truth"][0] == 0.0
     assert "front leak: back view only" in view_line(r) and "leak +" not in view_line(r)
     report([r], "test")
     out = capsys.readouterr().out
     assert "fidelity of the left view, mean over 1 views" in out and "front leak: back view only" in out
+    assert f"a perfect refiner (the true view inside the rendered mask, the coarse one outside) L1 " \
+           f"{r.scores['perfect'][0]:.4f}" in out
     assert "mirrored source" not in out
 
 

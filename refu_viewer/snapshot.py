@@ -44,13 +44,17 @@ def wait_for(predicate, timeout: float, what: str, *, interval: float = 0.2) -> 
 def close_notifications(page, *, rounds: int = 5) -> None:
     """Close the page's notifications (the software-WebGL notice among them), looking again until none is
     left (up to ``rounds`` times: on a loaded machine a click can time out and leave the notice in the
-    picture). A notification may close itself between being listed and being clicked; that one is skipped."""
+    picture). A notification may close itself between being listed and being clicked; that one is skipped.
+    None left means none twice, half a second apart: a notice can arrive just after a look that found none
+    (the software-WebGL one once stayed in the README's viewer_gamma.png that way)."""
     from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
     buttons = page.locator("button.mantine-Notification-closeButton")
     for _ in range(rounds):
         if buttons.count() == 0:
-            break
+            page.wait_for_timeout(500)
+            if buttons.count() == 0:
+                break
         for close in buttons.all():
             try:
                 close.click(timeout=5000)

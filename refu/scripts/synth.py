@@ -24,6 +24,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--accessories", type=float, default=0.0, metavar="RATE",
                    help="each subject's chance of each opt-in accessory, in [0, 1]: a backpack, whose straps show "
                         "on the front (default: 0, none; the subjects are then exactly those of earlier versions)")
+    p.add_argument("--accessory-kinds", default="backpack", metavar="KINDS",
+                   help="comma-separated kinds --accessories draws: backpack, hood (a hoodie's hood on the back, "
+                        "its rim and drawstrings on the front) (default: backpack, as before hoods existed)")
+    p.add_argument("--synth-version", type=int, choices=(1, 2), default=None,
+                   help="2: textures where they are drawn; 1: the ~21 cm low textures of folders made before the "
+                        "eleventh session, to remake them exactly (default: 2 for a new folder, the folder's own "
+                        "when extending one)")
     p.add_argument("--no-contact-sheet", action="store_true", help="skip contact_sheet.png")
     return p
 
@@ -44,7 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         result = synthesise(args.out, subjects=args.subjects, seed=args.seed, workers=args.workers,
                             voxel_size=args.voxel_size, test_fraction=args.test_fraction,
-                            accessory_rate=args.accessories, progress=lambda n, total: bar.update(1))
+                            accessory_rate=args.accessories, progress=lambda n, total: bar.update(1),
+                            accessory_kinds=[k.strip() for k in args.accessory_kinds.split(",") if k.strip()],
+                            synth_version=args.synth_version)
     except (FileExistsError, ValueError) as err:
         bar.close()
         print(f"refu-synth: {err}", file=sys.stderr)

@@ -39,8 +39,8 @@ REFINE_OPTIONS = ("data", "out", "steps", "init_from", "force_resume", "seed", "
 BODY_OPTIONS = ("data", "out", "preset", "steps", "lr", "batch", "init_from", "force_resume", "seed", "device",
                 "checkpoint_every", "log_every", "cache_views", "workers", "threads", "cache_subjects", "appearance")
 RECIPE_OPTIONS = ("out", "data", "preset", "seed", "train_subjects", "test_subjects", "refine_subjects",
-                  "refine_accessories", "synth_workers", "voxel_size", "eval_views", "eval_resolution", "eval_estimated",
-                  "assets", "samples", "device", "workers", "views", "force_resume")
+                  "refine_accessories", "synth_version", "synth_workers", "voxel_size", "eval_views", "eval_resolution",
+                  "eval_estimated", "assets", "samples", "device", "workers", "views", "force_resume")
 # Training numbers a field or refine run may override (fields of FieldTrainingConfig / RefineTrainingConfig;
 # the step count is --steps).
 FIELD_RECIPE_OPTIONS = ("batch_size", "lr", "lr_schedule", "lr_final", "n_occupancy", "n_color", "n_rays")
@@ -293,6 +293,8 @@ def _train_all(args: argparse.Namespace) -> int:
         return _fail("--refine-subjects must be 0 or more")
     if not 0.0 <= args.refine_accessories <= 1.0:
         return _fail(f"--refine-accessories must be a rate in [0, 1], got {args.refine_accessories}")
+    if args.synth_version not in (1, 2):
+        return _fail(f"--synth-version must be 1 or 2, got {args.synth_version}")
     if args.views not in (2, 4):
         return _fail(f"--views must be 2 (source and back) or 4 (source, back, left, right), got {args.views}")
     config = RecipeConfig(**options_from(args, RecipeConfig, RECIPE_OPTIONS))

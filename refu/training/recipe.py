@@ -66,6 +66,10 @@ class RecipeConfig:
     """Each refiner-only subject's chance of each accessory (``refu-synth --accessories``: backpacks so far), so
     the refiner sees backs that differ from their fronts (issue 16). A folder made at another rate is refused
     rather than mixed: pass the rate it was made with, or another ``--data``."""
+    synth_version: int = 1
+    """Version of the synthetic subjects (``refu-synth --synth-version``). 1, the data the bundled checkpoint
+    trained on, whose landmark-placed textures sit ~21 cm low (``refu.data.synth.build``), so the recipe
+    remakes that checkpoint; 2 places them where they are drawn. A folder of another version is refused."""
     synth_workers: int = 2
     """Processes building synthetic subjects."""
     voxel_size: float = 0.006
@@ -159,8 +163,11 @@ def make_data(config: RecipeConfig) -> None:
                                                                   else ")"))
         try:
             result = synthesise(folder, subjects=count, seed=seed, workers=config.synth_workers,
-                                test_fraction=fraction, voxel_size=config.voxel_size, accessory_rate=accessories)
+                                test_fraction=fraction, voxel_size=config.voxel_size, accessory_rate=accessories,
+                                synth_version=config.synth_version)
         except FileExistsError as err:
+            if "--synth-version" in str(err):
+                raise ValueError(f"{err} (refu-train all: --synth-version)") from None
             if folder != config.refine_data or "--accessories" not in str(err):
                 raise
             raise ValueError(f"{err} (refu-train all: --refine-accessories)") from None

@@ -240,7 +240,11 @@ def test_warp_to_image_codes_x_red_y_green_and_outside_black():
 def subject(anny_body):
     from refu.data.synth.build import build_subject
 
-    return build_subject(anny_body, 2, voxel_size=0.02)  # a lunge: depth differs front to back
+    # A lunge: depth differs front to back. Synth version 1: the colour comparison below needs a front that
+    # resembles the back; version 2 draws this subject's front logo on its chest (version 1 21 cm lower),
+    # the warp carries it onto a back that has none, and the warped front is then no nearer the back than
+    # the mirrored one (L1 0.094 vs 0.088).
+    return build_subject(anny_body, 2, voxel_size=0.02, synth_version=1)
 
 
 def test_warped_source_image_reproduces_the_back_render_better_than_unwarped_or_mirrored(subject):

@@ -10,6 +10,20 @@ meshed by marching cubes at 0, so the surface is watertight. Each vertex then ta
 layer whose field is lowest there (the outermost), from `refu.data.textures` at its rest position.
 Opt-in accessories (a backpack: `refu.data.synth.accessories`) come from their own random stream, so a
 subject built without them is the same as before they existed.
+
+Versions (``synth_version``, recorded in each subject's ``meta.json`` and the folder's ``index.json``):
+
+- **1** (until the eleventh session): the rest-pose position of a vertex came from inverting Anny's
+  blended vertex transforms, which at the rest pose are not the identity but a shift of about
+  (0, +21.4, +2.7) cm (std ~1 cm) from the rest mesh the garments, landmarks and colours are laid out
+  on. Every landmark-placed texture therefore sat ~21 cm too low on the body: chest logos on the belly,
+  the mouth and eye details off the face, shoe laces and soles off the shoes. The geometry (coverage per
+  body vertex) was right. Kept so that folders made with it (the bundled checkpoint's training data)
+  can be made again exactly.
+- **2** (the default): each vertex's inverse transform is corrected so the body's own vertices map onto
+  the rest mesh exactly, and everything near them keeps its offset; textures sit where they are drawn.
+  The wrinkles' noise, sampled at the same rest positions, is sampled elsewhere than in version 1, so the
+  surface differs by its wrinkles (the same garments, pose and body).
 """
 
 from __future__ import annotations
@@ -28,14 +42,17 @@ from refu.body.sampling import sample_body
 from refu.body.voxelize import winding_volume
 from refu.data import textures as tx
 from refu.data.mesh import TexturedMesh
-from refu.data.synth.accessories import Accessories, backpack_colors, pack_sdf, sample_accessories, strap_layer
+from refu.data.synth.accessories import (DEFAULT_KINDS, Accessories, backpack_colors, hood_colors, hood_layer,
+                                         hood_sdf, pack_sdf, sample_accessories, strap_layer)
 from refu.data.synth.garments import (Outfit, garment_layer, hair_layer, sample_outfit, shoe_layer,
                                       smoothstep)
 from refu.data.synth.distance import grid_band_distance
 from refu.data.synth.noise import fractal_noise
 from refu.data.synth.regions import PARTS, BodyRegions, body_regions
 
-SYNTH_VERSION = 1
+SYNTH_VERSION = 2
+"""The version new subjects are built with (module docstring)."""
+SYNTH_VERSIONS = (1, 2)
 
 
 @dataclass(frozen=True, eq=False)
@@ -70,11 +87,18 @@ class _Posed:
         return T
 
 
-def _pose_body(model: AnnyBody, params: BodyParams) -> _Posed:
+def _pose_body(model: AnnyBody, params: BodyParams, rest_vertices: np.ndarray | None = None) -> _Posed:
+    """The posed body and its per-vertex posed -> rest transforms. With ``rest_vertices`` (the rest mesh
+    that the regions and landmarks come from; synth version 2) each transform's translation is corrected
+    so that it maps its own posed vertex onto that rest vertex exactly; without (version 1) Anny's
+    inverted blended transforms as they are, ~21 cm off that rest mesh (module docstring)."""
     with torch.no_grad():
         t = model.forward_params([params])
+    posed = t.vertices[0].double().numpy()
     inv_v = torch.linalg.inv(t.vertex_transforms[0].double()).numpy()
-    return _Posed(t.vertices[0].double().numpy(), model.faces, inv_v)
+    if rest_vertices is not None:
+        inv_v[:, :3, 3] += np.asarray(rest_vertices, np.float64) - _apply(inv_v, posed)
+    return _Posed(posed, model.faces, inv_v)
 
 
 def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -85,11 +109,18 @@ def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 
 def build_subject(model: AnnyBody, seed: int, *, subject_id: str | None = None,
-                  voxel_size: float = 0.006, accessory_rate: float = 0.0) -> SyntheticSubject:
+                  voxel_size: float = 0.006, accessory_rate: float = 0.0,
+                  accessory_kinds=DEFAULT_KINDS, synth_version: int = SYNTH_VERSION) -> SyntheticSubject:
     """One clothed subject from ``seed`` (everything it draws comes from this seed).
 
-    ``accessory_rate``: the chance of each opt-in accessory (a backpack); 0, the default, draws none and
-    leaves the subject exactly as without the option."""
+    ``accessory_rate``: the chance of each opt-in accessory of ``accessory_kinds`` (default a backpack; a
+    hood too with ``("backpack", "hood")``); 0, the default, draws none and leaves the subject exactly as
+    without the option. ``synth_version``: 2 (default) or 1, the textures of earlier folders (module
+    docstring)."""
+    if synth_version not in SYNTH_VERSIONS:
+        raise ValueError(f"synth version must be one of {SYNTH_VERSIONS}, got {synth_version!r}")
+    if accessory_rate > 0 and "hood" in accessory_kinds and synth_version < 2:
+        raise ValueError("hoods exist from synth version 2 on (version 1 placed their colours 21 cm low)")
     rng = np.random.default_rng(seed)
     pose_name, params = sample_body(rng)
     rest = model.rest(params)
@@ -97,16 +128,17 @@ def build_subject(model: AnnyBody, seed: int, *, subject_id: str | None = None,
     regions = body_regions(rest.vertices, dict(zip(rest.joint_names, rest.joints)), rest.joint_names,
                            bone_index, bone_weight, dict(zip(rest.keypoint_names, rest.keypoints)))
     outfit = sample_outfit(rng, regions, gender=params.shape["gender"])
-    tops = [g for g in outfit.garments if g.kind not in ("trousers", "jeans", "shorts", "skirt")]
-    extras = sample_accessories(seed, regions, tops[-1].look.colors[0] if tops else tx.GREY, rate=accessory_rate)
-    posed = _pose_body(model, params)
+    top = _outer_top(outfit)
+    extras = sample_accessories(seed, regions, top.look.colors[0] if top else None, rate=accessory_rate,
+                                kinds=accessory_kinds)
+    posed = _pose_body(model, params, rest.vertices if synth_version >= 2 else None)
     mesh_metric, labels = _solidify(posed, regions, outfit, voxel_size=voxel_size, seed=seed, extras=extras)
     norm = fit_normalisation(mesh_metric.vertices)
     mesh = mesh_metric.transformed(norm.scale, norm.translation)
     sid = subject_id or f"synth_{seed:06d}"
     stature_cm = 100.0 * float(np.ptp(rest.vertices[:, 1]))
     meta = {
-        "id": sid, "source": "synthetic", "synth_version": SYNTH_VERSION, "seed": int(seed),
+        "id": sid, "source": "synthetic", "synth_version": int(synth_version), "seed": int(seed),
         "pose": pose_name, "garments": outfit.names,
         "looks": {g.kind: {"pattern": g.look.pattern, "front": g.look.front_detail, "back": g.look.back_detail}
                   for g in outfit.garments},
@@ -118,7 +150,15 @@ def build_subject(model: AnnyBody, seed: int, *, subject_id: str | None = None,
     if accessory_rate > 0:  # absent without the option: those subjects' meta stays as it was
         meta["accessory_rate"] = float(accessory_rate)
         meta["accessories"] = extras.names
+        if tuple(accessory_kinds) != DEFAULT_KINDS:
+            meta["accessory_kinds"] = list(accessory_kinds)
     return SyntheticSubject(sid, mesh, params.with_normalisation(norm), meta)
+
+
+def _outer_top(outfit: Outfit):
+    """The outermost garment over the chest (the last one that is not for the legs), or None."""
+    return next((g for g in reversed(outfit.garments) if g.kind not in ("trousers", "jeans", "shorts", "skirt")),
+                None)
 
 
 # ------------------------------------------------------------------------------------ geometry
@@ -236,6 +276,12 @@ def _layers(outfit: Outfit, regions: BodyRegions,
     for g in outfit.garments:
         cov, thick = garment_layer(g, regions)
         out[g.kind] = (cov, thick, g.wrinkle)
+    if extras.hood is not None:  # over every garment, under a backpack's straps
+        hood = extras.hood
+        where = regions.is_part("torso", "neck") & (regions.rest[:, 1] > hood.string_end - 0.03)
+        over = max((float(np.max(t[where] * (c[where] > 0.5))) for c, t, _ in out.values()), default=0.0)
+        cov, thick = hood_layer(hood, regions, over)
+        out["hood"] = (cov, thick, 0.0005)
     if extras.backpack is not None:  # over every garment (the layers stack in this order)
         where = regions.is_part("torso") & (regions.rest[:, 1] > extras.backpack.bottom)  # under the straps
         over = max((float(np.max(t[where] * (c[where] > 0.5))) for c, t, _ in out.values()), default=0.0)
@@ -250,11 +296,16 @@ def _layers(outfit: Outfit, regions: BodyRegions,
 
 def _solids(outfit: Outfit, regions: BodyRegions, posed: _Posed,
             extras: Accessories = Accessories()) -> list[_Solid]:
-    """Skirt cones (pelvis rest frame), long-hair curtains and buns (head rest frame), a backpack
+    """Skirt cones (pelvis rest frame), long-hair curtains and buns (head rest frame), a hood and a backpack
     (upper torso rest frame)."""
     lm = regions.landmarks
     rest = regions.rest
     out: list[_Solid] = []
+    hood = extras.hood
+    if hood is not None:
+        sdf, lower, upper = hood_sdf(hood)
+        upper_torso = regions.is_part("torso") & (rest[:, 1] > hood.bottom - 0.05)
+        out.append(_Solid("hood", posed.T_posed_rest(rest, upper_torso), lower, upper, sdf))
     pack = extras.backpack
     if pack is not None:
         sdf, lower, upper = pack_sdf(pack)
@@ -337,6 +388,8 @@ def _colours(label: np.ndarray, names: list[str], rest: np.ndarray, outfit: Outf
             colors[sel] = tx.shoe_colors(outfit.shoes.look, p, lm)
         elif name == "backpack":
             colors[sel] = backpack_colors(extras.backpack, p, lm)
+        elif name == "hood":  # of the outer top's fabric
+            colors[sel] = hood_colors(extras.hood, p, lm, tx.garment_colors(_outer_top(outfit).look, p, lm))
         else:
             colors[sel] = tx.garment_colors(garments[name].look, p, lm)
     return colors

@@ -3,7 +3,8 @@
 Layout (read back by `refu.data.scans`):
 
     DIR/index.json                  {"format": "refu.synth/1", "seed", "accessory_rate", "subjects": [...],
-                                     "splits": {...}}
+                                     "splits": {...}, "synth_version"; "accessory_kinds" where not the
+                                     default backpack}
     DIR/contact_sheet.png           front/back renders of every subject
     DIR/<id>/mesh.ply               watertight, vertex colours, normalised into the world box
     DIR/<id>/body.json              exact body parameters (refu.body/1) with the same normalisation
@@ -26,6 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from refu.data.synth.accessories import DEFAULT_KINDS, check_kinds
 
 INDEX_FORMAT = "refu.synth/1"
 SUBJECT_FILES = ("mesh.ply", "body.json", "meta.json")
@@ -93,14 +96,16 @@ _MODEL = None  # one body model per worker process, set by _worker_init (never i
 
 
 def _build_and_write(out: str, index: int, seed: int, voxel_size: float,
-                     accessory_rate: float = 0.0) -> tuple[str, float]:
+                     accessory_rate: float = 0.0, accessory_kinds: tuple[str, ...] = DEFAULT_KINDS,
+                     synth_version: int = 2) -> tuple[str, float]:
     import time
 
     from refu.data.synth.build import build_subject
 
     start = time.perf_counter()
     sid = subject_id(index)
-    subject = build_subject(_MODEL, seed, subject_id=sid, voxel_size=voxel_size, accessory_rate=accessory_rate)
+    subject = build_subject(_MODEL, seed, subject_id=sid, voxel_size=voxel_size, accessory_rate=accessory_rate,
+                            accessory_kinds=accessory_kinds, synth_version=synth_version)
     final = Path(out) / sid
     tmp = Path(out) / f".{sid}.partial-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -116,9 +121,18 @@ def _build_and_write(out: str, index: int, seed: int, voxel_size: float,
 
 def synthesise(out: str | Path, *, subjects: int, seed: int, workers: int = 2, voxel_size: float = 0.006,
                test_fraction: float = 0.1, progress: Callable[[int, int], None] | None = None,
-               accessory_rate: float = 0.0) -> SynthResult:
+               accessory_rate: float = 0.0, accessory_kinds=DEFAULT_KINDS, synth_version: int | None = None
+               ) -> SynthResult:
     """Make (or complete) a folder of ``subjects`` synthetic subjects from ``seed``; ``accessory_rate`` is
-    each subject's chance of each opt-in accessory (`refu.data.synth.accessories`; 0 draws none)."""
+    each subject's chance of each opt-in accessory of ``accessory_kinds`` (`refu.data.synth.accessories`; 0
+    draws none). ``synth_version`` (`refu.data.synth.build`): None, the current one for a new folder and the
+    folder's own for one being extended (1 for folders from before versions were recorded); a folder is
+    extended only with the rate, kinds and version it was made with."""
+    from refu.data.synth.build import SYNTH_VERSION, SYNTH_VERSIONS
+
+    accessory_kinds = check_kinds(accessory_kinds)
+    if synth_version is not None and synth_version not in SYNTH_VERSIONS:
+        raise ValueError(f"--synth-version must be one of {', '.join(map(str, SYNTH_VERSIONS))}, got {synth_version}")
     if subjects < 1:
         raise ValueError("--subjects must be at least 1")
     if not 0.0 <= accessory_rate <= 1.0:
@@ -134,6 +148,18 @@ def synthesise(out: str | Path, *, subjects: int, seed: int, workers: int = 2, v
         if float(old.get("accessory_rate", 0.0)) != accessory_rate:  # folders from before the option have none
             raise FileExistsError(f"{out} was made with --accessories {float(old.get('accessory_rate', 0.0)):g}; "
                                   "use that rate to extend it, or another --out")
+        made_version = int(old.get("synth_version", 1))  # folders from before versions were recorded: 1
+        if synth_version is not None and synth_version != made_version:
+            raise FileExistsError(f"{out} was made with --synth-version {made_version}; use that version to "
+                                  "extend it, or another --out")
+        synth_version = made_version
+        made = tuple(old.get("accessory_kinds", DEFAULT_KINDS))  # folders from before hoods have none
+        if accessory_rate > 0 and made != accessory_kinds:
+            raise FileExistsError(f"{out} was made with --accessory-kinds {','.join(made)}; use those kinds to "
+                                  "extend it, or another --out")
+    synth_version = SYNTH_VERSION if synth_version is None else synth_version
+    if accessory_rate > 0 and "hood" in accessory_kinds and synth_version < 2:
+        raise ValueError(f"{out} is made with --synth-version 1, which has no hoods; use version 2 (another --out)")
     todo = [i for i in range(subjects) if not is_complete(out / subject_id(i))]
     kept = [subject_id(i) for i in range(subjects) if i not in todo]
     built: list[str] = []
@@ -144,8 +170,8 @@ def synthesise(out: str | Path, *, subjects: int, seed: int, workers: int = 2, v
 
         with ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo))), mp_context=mp.get_context("spawn"),
                                  initializer=_worker_init) as pool:
-            futures = {pool.submit(_build_and_write, str(out), i, subject_seed(seed, i), voxel_size, accessory_rate): i
-                       for i in todo}
+            futures = {pool.submit(_build_and_write, str(out), i, subject_seed(seed, i), voxel_size, accessory_rate,
+                                   accessory_kinds, synth_version): i for i in todo}
             for n, fut in enumerate(as_completed(futures), 1):
                 try:
                     sid, dt = fut.result()
@@ -163,7 +189,9 @@ def synthesise(out: str | Path, *, subjects: int, seed: int, workers: int = 2, v
     for sid in ids:
         splits[split_of(int(sid.split("_")[1]), seed, test_fraction)].append(sid)
     index = {"format": INDEX_FORMAT, "seed": seed, "test_fraction": test_fraction, "voxel_size_m": voxel_size,
-             "accessory_rate": accessory_rate, "subjects": ids, "splits": splits}
+             "accessory_rate": accessory_rate, "synth_version": synth_version, "subjects": ids, "splits": splits}
+    if accessory_kinds != DEFAULT_KINDS:  # absent for the default: folders stay as they were written
+        index["accessory_kinds"] = list(accessory_kinds)
     tmp = out / ".index.json.tmp"
     tmp.write_text(json.dumps(index, indent=1))
     tmp.replace(out / "index.json")

@@ -14,7 +14,7 @@ thickness per body vertex, like a garment), the pack a rounded box in the upper 
 belong to one layer, ``backpack``, and take its colours from :func:`backpack_colors`.
 
 A hood (``kinds`` holds ``"hood"``; not drawn by default, so folders made before it stay as they were) is the
-second: a hoodie's hood lies on the upper back in the top's colour, and on the front only its crossed rim
+second: a hoodie's hood lies on the upper back in the top's fabric, and on the front only its crossed rim
 round the neck and two drawstrings show. Its draws come from a stream of their own
 (``[seed, ACCESSORY_STREAM, HOOD_STREAM]``), so a subject's backpack is the same with or without hoods asked
 for. Geometry: the rim and strings are a layer over the top (like the straps), the hood a flattened half
@@ -86,7 +86,8 @@ class HoodSpec:
     """A hood lying on the upper back, in the rest pose (metres, +Y up, facing +Z)."""
 
     color: tx.RGB
-    """sRGB of the hood: the outer top's colour."""
+    """The outer top's base sRGB colour (the hood is coloured with the top's own pattern, :func:`hood_colors`;
+    its lining is drawn from this)."""
     lining: tx.RGB
     """sRGB of the inside, seen at the opening along its top edge."""
     string: tx.RGB
@@ -128,7 +129,8 @@ class Accessories:
 
 
 def check_kinds(kinds) -> tuple[str, ...]:
-    """``kinds`` (names of :data:`KINDS`) as a sorted, duplicate-free tuple; ValueError for another name."""
+    """``kinds`` (names of :data:`KINDS`) as a duplicate-free tuple in :data:`KINDS` order; ValueError for
+    another name or none."""
     kinds = tuple(kinds)
     if unknown := [k for k in kinds if k not in KINDS]:
         raise ValueError(f"unknown accessory kind(s) {', '.join(unknown)}; the kinds are {', '.join(KINDS)}")

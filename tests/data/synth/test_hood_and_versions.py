@@ -103,3 +103,14 @@ def test_the_hood_lies_on_the_back_and_its_rim_and_strings_show_on_the_front(ann
     with pytest.raises(ValueError, match="version 2"):
         build_subject(anny_body, SEED, voxel_size=VOXEL, accessory_rate=1.0, accessory_kinds=("hood",),
                       synth_version=1)
+
+
+def test_refu_synth_refuses_an_unknown_kind_and_another_version_in_one_line(tmp_path, capsys):
+    from refu.scripts.synth import main
+
+    assert main(["--out", str(tmp_path / "a"), "--subjects", "1", "--accessories", "0.5",
+                 "--accessory-kinds", "backpack,cape"]) == 2
+    assert "unknown accessory kind(s) cape" in capsys.readouterr().err
+    assert main(["--out", str(tmp_path / "b"), "--subjects", "1", "--accessories", "0.5",
+                 "--accessory-kinds", "hood", "--synth-version", "1"]) == 2
+    assert "no hoods" in capsys.readouterr().err

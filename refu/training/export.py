@@ -88,13 +88,11 @@ def export_training_state(path: str | Path, out: str | Path) -> Path:
         raise CheckpointError(f"{path}: the state holds no {' or '.join(keys)} weights (it holds "
                               f"{', '.join(state.models) or 'none'})")
     config, factory = make(preset)
-    weights = StageState(state_dict=dict(state.models[key]), config=config_to_dict(config))
-    build_checked(factory, weights, name=f"{path} ({key})")  # the recorded architecture holds these tensors
-    recipe = settings.get("recipe")
     info = {"steps": state.step, "metrics": {}, "exported_from": {"state": str(path), "model": key},
-            "recipe": recipe, "warm_start": settings.get("warm_start")}
+            "recipe": settings.get("recipe"), "warm_start": settings.get("warm_start")}
+    weights = StageState(state_dict=dict(state.models[key]), config=config_to_dict(config), info=info)
+    build_checked(factory, weights, name=f"{path} ({key})")  # the recorded architecture holds these tensors
     meta = {"preset": preset.name, "preset_config": dataclasses.asdict(preset),
             "provenance": provenance(data=None, steps=state.step, seed=settings.get("seed"),
                                      exported_from=str(path))}
-    return save_checkpoint(out, stages={stage: StageState(state_dict=weights.state_dict, config=weights.config,
-                                                          info=info)}, meta=meta)
+    return save_checkpoint(out, stages={stage: weights}, meta=meta)

@@ -97,7 +97,7 @@ _MODEL = None  # one body model per worker process, set by _worker_init (never i
 
 def _build_and_write(out: str, index: int, seed: int, voxel_size: float,
                      accessory_rate: float = 0.0, accessory_kinds: tuple[str, ...] = DEFAULT_KINDS,
-                     synth_version: int = 2) -> tuple[str, float]:
+                     synth_version: int | None = None) -> tuple[str, float]:
     import time
 
     from refu.data.synth.build import build_subject
@@ -105,7 +105,8 @@ def _build_and_write(out: str, index: int, seed: int, voxel_size: float,
     start = time.perf_counter()
     sid = subject_id(index)
     subject = build_subject(_MODEL, seed, subject_id=sid, voxel_size=voxel_size, accessory_rate=accessory_rate,
-                            accessory_kinds=accessory_kinds, synth_version=synth_version)
+                            accessory_kinds=accessory_kinds,
+                            **({} if synth_version is None else {"synth_version": synth_version}))
     final = Path(out) / sid
     tmp = Path(out) / f".{sid}.partial-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)

@@ -2,10 +2,12 @@
 
     python benchmarks/bench_back_view.py --ckpt assets/demo.safetensors --data data/demo/test
                                          [--split test] [--views 4] [--target back|left|right]
-                                         [--sheet runs/TARGET_view_sheet.png]
+                                         [--sheet runs/TARGET_view_sheet.png] [--no-mirror-average]
 
 For each held-out subject of the split and ``--views`` source yaws, the checkpoint renders the coarse back
-view and refines it as at inference (``bench_refine.back_views``), and every back view (coarse, refined,
+view and refines it as at inference (``bench_refine.back_views``: by default the generator's output averaged
+with its output for the mirrored subject, as ``refu-recon`` does; the single pass, the paper's, is scored
+beside it), and every back view (coarse, refined,
 and the ground truth itself as a reference) is measured three ways (below). ``--target left`` or ``right``
 measures a side view of the 4-view variant (supplementary C.2) instead (``back_views(target=...)``): the coarse
 view is the initial field rendered from that target's camera (``refu.refine.warp.TARGET_VIEWS``: source yaw
@@ -164,6 +166,8 @@ def measure(v: BackViews, detect: Callable[[torch.Tensor], int] | None, *, targe
     scores = {k: masked_scores(im, v.truth, v.truth_mask) for k, im in images.items()}
     if v.perfect is not None:
         scores["perfect"] = masked_scores(v.perfect, v.truth, v.truth_mask)
+    if v.refined_once is not None:
+        scores["once"] = masked_scores(v.refined_once, v.truth, v.truth_mask)
     return ViewScores(subject_id=v.subject_id, yaw=v.yaw, leak=leak, spread=spread, faces=faces, target=target,
                       scores=scores)
 
@@ -195,6 +199,11 @@ def fidelity_line(rows: list[ViewScores], where: str) -> str:
     line = (f"{what}, mean over {n} views {where}: coarse L1 {cl1:.4f} PSNR {cpsnr:.2f} dB; refined L1 "
             f"{rl1:.4f} PSNR {rpsnr:.2f} dB; refined/coarse L1 {rl1 / cl1:.3f} ({change}), "
             f"PSNR {rpsnr - cpsnr:+.2f} dB")
+    if all("once" in r.scores for r in rows):
+        ol1, opsnr = (float(np.mean([r.scores["once"][i] for r in rows])) for i in (0, 1))
+        line += (f"; refined once (no mirror average, as the paper) L1 {ol1:.4f} "
+                 f"({abs(100 * (1 - ol1 / cl1)):.1f}% {'lower' if ol1 <= cl1 else 'higher'}) PSNR {opsnr:.2f} dB "
+                 f"({opsnr - cpsnr:+.2f})")
     if all("perfect" in r.scores for r in rows):
         tl1, tpsnr = (float(np.mean([r.scores["perfect"][i] for r in rows])) for i in (0, 1))
         line += (f"; a perfect refiner (the true view inside the rendered mask, the coarse one outside) "
@@ -267,6 +276,9 @@ def main() -> None:
     p.add_argument("--target", choices=TARGETS, default="back",
                    help="the view measured: the back (default) or a side view of the 4-view variant")
     p.add_argument("--sheet", type=Path, default=None, help="contact sheet (default runs/TARGET_view_sheet.png)")
+    p.add_argument("--no-mirror-average", dest="mirror_average", action="store_false",
+                   help="the refined view is the generator's single pass, as the paper (default: averaged with its "
+                        "pass on the mirrored subject, as refu-recon; the single pass is then scored beside it)")
     args = p.parse_args()
     sheet_path = args.sheet or Path(f"runs/{args.target}_view_sheet.png")
     rows, sheet = [], []
@@ -276,7 +288,8 @@ def main() -> None:
         except ImportError as e:
             print(f"faces: not measured ({e})")
             detect = None
-        for v in back_views(args.ckpt, args.data, target=args.target, split=args.split, views=args.views):
+        for v in back_views(args.ckpt, args.data, target=args.target, split=args.split, views=args.views,
+                              mirror_average=args.mirror_average):
             r = measure(v, detect, target=args.target)
             rows.append(r)
             sheet.append(sheet_row(v))

@@ -47,13 +47,17 @@ class BackViews:
     coarse: torch.Tensor
     """The initial field's back view I'_trg (yaw 180), composited over the renderer's background."""
     refined: torch.Tensor
-    """The generator's refined back view, composited as the pipeline shows it (``composite_refined``)."""
+    """The generator's refined back view, composited as the pipeline shows it (``composite_refined``; by
+    default mirror-averaged, as the pipeline refines it)."""
     truth: torch.Tensor
     """The ground-truth back render."""
     truth_mask: torch.Tensor
     """The ground-truth back silhouette (the scoring mask)."""
     mask: torch.Tensor | None = None
     """The rendered mask the refined view is composited with (``composite_refined``)."""
+    refined_once: torch.Tensor | None = None
+    """The generator's single pass, composited alike (the paper's refined view), where ``refined`` is the
+    mirror average."""
 
     @property
     def perfect(self) -> torch.Tensor | None:
@@ -66,18 +70,22 @@ class BackViews:
 
 @torch.no_grad()
 def back_views(ckpt: Path, data: Path, *, split: str = "test", views: int = 4,
-               target: str = "back") -> Iterator[BackViews]:
+               target: str = "back", mirror_average: bool = True) -> Iterator[BackViews]:
     """Every source view of ``split`` (yaws 360 / views apart, subjects inner) with its coarse and refined
     ``target`` view (the back; ``left`` or ``right``: a side view of the 4-view variant, from
     ``refu.refine.warp.TARGET_VIEWS[target]``'s camera), rendered as at inference (footprint from a
     quarter-resolution render, rendered mask, noise-free), refined by the generator with that view's warp and
     mask and composited as the pipeline shows it. The truth is the dataset's back render, or for a side view
     ``TargetViewDataset``'s render from the same camera (its items are ``RefuDataset``'s, bit for bit). The
-    initial field and the generator (with the architecture its stage recorded) come from ``ckpt``."""
+    initial field and the generator (with the architecture its stage recorded) come from ``ckpt``. With
+    ``mirror_average`` (the default, as ``refu.pipeline.ReconstructOptions``) the refined view is the
+    generator's output averaged with its output for the mirrored subject
+    (``refu.refine.generator.refine_mirror_averaged``) and ``refined_once`` its single pass; without, the
+    single pass is ``refined``."""
     from refu.checkpoint import config_from_dict, load_checkpoint, load_into
     from refu.configs import Preset
     from refu.data.dataset import RefuDataset, sample_config
-    from refu.refine.generator import RefineConfig, RefineGenerator, composite_refined
+    from refu.refine.generator import RefineConfig, RefineGenerator, composite_refined, refine_mirror_averaged
     from refu.refine.warp import TARGET_NAMES, TARGET_VIEWS, estimate_footprint, render_back_view
     from refu.training.refine import load_initial_field
     from refu.training.target_views import TargetViewDataset
@@ -106,12 +114,15 @@ def back_views(ckpt: Path, data: Path, *, split: str = "test", views: int = 4,
                                     target=view_of)
             view = render_back_view(q, s.source_camera, target=view_of, config=renderer, footprint=fp)
             coarse = view.coarse_back.clamp(0, 1)
-            refined = gen(s.image[None], coarse, view.warp, view.mask, noise_mode="const")[0].clamp(0, 1)
-            refined = composite_refined(refined, coarse[0], view.mask[0])  # as the pipeline shows it
+            inputs = (s.image[None], coarse, view.warp, view.mask)
+            once = composite_refined(gen(*inputs, noise_mode="const")[0].clamp(0, 1), coarse[0], view.mask[0])
+            refined = (composite_refined(refine_mirror_averaged(gen, *inputs, noise_mode="const")[0].clamp(0, 1),
+                                         coarse[0], view.mask[0]) if mirror_average else once)
             truth, truth_mask = ((s.back_image, s.back_mask) if target == "back" else
                                  (s.target_images[0], s.target_masks[0]))
             yield BackViews(subject_id=s.subject_id, yaw=yaw, source=s.image, source_mask=s.mask, coarse=coarse[0],
-                            refined=refined, truth=truth, truth_mask=truth_mask, mask=view.mask[0])
+                            refined=refined, truth=truth, truth_mask=truth_mask, mask=view.mask[0],
+                            refined_once=once if mirror_average else None)
 
 
 def sheet_row(v: BackViews) -> torch.Tensor:

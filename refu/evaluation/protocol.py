@@ -68,6 +68,8 @@ class EvalConfig:
     """Seed of the geometry sampling."""
     sheet_rows: int = 8
     """Subject/view rows in each shard's render sheet (0 = no sheet)."""
+    mirror_average: bool = True
+    """Refine the back view as seen and mirrored and average the two (``ReconstructOptions.mirror_average``)."""
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -157,7 +159,8 @@ def run_protocol(ckpt: Path, data: Path, out: Path, config: EvalConfig = EvalCon
                        scans=scans)
     _check_conditioning(rec_model.checkpoint, base.conditioning, config.body)
     items = [(s, y) for s in range(len(base.subjects)) for y in yaws][shard[0]::shard[1]]
-    options = ReconstructOptions(resolution=config.resolution, threshold=config.threshold)
+    options = ReconstructOptions(resolution=config.resolution, threshold=config.threshold,
+                                 mirror_average=config.mirror_average)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"results_shard{shard[0]}of{shard[1]}.csv"
     rows: list[dict] = []

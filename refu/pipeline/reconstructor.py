@@ -83,6 +83,10 @@ class ReconstructOptions:
     """``grid``: the grids record c' and gamma at the vertices they query and each mesh vertex takes them
     interpolated along its lattice edge (no query; ``refu.extraction.recorded``); ``query``: the field is
     queried at every mesh vertex (the reference twin)."""
+    mirror_average: bool = True
+    """Refine every target view twice, as seen and mirrored left-right, and average the two
+    (``refu.pipeline.stages.refine_back``; a test-time self-ensemble, not in the paper); False: once, as the
+    paper."""
     views: Literal[2, 4] | None = None
     """Views the reconstruction fuses: None, what the checkpoint's fusion field takes (2: source and back, the
     paper's default; 4: source, back, left and right, its supplementary C.2 variant); 2 or 4 asks for that
@@ -242,7 +246,8 @@ class Reconstructor:
         coarse_sides = [render_back(initial, inputs.camera, self.preset.renderer, grid=grids.get("initial"),
                                     target=TARGET_VIEWS[name]) for name in sides]
         clock.start("refine")
-        refine = (lambda view: refine_back(self.generator, inputs, view)) if self.generator is not None else None
+        refine = ((lambda view: refine_back(self.generator, inputs, view, mirror_average=options.mirror_average))
+                  if self.generator is not None else None)
         refined = refine(back) if refine is not None else None
         side_views = tuple(TargetViewRecord(name=name, coarse=view, refined=refine(view) if refine else None)
                            for name, view in zip(sides, coarse_sides))

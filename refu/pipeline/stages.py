@@ -32,7 +32,7 @@ from refu.extraction.mesh import ExtractedMesh
 from refu.extraction.surfaces import Surfaces, reconstruction_rules
 from refu.fields import FieldQuery, ImplicitField
 from refu.pipeline.records import FramedInputs, PosedBody, ReconstructionError, RefinedBack, TargetViewRecord
-from refu.refine.generator import RefineGenerator, composite_refined
+from refu.refine.generator import RefineGenerator, composite_refined, refine_mirror_averaged
 from refu.refine.warp import BACK, BackView, TargetView, estimate_footprint, render_back_view
 from refu.rendering.guided import guide_from_grid
 from refu.rendering.volume import VolumeRendererConfig
@@ -141,12 +141,17 @@ def render_back(initial: FieldQuery, camera: Camera, renderer: VolumeRendererCon
 
 
 @torch.no_grad()
-def refine_back(generator: RefineGenerator, inputs: FramedInputs, back: BackView) -> RefinedBack:
-    """Stage 5: the generator's refined back view, noise fixed (deterministic), over the rendered mask."""
+def refine_back(generator: RefineGenerator, inputs: FramedInputs, back: BackView, *,
+                mirror_average: bool = True) -> RefinedBack:
+    """Stage 5: the generator's refined back view, noise fixed (deterministic), over the rendered mask. With
+    ``mirror_average`` (the default) the generator's output is averaged with its output for the mirrored
+    subject, mirrored back (``refu.refine.generator.refine_mirror_averaged``; a deviation from the paper,
+    README *Deviations*): twice the generator's cost, +0.17 dB on held-out back views."""
     dev = _device(generator)
     gen = torch.Generator(device=dev).manual_seed(0)
-    out = generator(inputs.image[None].to(dev), back.coarse_back.clamp(0, 1), back.warp, back.mask,
-                    noise_mode="const", generator=gen)[0].clamp(0, 1)
+    run = refine_mirror_averaged if mirror_average else (lambda g, *args, **kwargs: g(*args, **kwargs))
+    out = run(generator, inputs.image[None].to(dev), back.coarse_back.clamp(0, 1), back.warp, back.mask,
+              noise_mode="const", generator=gen)[0].clamp(0, 1)
     return RefinedBack(image=composite_refined(out, back.coarse_back[0].clamp(0, 1), back.mask[0]))
 
 

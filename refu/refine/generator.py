@@ -51,7 +51,7 @@ from torch import nn
 from refu.nets.discriminator import DiscriminatorConfig
 from refu.nets.source_encoder import FeaturePyramid, SourceEncoder
 from refu.nets.stylegan import EqualConv2d, NoiseMode, StyleBlock, ToRGB, lrelu, upsample2x
-from refu.refine.warp import resize_flow
+from refu.refine.warp import OUTSIDE_FLOW, resize_flow
 
 ModulationSource = Literal["warped", "coarse_target", "adain"]
 
@@ -241,3 +241,28 @@ def composite_refined(refined: torch.Tensor, coarse: torch.Tensor, mask: torch.T
                          f"{tuple(mask.shape)} be their one-channel mask")
     return refined * mask + coarse * (1 - mask)
 
+
+
+def mirror_target_inputs(source_image: torch.Tensor, coarse_target: torch.Tensor, warp: torch.Tensor,
+                         mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The generator's inputs for the subject mirrored through the plane x = 0: every image and mask flipped
+    left-right, the warp flipped with its x coordinate negated (so each target pixel still points at the same,
+    mirrored, source pixel) and :data:`~refu.refine.warp.OUTSIDE_FLOW` kept off the mask, as the renderer
+    would have written it for the mirrored subject. The source and every target camera share the vertical
+    plane through the subject's axis (``refu.cameras``), so the mirrored inputs are those of a real subject
+    and the mirrored target view is the right answer for them."""
+    flipped = warp.flip(-1)
+    outside = (flipped == OUTSIDE_FLOW).all(dim=1, keepdim=True)
+    mirrored = torch.where(outside, flipped, torch.cat([-flipped[:, :1], flipped[:, 1:]], dim=1))
+    return source_image.flip(-1), coarse_target.flip(-1), mirrored, mask.flip(-1)
+
+
+def refine_mirror_averaged(model: RefineGenerator, source_image: torch.Tensor, coarse_target: torch.Tensor,
+                           warp: torch.Tensor, mask: torch.Tensor, /, **kwargs) -> torch.Tensor:
+    """The generator's output averaged with its output for the mirrored subject, mirrored back: a test-time
+    self-ensemble over the one symmetry the task has (:func:`mirror_target_inputs`; training already mirrors
+    half its views, ``TrainSettings.mirror``). Twice ``model``'s cost; ``kwargs`` go to both calls (with a
+    seeded ``generator`` under ``noise_mode="random"`` the two calls draw different noise)."""
+    direct = model(source_image, coarse_target, warp, mask, **kwargs)
+    mirrored = model(*mirror_target_inputs(source_image, coarse_target, warp, mask), **kwargs)
+    return 0.5 * (direct + mirrored.flip(-1))

@@ -31,6 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lpips-vgg", type=Path, default=None, help="torchvision VGG16 state dict for LPIPS")
     p.add_argument("--lpips-lin", type=Path, default=None, help="LPIPS v0.1 linear heads (lpips weights/v0.1/vgg.pth)")
     p.add_argument("--reid-weights", type=Path, default=None, help="TorchScript/torch.export ReID model file")
+    p.add_argument("--no-mirror-average", dest="mirror_average", action="store_false",
+                   help="refine each back view once, as the paper (default: as seen and mirrored, averaged)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--merge", type=Path, default=None, metavar="OUT", help="only merge the shard CSVs in OUT")
     add_scan_arguments(p)
@@ -74,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
             reid = lambda pred, ref: reid_distance(model, pred, ref)  # noqa: E731
         else:
             print("ReID distance not computed: no --reid-weights given")
-        config = EvalConfig(split=args.split, views=args.views, body=args.body, resolution=args.resolution)
+        config = EvalConfig(split=args.split, views=args.views, body=args.body, resolution=args.resolution,
+                            mirror_average=args.mirror_average)
         path = run_protocol(args.ckpt, args.data, args.out, config, shard=shard, device=args.device, lpips=lpips,
                             reid=reid, scans=scan_options_from(args))
     except (CheckpointError, ReconstructionError, ValueError, FileNotFoundError, ImportError) as err:

@@ -86,6 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--views", type=int, choices=(2, 4), default=None, help="views fused: 2 (source and refined "
                    "back, the paper's default) or 4 (source and refined back, left and right: the 4-view variant); "
                    "must be what the checkpoint's fusion field takes (default: the checkpoint's)")
+    p.add_argument("--no-mirror-average", dest="mirror_average", action="store_false",
+                   help="refine each target view once, as the paper (default: refined as seen and mirrored "
+                   "left-right, the two averaged; twice the refiner's time, better held-out back views)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, ... (default cpu)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs in --out")
     return p
@@ -166,7 +169,7 @@ def _settings(args: argparse.Namespace, ckpt: Path) -> dict:
             "body": None if args.body is None else str(args.body), "checkpoint": str(ckpt),
             "resolution": args.resolution, "threshold": args.threshold, "device": args.device,
             "smpl_dir": None if args.smpl_dir is None else str(args.smpl_dir), "smpl_gender": args.smpl_gender,
-            "exact": bool(args.exact), "views": args.views}
+            "exact": bool(args.exact), "views": args.views, "mirror_average": bool(args.mirror_average)}
 
 
 def _reconstruct(args: argparse.Namespace, ckpt: Path):
@@ -193,7 +196,8 @@ def _reconstruct(args: argparse.Namespace, ckpt: Path):
                                      keypoints="off" if args.no_keypoints else "auto", body_start=args.body_start,
                                      smpl_dir=args.smpl_dir, smpl_gender=args.smpl_gender,
                                      back_view="exact" if args.exact else "guided",
-                                     mesh_colours="query" if args.exact else "grid", views=args.views)
+                                     mesh_colours="query" if args.exact else "grid", views=args.views,
+                                     mirror_average=args.mirror_average)
         reconstructor.target_views(options)  # a --views the checkpoint cannot serve: one line, before any work
         return reconstructor.reconstruct(args.image, args.mask, args.body, options=options, progress=progress)
     except (InputError, ReconstructionError, CheckpointError, ValueError) as err:

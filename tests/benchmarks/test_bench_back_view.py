@@ -106,6 +106,25 @@ def test_the_side_target_is_the_initial_field_seen_from_that_camera_scored_witho
     assert f"a perfect refiner (the true view inside the rendered mask, the coarse one outside) L1 " \
            f"{r.scores['perfect'][0]:.4f}" in out
     assert "mirrored source" not in out
+    # by default the refined view is the mirror average, as the pipeline's; the single pass is scored beside it
+    from refu.checkpoint import load_checkpoint, load_into
+    from refu.refine.generator import RefineGenerator, composite_refined, refine_mirror_averaged
+
+    gen = RefineGenerator(preset("test").refine)
+    load_into(gen, load_checkpoint(ckpt).stages["refine"])
+    gen.eval()
+    with torch.no_grad():
+        view = render_back(query, sample.source_camera, preset("test").renderer)
+        inputs = (sample.image[None], view.coarse_back.clamp(0, 1), view.warp, view.mask)
+        once = composite_refined(gen(*inputs, noise_mode="const")[0].clamp(0, 1), inputs[1][0], view.mask[0])
+        averaged = composite_refined(refine_mirror_averaged(gen, *inputs, noise_mode="const")[0].clamp(0, 1),
+                                     inputs[1][0], view.mask[0])
+    torch.testing.assert_close(back.refined_once, once, atol=1e-5, rtol=0)
+    torch.testing.assert_close(back.refined, averaged, atol=1e-5, rtol=0)
+    (plain,) = back_views(ckpt, data, target="back", split="test", views=1, mirror_average=False)
+    assert plain.refined_once is None and torch.equal(plain.refined, back.refined_once)
+    report([measure(back, None)], "test")
+    assert "refined once (no mirror average, as the paper) L1" in capsys.readouterr().out
 
 
 def test_views_are_also_reported_by_the_accessories_their_subject_carries(tmp_path, capsys):

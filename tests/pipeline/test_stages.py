@@ -141,3 +141,23 @@ def test_the_cached_route_gives_the_field_query_routes_geometry_for_every_mesh(r
             # Colours: trilinear reads of a 16^3 cache against queries at the vertices (0.08 seen at tau 0.35).
             assert np.abs(ours.vertex_colors - ref.vertex_colors).mean() < 0.12, (name, tau)
             assert ours.attributes["gamma"].shape == ref.attributes["gamma"].shape
+
+
+def test_the_back_view_is_refined_mirror_averaged_by_default_and_once_when_asked(run):
+    from refu.refine.generator import composite_refined, mirror_target_inputs
+
+    rec, out, _ = run
+    back, image = out.back_view, out.inputs.image[None]
+    coarse = back.coarse_back.clamp(0, 1)
+    with torch.no_grad():
+        direct = rec.generator(image, coarse, back.warp, back.mask, noise_mode="const")
+        mirrored = rec.generator(*mirror_target_inputs(image, coarse, back.warp, back.mask),
+                                 noise_mode="const").flip(-1)
+    once = refine_back(rec.generator, out.inputs, back, mirror_average=False).image
+    assert torch.equal(once, composite_refined(direct[0].clamp(0, 1), coarse[0], back.mask[0]))
+    averaged = composite_refined((0.5 * (direct + mirrored))[0].clamp(0, 1), coarse[0], back.mask[0])
+    torch.testing.assert_close(out.refined.image, averaged)
+    assert (once - out.refined.image).abs().max() > 0.01  # the two differ visibly on the mask
+    plain = rec.rerun(out.inputs, SAMPLE / "body.json",
+                      options=dataclasses.replace(OPTIONS, mirror_average=False))
+    assert torch.equal(plain.refined.image, once)

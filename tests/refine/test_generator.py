@@ -267,3 +267,49 @@ def test_with_the_rendered_mask_the_warped_features_are_as_before():
     before = torch.nn.functional.grid_sample(features, grid, mode="bilinear", padding_mode="zeros",
                                              align_corners=False) * m
     assert torch.allclose(_warp_features(features, warp, mask), before, atol=1e-6)
+
+
+def _random_warp_inputs(seed=3, side=32):
+    """A source image, coarse view and mask, with a warp pointing anywhere in [-1, 1] on the mask and at
+    OUTSIDE_FLOW off it."""
+    from refu.refine.warp import OUTSIDE_FLOW
+
+    g = torch.Generator().manual_seed(seed)
+    mask = (torch.rand(1, 1, side, side, generator=g) > 0.4).float()
+    flow = torch.rand(1, 2, side, side, generator=g) * 2 - 1
+    flow = torch.where(mask > 0, flow, torch.full_like(flow, OUTSIDE_FLOW))
+    return torch.rand(1, 3, side, side, generator=g), torch.rand(1, 3, side, side, generator=g), flow, mask
+
+
+def test_mirrored_inputs_point_at_the_mirrored_source_pixels():
+    from refu.refine.generator import mirror_target_inputs
+    from refu.refine.warp import OUTSIDE_FLOW, warp
+
+    source, coarse, flow, mask = _random_warp_inputs()
+    m_source, m_coarse, m_flow, m_mask = mirror_target_inputs(source, coarse, flow, mask)
+    assert torch.equal(m_source, source.flip(-1)) and torch.equal(m_coarse, coarse.flip(-1))
+    assert torch.equal(m_mask, mask.flip(-1))
+    # off the mask the warp still says "outside", on it the mirrored warp reads the mirrored source
+    assert torch.equal(m_flow == OUTSIDE_FLOW, (flow == OUTSIDE_FLOW).flip(-1))
+    torch.testing.assert_close(warp(m_source, m_flow, mask=m_mask), warp(source, flow, mask=mask).flip(-1))
+    # and a second mirror gives the inputs back
+    for a, b in zip(mirror_target_inputs(m_source, m_coarse, m_flow, m_mask), (source, coarse, flow, mask)):
+        assert torch.equal(a, b)
+
+
+def test_the_mirror_average_is_mirror_equivariant_and_averages_the_two_outputs():
+    from refu.refine.generator import mirror_target_inputs, refine_mirror_averaged
+
+    cfg = RefineConfig.test()
+    torch.manual_seed(0)
+    gen = _with_noise(RefineGenerator(cfg)).eval()
+    with torch.no_grad():
+        gen.residual_gain.fill_(1.0)  # a generator that changes the coarse view visibly
+        inputs = _random_warp_inputs(side=cfg.resolution)
+        averaged = refine_mirror_averaged(gen, *inputs, noise_mode="const")
+        direct = gen(*inputs, noise_mode="const")
+        mirrored = gen(*mirror_target_inputs(*inputs), noise_mode="const").flip(-1)
+        again = refine_mirror_averaged(gen, *mirror_target_inputs(*inputs), noise_mode="const")
+    torch.testing.assert_close(averaged, 0.5 * (direct + mirrored))
+    assert (direct - mirrored).abs().mean() > 1e-3  # the generator alone is not symmetric ...
+    torch.testing.assert_close(again, averaged.flip(-1))  # ... the average is

@@ -242,7 +242,6 @@ def composite_refined(refined: torch.Tensor, coarse: torch.Tensor, mask: torch.T
     return refined * mask + coarse * (1 - mask)
 
 
-
 def mirror_target_inputs(source_image: torch.Tensor, coarse_target: torch.Tensor, warp: torch.Tensor,
                          mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The generator's inputs for the subject mirrored through the plane x = 0: every image and mask flipped

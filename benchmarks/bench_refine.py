@@ -58,6 +58,8 @@ class BackViews:
     refined_once: torch.Tensor | None = None
     """The generator's single pass, composited alike (the paper's refined view), where ``refined`` is the
     mirror average."""
+    warp: torch.Tensor | None = None
+    """The warp ``(2, S, S)`` the generator was given (``BackView.warp``)."""
 
     @property
     def perfect(self) -> torch.Tensor | None:
@@ -122,7 +124,7 @@ def back_views(ckpt: Path, data: Path, *, split: str = "test", views: int = 4,
                                  (s.target_images[0], s.target_masks[0]))
             yield BackViews(subject_id=s.subject_id, yaw=yaw, source=s.image, source_mask=s.mask, coarse=coarse[0],
                             refined=refined, truth=truth, truth_mask=truth_mask, mask=view.mask[0],
-                            refined_once=once if mirror_average else None)
+                            refined_once=once if mirror_average else None, warp=view.warp[0])
 
 
 def sheet_row(v: BackViews) -> torch.Tensor:

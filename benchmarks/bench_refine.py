@@ -87,7 +87,7 @@ def back_views(ckpt: Path, data: Path, *, split: str = "test", views: int = 4,
     from refu.checkpoint import config_from_dict, load_checkpoint, load_into
     from refu.configs import Preset
     from refu.data.dataset import RefuDataset, sample_config
-    from refu.refine.generator import RefineConfig, RefineGenerator, composite_refined, refine_mirror_averaged
+    from refu.refine.generator import RefineConfig, RefineGenerator, composite_refined, refine_and_mirror
     from refu.refine.warp import TARGET_NAMES, TARGET_VIEWS, estimate_footprint, render_back_view
     from refu.training.refine import load_initial_field
     from refu.training.target_views import TargetViewDataset
@@ -117,9 +117,11 @@ def back_views(ckpt: Path, data: Path, *, split: str = "test", views: int = 4,
             view = render_back_view(q, s.source_camera, target=view_of, config=renderer, footprint=fp)
             coarse = view.coarse_back.clamp(0, 1)
             inputs = (s.image[None], coarse, view.warp, view.mask)
-            once = composite_refined(gen(*inputs, noise_mode="const")[0].clamp(0, 1), coarse[0], view.mask[0])
-            refined = (composite_refined(refine_mirror_averaged(gen, *inputs, noise_mode="const")[0].clamp(0, 1),
-                                         coarse[0], view.mask[0]) if mirror_average else once)
+            direct, mirrored = (refine_and_mirror(gen, *inputs, noise_mode="const") if mirror_average else
+                                (gen(*inputs, noise_mode="const"), None))
+            once = composite_refined(direct[0].clamp(0, 1), coarse[0], view.mask[0])
+            refined = (composite_refined((0.5 * (direct + mirrored))[0].clamp(0, 1), coarse[0], view.mask[0])
+                       if mirror_average else once)
             truth, truth_mask = ((s.back_image, s.back_mask) if target == "back" else
                                  (s.target_images[0], s.target_masks[0]))
             yield BackViews(subject_id=s.subject_id, yaw=yaw, source=s.image, source_mask=s.mask, coarse=coarse[0],

@@ -67,7 +67,7 @@ def refined_views(ckpt: Path, views: list[BackViews]) -> dict[str, list[torch.Te
     composited as the pipeline shows them."""
     from refu.checkpoint import config_from_dict, load_checkpoint, load_into
     from refu.configs import Preset
-    from refu.refine.generator import RefineConfig, RefineGenerator, composite_refined, refine_mirror_averaged
+    from refu.refine.generator import RefineConfig, RefineGenerator, composite_refined, refine_and_mirror
 
     loaded = load_checkpoint(ckpt)
     if not loaded.has("refine"):
@@ -79,9 +79,10 @@ def refined_views(ckpt: Path, views: list[BackViews]) -> dict[str, list[torch.Te
     gen.eval()
     out: dict[str, list[torch.Tensor]] = {"once": [], "mirror": []}
     for v in views:
-        inputs = (v.source[None], v.coarse[None], v.warp[None], v.mask[None])
-        for kind, run in (("once", gen), ("mirror", lambda *a, **k: refine_mirror_averaged(gen, *a, **k))):
-            out[kind].append(composite_refined(run(*inputs, noise_mode="const")[0].clamp(0, 1), v.coarse, v.mask))
+        direct, mirrored = refine_and_mirror(gen, v.source[None], v.coarse[None], v.warp[None], v.mask[None],
+                                             noise_mode="const")
+        for kind, image in (("once", direct), ("mirror", 0.5 * (direct + mirrored))):
+            out[kind].append(composite_refined(image[0].clamp(0, 1), v.coarse, v.mask))
     return out
 
 

@@ -256,12 +256,20 @@ def mirror_target_inputs(source_image: torch.Tensor, coarse_target: torch.Tensor
     return source_image.flip(-1), coarse_target.flip(-1), mirrored, mask.flip(-1)
 
 
+def refine_and_mirror(model: RefineGenerator, source_image: torch.Tensor, coarse_target: torch.Tensor,
+                      warp: torch.Tensor, mask: torch.Tensor, /, **kwargs) -> tuple[torch.Tensor, torch.Tensor]:
+    """``model``'s output for the inputs and its output for the mirrored subject (:func:`mirror_target_inputs`)
+    mirrored back: the two terms of :func:`refine_mirror_averaged`, for callers that also want the single pass."""
+    direct = model(source_image, coarse_target, warp, mask, **kwargs)
+    mirrored = model(*mirror_target_inputs(source_image, coarse_target, warp, mask), **kwargs)
+    return direct, mirrored.flip(-1)
+
+
 def refine_mirror_averaged(model: RefineGenerator, source_image: torch.Tensor, coarse_target: torch.Tensor,
                            warp: torch.Tensor, mask: torch.Tensor, /, **kwargs) -> torch.Tensor:
     """The generator's output averaged with its output for the mirrored subject, mirrored back: a test-time
     self-ensemble over the one symmetry the task has (:func:`mirror_target_inputs`; training already mirrors
     half its views, ``TrainSettings.mirror``). Twice ``model``'s cost; ``kwargs`` go to both calls (with a
     seeded ``generator`` under ``noise_mode="random"`` the two calls draw different noise)."""
-    direct = model(source_image, coarse_target, warp, mask, **kwargs)
-    mirrored = model(*mirror_target_inputs(source_image, coarse_target, warp, mask), **kwargs)
-    return 0.5 * (direct + mirrored.flip(-1))
+    direct, mirrored = refine_and_mirror(model, source_image, coarse_target, warp, mask, **kwargs)
+    return 0.5 * (direct + mirrored)

@@ -18,6 +18,7 @@ weights. Front leak and faces are ``bench_back_view.py``'s.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -45,9 +46,9 @@ def rendered_views(ckpt: Path, data: Path, *, split: str, views: int, cache: Pat
     holds the same views of the same initial stage."""
     key = {"data": str(data.resolve()), "split": split, "views": views, "initial": initial_sha1(ckpt)}
     if cache is not None and cache.is_file():
-        saved = torch.load(cache, weights_only=False)
+        saved = torch.load(cache, weights_only=True)  # plain tensors, strings and numbers only
         if saved.get("key") == key:
-            return saved["views"]
+            return [BackViews(**fields) for fields in saved["views"]]
         print(f"{cache} holds other views; rendering again")
     out = [BackViews(subject_id=v.subject_id, yaw=v.yaw, source=v.source, source_mask=v.source_mask,
                      coarse=v.coarse, refined=v.coarse, truth=v.truth, truth_mask=v.truth_mask, mask=v.mask,
@@ -57,7 +58,7 @@ def rendered_views(ckpt: Path, data: Path, *, split: str, views: int, cache: Pat
         print(f"rendered {n}/{len(out)}: {v.subject_id} yaw {v.yaw:.0f}", flush=True)
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"key": key, "views": out}, cache)
+        torch.save({"key": key, "views": [dataclasses.asdict(v) for v in out]}, cache)
     return out
 
 

@@ -1,5 +1,5 @@
 """``python -m refu_viewer``: the same as the ``refu-view`` command."""
 
-from refu_viewer.cli import main
+from refu_viewer.cli import run
 
-raise SystemExit(main())
+run()

@@ -228,6 +228,11 @@ class ViewerApp:
         with self._lock:
             self._errors[client.client_id] = handle
 
+    @property
+    def upload_dir(self) -> str:
+        """The folder of our copies of uploaded SMPL fits (removed by :meth:`close`)."""
+        return self._upload_dir
+
     def close(self) -> None:
         """Stop the jobs, the render workers and the server."""
         self.jobs.close()

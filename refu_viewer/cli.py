@@ -7,15 +7,19 @@ second checkpoint that reconstructs every input again as B of the Compare folder
 to 127.0.0.1 unless ``--host`` says otherwise (``0.0.0.0`` shares it with the network, with a warning and an
 access token in the URL) and prints the URL it actually serves: Viser moves to the next port when the asked
 one is taken. Every request's Host and Origin are checked (:mod:`refu_viewer.access`). SIGTERM stops it
-like Ctrl-C: the uploads folder goes with it.
+like Ctrl-C: the uploads folder goes with it. SIGUSR1 prints every thread's stack to stderr (for a viewer that
+seems stuck) and leaves it running.
 """
 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import os
+import shutil
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -65,7 +69,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+STOP_GRACE = 30.0
+"""Seconds the console script allows from Ctrl-C / SIGTERM to the end of the process (:func:`run`)."""
+
+
+def run() -> None:
+    """The ``refu-view`` console script and ``python -m refu_viewer``: :func:`main`, whose stop is bounded by
+    :data:`STOP_GRACE` (a service manager's SIGTERM must end the process even if a library thread would hold
+    the interpreter open)."""
+    raise SystemExit(main(stop_grace=STOP_GRACE))
+
+
+def main(argv: list[str] | None = None, *, stop_grace: float | None = None) -> int:
+    """``refu-view``; the exit status. ``stop_grace``: once stopping begins, a watchdog thread ends the process
+    after that many seconds, uploads removed and every thread's stack printed (None: no watchdog; in-process
+    callers such as tests keep their interpreter)."""
     args = build_parser().parse_args(argv)
     ckpt = args.ckpt
     if ckpt is None:
@@ -124,16 +142,41 @@ def main(argv: list[str] | None = None) -> int:
         print(f"refu-view: {err}", file=sys.stderr)
         return 2
     previous = signal.signal(signal.SIGTERM, _interrupt)  # so the finally below runs: uploads are removed
+    stacks = hasattr(signal, "SIGUSR1") and sys.__stderr__ is not None
+    if stacks:  # the process's own stderr (fd 2), also where sys.stderr is replaced (pytest's capture)
+        faulthandler.register(signal.SIGUSR1, file=sys.__stderr__, all_threads=True)
     try:
         _announce(app, args, samples, Path(ckpt).name, reconstructor.checkpoint.available)
-        while True:
-            time.sleep(3600)
+        while True:  # short sleeps: a signal the kernel hands to another thread is still acted on within 1 s
+            time.sleep(1.0)
     except KeyboardInterrupt:
         pass
     finally:
         signal.signal(signal.SIGTERM, previous)
+        if stacks:
+            faulthandler.unregister(signal.SIGUSR1)
+        closed = threading.Event()
+        if stop_grace is not None:
+            _exit_watchdog(stop_grace, closed, app.upload_dir)
         app.close()
+        closed.set()
     return 0
+
+
+def _exit_watchdog(seconds: float, closed: threading.Event, upload_dir: str) -> None:
+    """Start a daemon thread that, if the process still runs ``seconds`` from now (stopping hung in
+    ``app.close`` or at interpreter exit), prints every thread's stack, removes the uploads folder and ends the
+    process: status 0 when ``closed`` was set (the viewer had stopped), else 1. A process that ends in time
+    takes the daemon thread with it."""
+    def expire() -> None:
+        time.sleep(seconds)
+        print(f"refu-view: stopping took over {seconds:.0f} s; ending the process. Where each thread was:",
+              file=sys.__stderr__, flush=True)
+        faulthandler.dump_traceback(file=sys.__stderr__, all_threads=True)
+        shutil.rmtree(upload_dir, ignore_errors=True)
+        os._exit(0 if closed.is_set() else 1)
+
+    threading.Thread(target=expire, name="exit-watchdog", daemon=True).start()
 
 
 def _announce(app, args: argparse.Namespace, samples: list, ckpt_name: str, stages) -> None:
@@ -166,4 +209,4 @@ def _interrupt(signum: int, frame: object) -> None:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run()

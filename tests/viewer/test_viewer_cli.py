@@ -101,8 +101,79 @@ def test_sigterm_removes_the_uploads_folder(viewer_checkpoint, tmp_path):
         assert len(folders) == 1
         (folders[0] / "body-upload.pkl").write_bytes(b"an uploaded fit")
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(60) == 0
+        try:  # communicate, not wait: the viewer must never block on a full stdout pipe nobody reads
+            out, _ = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGUSR1)  # the viewer prints every thread's stack: say where it hangs
+            time.sleep(2)
+            proc.kill()
+            out, _ = proc.communicate()
+            raise AssertionError(f"refu-view did not stop within 60 s of SIGTERM; its output:\n{out[-20000:]}")
+        assert proc.returncode == 0, out
     finally:
         if proc.poll() is None:
             proc.kill()
     assert not folders[0].exists()
+
+
+def test_sigusr1_prints_the_threads_and_the_viewer_keeps_serving(viewer_checkpoint, tmp_path):
+    """``kill -USR1`` on a viewer that seems stuck prints every thread's stack to stderr; the viewer goes on
+    serving and still stops cleanly on SIGTERM afterwards."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+
+    from refu_viewer.snapshot import free_port
+
+    env = {**os.environ, "TMPDIR": str(tmp_path), "OMP_NUM_THREADS": "1"}
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "refu_viewer", "--ckpt", str(viewer_checkpoint), "--no-start",
+                             "--port", str(port)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 120
+        line = ""
+        while " at http://" not in line and time.monotonic() < deadline and proc.poll() is None:
+            line = proc.stdout.readline()
+        assert " at http://" in line, "refu-view did not start"
+        url = line.split(" at ", 1)[1].split()[0]
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(1.0)
+        assert proc.poll() is None, "SIGUSR1 stopped the viewer"
+        with urllib.request.urlopen(url, timeout=30) as response:
+            assert response.status == 200
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    assert "Thread 0x" in out and "(most recent call first)" in out and "in main" in out
+
+
+@pytest.mark.parametrize("closed", [True, False])
+def test_the_stop_watchdog_ends_a_process_that_a_thread_holds_open(tmp_path, closed):
+    """Once stopping begins, a thread that would keep the interpreter from exiting (here a non-daemon thread
+    that never ends) cannot keep the viewer alive: after the grace the watchdog prints the threads' stacks,
+    removes the uploads folder and ends the process, 0 if the app had closed, else 1."""
+    import subprocess
+    import sys
+
+    uploads = tmp_path / "refu-view-uploads-x"
+    uploads.mkdir()
+    (uploads / "body-upload.pkl").write_bytes(b"an uploaded fit")
+    script = (
+        "import threading, time\n"
+        "from refu_viewer import cli\n"
+        "closed = threading.Event()\n"
+        f"{'closed.set()' if closed else ''}\n"
+        f"cli._exit_watchdog(1.0, closed, {str(uploads)!r})\n"
+        "threading.Thread(target=lambda: time.sleep(3600), name='stuck-library-thread').start()\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == (0 if closed else 1), proc.stderr
+    assert "stopping took over 1 s" in proc.stderr
+    assert "(most recent call first)" in proc.stderr and "in <lambda>" in proc.stderr  # the stuck thread's stack
+    assert not uploads.exists()

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import math
 import time
 from collections.abc import Iterable
@@ -163,6 +164,9 @@ def run_protocol(ckpt: Path, data: Path, out: Path, config: EvalConfig = EvalCon
                                  mirror_average=config.mirror_average)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"results_shard{shard[0]}of{shard[1]}.csv"
+    settings = {"checkpoint": str(Path(ckpt).resolve()), "data": str(Path(data).resolve()),
+                **dataclasses.asdict(config)}
+    (out / f"settings_shard{shard[0]}of{shard[1]}.json").write_text(json.dumps(settings, indent=1) + "\n")
     rows: list[dict] = []
     sheet: list[np.ndarray] = []
     datasets = {y: RefuDataset(data, split=config.split, seed=config.seed, scans=scans,
@@ -256,8 +260,38 @@ def merge_results(out: Path) -> Path:
     shards = sorted(out.glob("results_shard*of*.csv"))
     if not shards:
         raise FileNotFoundError(f"no results_shard*of*.csv in {out}; run refu-eval first")
+    settings = merged_settings(out, shards)
     rows = read_results(shards)
     _write_csv(out / "results.csv", [{k: ("" if v is None else v) for k, v in r.items()} for r in rows])
     summary = out / "summary.md"
-    summary.write_text("# refu-eval summary\n\n" + summarise(rows))
+    summary.write_text("# refu-eval summary\n\n" + settings_line(settings) + "\n\n" + summarise(rows))
     return summary
+
+
+def merged_settings(out: Path, shards: list[Path]) -> dict | None:
+    """The settings every shard CSV was made with (its ``settings_shard*.json``), the shard itself left out;
+    None when a shard has none (made before refu-eval recorded them). Shards run with different settings
+    (another checkpoint, body, back-view pass...) are refused: their rows would not be one table."""
+    found = {}
+    for csv_path in shards:
+        path = out / csv_path.name.replace("results_", "settings_").replace(".csv", ".json")
+        if not path.is_file():
+            return None
+        found[csv_path.name] = json.loads(path.read_text())
+    first_name, first = next(iter(found.items()))
+    for name, other in found.items():
+        differ = sorted(k for k in {**first, **other} if first.get(k) != other.get(k))
+        if differ:
+            raise ValueError(f"{out}: {first_name} and {name} were run with different settings "
+                             f"({', '.join(differ)}); evaluate them into separate folders")
+    return first
+
+
+def settings_line(settings: dict | None) -> str:
+    """One markdown line saying what the table measured."""
+    if settings is None:
+        return "Settings: not recorded (shards made before refu-eval recorded them)."
+    back = "mirror-averaged" if settings.get("mirror_average", True) else "single pass"
+    return (f"Settings: checkpoint `{settings['checkpoint']}`, data `{settings['data']}` ({settings['split']}), "
+            f"{settings['body']} bodies, {settings['resolution']}^3 grids, threshold {settings['threshold']:g}, "
+            f"back view {back}.")

@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.merge is not None:
         try:
             summary = merge_results(args.merge)
-        except FileNotFoundError as err:
+        except (FileNotFoundError, ValueError) as err:
             return _fail(str(err))
         print(summary.read_text())
         return 0
@@ -84,7 +84,10 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(str(err))
     print(f"results: {path}")
     if shard[1] == 1:
-        print(merge_results(args.out).read_text())
+        try:
+            print(merge_results(args.out).read_text())
+        except ValueError as err:  # other shards in --out, run with other settings
+            return _fail(str(err))
     return 0
 
 

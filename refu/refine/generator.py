@@ -98,6 +98,19 @@ class RefineConfig:
             raise ValueError(f"discriminator.resolution {self.discriminator.resolution} != "
                              f"resolution {self.resolution}")
 
+    def widened(self, factor: float) -> RefineConfig:
+        """This architecture with every channel count (``widths``, ``source_widths``, ``fpn_widths``) times
+        ``factor``, rounded, at least 1; the resolutions, blocks and discriminator unchanged. For measuring
+        whether the demo generator's narrow levels limit it (``refu-train refine --width-multiplier``)."""
+        if not factor > 0:
+            raise ValueError(f"the width factor must be positive, got {factor!r}")
+
+        def scale(ws: tuple[int, ...]) -> tuple[int, ...]:
+            return tuple(max(1, round(w * factor)) for w in ws)
+
+        return dataclasses.replace(self, widths=scale(self.widths), source_widths=scale(self.source_widths),
+                                   fpn_widths=scale(self.fpn_widths))
+
     @property
     def levels(self) -> int:
         """Number of resolution levels L."""

@@ -153,6 +153,10 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--modulation", choices=("warped", "coarse_target", "adain"), default="warped",
                    help="style-block modulation: warped source features (the paper), or the Table 3 ablations "
                         "(a) coarse_target: features of the coarse back view, (b) adain: a pooled source style vector")
+    q.add_argument("--width-multiplier", type=float, default=1.0, metavar="M",
+                   help="every generator, source-encoder and FPN channel count times M (the preset's when 1): a "
+                        "wider demo generator, to measure whether its narrow levels limit it; recorded in the "
+                        "checkpoint, which refu-recon, refu-eval and refu-view load as they are (default 1)")
     q = sub.add_parser("all", help="the recipe: data, every stage, merge, evaluation, bundled assets",
                        description="Generate the synthetic data (train and held-out test folders), train the "
                                    "initial, refine, fusion and body stages, merge them into "
@@ -263,7 +267,11 @@ def _train_refine(args: argparse.Namespace) -> int:
     import dataclasses
 
     chosen = preset(args.preset)
-    chosen = dataclasses.replace(chosen, refine=dataclasses.replace(chosen.refine, modulation=args.modulation))
+    if not args.width_multiplier > 0:
+        return _fail(f"--width-multiplier must be positive, got {args.width_multiplier}")
+    refine = dataclasses.replace(chosen.refine, modulation=args.modulation)
+    chosen = dataclasses.replace(chosen, refine=refine if args.width_multiplier == 1 else
+                                 refine.widened(args.width_multiplier))
     try:
         training = recipe_overrides(args, "refine")
     except ValueError as err:

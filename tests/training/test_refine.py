@@ -312,3 +312,27 @@ def test_warm_start_begins_from_a_trained_refiner_and_is_compared_on_resume(init
     other = dataclasses.replace(p, refine=dataclasses.replace(p.refine, modulation="adain"))
     with pytest.raises(CheckpointError, match="modulation"):
         RefineTrainer(dataclasses.replace(run, out=tmp_path / "y", preset=other))
+
+
+def test_a_wider_generator_trains_is_recorded_and_loads_where_the_checkpoint_is_used(initial, tmp_path, capsys):
+    """``--width-multiplier 2``: every channel count doubled, in the saved config and the weights; the
+    reconstructor builds the generator from that config (not the preset's); a width that
+    is not positive is refused in one line."""
+    from refu.pipeline import Reconstructor
+    from refu.scripts.train import main
+
+    data, ckpt = initial
+    out = tmp_path / "wide"
+    assert main(["refine", "--data", str(data), "--out", str(out), "--preset", "test", "--from", str(ckpt),
+                 "--steps", "1", "--preview-every", "0", "--width-multiplier", "2"]) == 0
+    base = preset("test").refine
+    stage = load_checkpoint(out / "refine.safetensors").stages["refine"]
+    assert stage.config["widths"] == [2 * w for w in base.widths]
+    assert stage.config["fpn_widths"] == [2 * w for w in base.fpn_widths]
+    rec = Reconstructor.from_checkpoint(out / "refine.safetensors")
+    assert rec.generator.config.widths == tuple(2 * w for w in base.widths)
+    narrow = sum(p.numel() for p in type(rec.generator)(base).parameters())
+    assert sum(p.numel() for p in rec.generator.parameters()) > 3 * narrow
+    assert main(["refine", "--data", str(data), "--out", str(tmp_path / "z"), "--preset", "test", "--from",
+                 str(ckpt), "--steps", "1", "--width-multiplier", "0"]) == 2
+    assert "--width-multiplier must be positive" in capsys.readouterr().err

@@ -46,10 +46,15 @@ def rendered_views(ckpt: Path, data: Path, *, split: str, views: int, cache: Pat
     holds the same views of the same initial stage."""
     key = {"data": str(data.resolve()), "split": split, "views": views, "initial": initial_sha1(ckpt)}
     if cache is not None and cache.is_file():
-        saved = torch.load(cache, weights_only=True)  # plain tensors, strings and numbers only
-        if saved.get("key") == key:
+        try:
+            saved = torch.load(cache, weights_only=True)  # plain tensors, strings and numbers only
+        except Exception as err:  # noqa: BLE001 - an older (pickled) or damaged file: render again
+            print(f"{cache} is not a cache this script can read ({type(err).__name__}); rendering again")
+            saved = {}
+        if isinstance(saved, dict) and saved.get("key") == key:
             return [BackViews(**fields) for fields in saved["views"]]
-        print(f"{cache} holds other views; rendering again")
+        if saved:
+            print(f"{cache} holds other views; rendering again")
     out = [BackViews(subject_id=v.subject_id, yaw=v.yaw, source=v.source, source_mask=v.source_mask,
                      coarse=v.coarse, refined=v.coarse, truth=v.truth, truth_mask=v.truth_mask, mask=v.mask,
                      warp=v.warp)

@@ -33,6 +33,10 @@ def test_refiners_are_scored_on_the_views_bench_back_view_renders(trained_test_c
     monkeypatch.setattr(bench_refiners, "back_views", lambda *a, **k: iter(()))
     assert bench_refiners.rendered_views(ckpt, data, split="test", views=1, cache=cache) == []
     assert "holds other views" in capsys.readouterr().out
+    # a file it cannot read (an older pickled cache, or junk) is rendered again, not a crash
+    cache.write_bytes(b"not a torch file")
+    assert bench_refiners.rendered_views(ckpt, data, split="test", views=1, cache=cache) == []
+    assert "not a cache this script can read" in capsys.readouterr().out
 
 
 def test_a_checkpoint_with_another_initial_stage_is_refused(trained_test_checkpoints, monkeypatch, tmp_path):

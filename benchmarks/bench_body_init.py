@@ -37,6 +37,10 @@ With the defaults of the eighth session (a person whose face is not seen starts 
 estimator; limbs turned to the 2D keypoints), same 36 views: 14.92 cm (PA 9.93), facing within 30 degrees 97%
 (the old defaults 13.39 cm, 94%, in the same run); the real-photo benchmark that chose them is
 ``bench_real_multiview.py``.
+
+Under each summary the landmark start is also rebuilt with each limb's depth sign, then its elevation, taken from
+the truth (:func:`depth_oracles`): on those 36 views (thirteenth session) 10.06 cm PA as MediaPipe gives it, 8.51
+with the signs right (28 of 288 limbs had it wrong), 4.99 with the elevations right.
 """
 
 from __future__ import annotations
@@ -75,7 +79,7 @@ def similarity(P: np.ndarray, T: np.ndarray) -> tuple[float, np.ndarray, float]:
 
 
 BREAKDOWN = ("v2v", "depth", "plane", "no_t", "height_pct", "no_ts", "rot_deg", "pa", "pa_pose", "pa_shape", "phen",
-             "oracle_pa")
+             "oracle_pa", "start_pa", "sign_pa", "elevation_pa", "sign_flips", "limbs")
 """Columns of :func:`error_breakdown`, in print order."""
 
 
@@ -97,7 +101,70 @@ def oracle_start_pa(body, truth, camera, cm: float) -> float:
     return float("nan") if found is None else similarity(body.pose(found[0]).vertices, mesh.vertices)[2] * cm
 
 
-def error_breakdown(body, pred, truth, camera, cm: float) -> dict[str, float]:
+def limbs_with_true_depth(targets, truth_world: np.ndarray, mode: str, *, min_elevation: float = 0.2):
+    """Diagnosis, not inference: ``targets`` (MediaPipe's) with each :data:`~refu.inputs.landmark_init.LIMBS`
+    vector of its 3D ``world`` changed from the torso outwards (a child limb starts at its moved parent, the
+    feet follow the ankles), keeping MediaPipe's length and image-plane direction. ``mode``: ``"sign"`` negates the
+    limb's depth (its ``z``, the camera axis) where it points the other way than the truth's and the truth's
+    elevation (``|z| / length``) is over ``min_elevation`` (a limb across the image plane has no sign to get
+    wrong); ``"elevation"`` takes the truth's elevation itself. ``truth_world``: the true keypoints ``(K, 3)`` in
+    the rows of ``targets.names``, in the same axes. Returns (targets, limbs whose sign was wrong, limbs seen)."""
+    from refu.inputs.landmark_init import FOLLOWERS, LIMBS
+
+    if mode not in ("sign", "elevation"):
+        raise ValueError(f"mode must be 'sign' or 'elevation', got {mode!r}")
+    index = {n: i for i, n in enumerate(targets.names)}
+    original = np.array(targets.world, dtype=np.float64)
+    world, wrong, seen = original.copy(), 0, 0
+    for _, _, head, tail in LIMBS:
+        if head not in index or tail not in index:
+            continue
+        h, t = index[head], index[tail]
+        limb, true = original[t] - original[h], truth_world[t] - truth_world[h]
+        length, true_length = float(np.linalg.norm(limb)), float(np.linalg.norm(true))
+        seen += 1
+        flipped = np.sign(limb[2]) != np.sign(true[2]) and abs(true[2]) > min_elevation * true_length
+        wrong += int(flipped)
+        if mode == "sign" and flipped:
+            limb = limb * np.array([1.0, 1.0, -1.0])
+        elif mode == "elevation":
+            e = true[2] / true_length
+            plane = limb[:2] / max(float(np.linalg.norm(limb[:2])), 1e-12)
+            limb = length * np.concatenate([np.sqrt(max(1.0 - e * e, 0.0)) * plane, [e]])
+        shift = world[h] + limb - world[t]
+        world[t] += shift
+        for follower in FOLLOWERS.get(tail, ()):
+            if follower in index:
+                world[index[follower]] += shift
+    return replace(targets, world=world), wrong, seen
+
+
+def depth_oracles(body, truth, camera, cm: float, keypoints) -> dict[str, float]:
+    """Diagnosis, not inference: the PA error (cm) of the pipeline's landmark start (true shape, limbs turned to
+    the 2D keypoints) from MediaPipe's ``keypoints`` as they are (``start_pa``), with each limb's depth sign
+    taken from the truth (``sign_pa``) and with its elevation taken from the truth (``elevation_pa``), and how
+    many limbs had the wrong sign (``sign_flips`` of ``limbs``): how much of the start's pose error a choice
+    between a limb towards and away from the camera could remove, and how much needs its depth itself."""
+    from refu.inputs.landmark_init import landmark_body
+
+    nan = float("nan")
+    if keypoints is None or keypoints.world is None:
+        return {"start_pa": nan, "sign_pa": nan, "elevation_pa": nan, "sign_flips": nan, "limbs": nan}
+    mesh = body.pose(truth)
+    K = mesh.keypoints[[mesh.keypoint_names.index(n) for n in keypoints.names]]
+    truth_world = K - K.mean(0)
+
+    def start_pa(targets) -> float:
+        found = landmark_body(body, targets, camera, shape=truth.shape, limbs_from_image=True)
+        return nan if found is None else similarity(body.pose(found[0]).vertices, mesh.vertices)[2] * cm
+
+    signed, wrong, seen = limbs_with_true_depth(keypoints, truth_world, "sign")
+    return {"start_pa": start_pa(keypoints), "sign_pa": start_pa(signed),
+            "elevation_pa": start_pa(limbs_with_true_depth(keypoints, truth_world, "elevation")[0]),
+            "sign_flips": float(wrong), "limbs": float(seen)}
+
+
+def error_breakdown(body, pred, truth, camera, cm: float, keypoints=None) -> dict[str, float]:
     """Where a fitted body's per-vertex error (cm) comes from, peeled off in this order (each a mean distance between
     corresponding vertices of the fitted and the true body, world box, times ``cm`` per unit):
 
@@ -109,7 +176,9 @@ def error_breakdown(body, pred, truth, camera, cm: float) -> dict[str, float]:
       (Procrustes: translation, scale, rotation removed), i.e. what articulated pose and shape leave;
     * ``pa_pose``: the same for the true shape posed with the fitted pose and global rotation (pose alone);
       ``pa_shape``: the fitted shape in the true pose (shape alone); ``phen``: the largest phenotype difference;
-    * ``oracle_pa``: :func:`oracle_start_pa` (the start's method on exact landmarks)."""
+    * ``oracle_pa``: :func:`oracle_start_pa` (the start's method on exact landmarks);
+    * ``start_pa``, ``sign_pa``, ``elevation_pa``, ``sign_flips``, ``limbs``: :func:`depth_oracles` of MediaPipe's
+      ``keypoints`` (NaN without them)."""
     from scipy.spatial.transform import Rotation
 
     P, T = body.pose(pred).vertices, body.pose(truth).vertices
@@ -137,6 +206,7 @@ def error_breakdown(body, pred, truth, camera, cm: float) -> dict[str, float]:
         "pa_shape": similarity(shape_only, T_m)[2] * 100.0,
         "phen": max(abs(pred.shape.get(k, 0.5) - truth.shape.get(k, 0.5)) for k in truth.shape),
         "oracle_pa": oracle_start_pa(body, truth, camera, cm),
+        **depth_oracles(body, truth, camera, cm, keypoints),
     }
 
 
@@ -282,7 +352,7 @@ def run_view(rec, dataset, i: int, paths, cache: Path | None = None) -> dict:
         posed = estimated_body(rec.estimator, body, rec.initial, inputs, steps=steps,
                                resolution=rec.preset.body_resolution, keypoints=keypoints, settings=settings)
         seconds = time.perf_counter() - t0 + detect
-        parts = error_breakdown(body, posed.params, truth, inputs.camera, cm)
+        parts = error_breakdown(body, posed.params, truth, inputs.camera, cm, keypoints)
         fe = angle_between(facing_deg(posed.params), true_facing)
         row[name] = (parts["v2v"], fe, seconds)
         cells.append(f"{parts['v2v']:7.2f} {fe:7.1f} {seconds:6.2f}")
@@ -315,13 +385,18 @@ def summarise(rows: list[dict], paths) -> None:
             print(f"{'':>5} PA (cm): base {pa[:, 0].mean():.2f} -> new {pa[:, 1].mean():.2f} (median change "
                   f"{np.median(pa[:, 1] - pa[:, 0]):+.2f}; new better in {(pa[:, 1] < pa[:, 0]).sum()}, worse in "
                   f"{(pa[:, 1] > pa[:, 0]).sum()} views)")
-        mean = {k: float(np.mean([r["breakdown"][k] for r in chosen])) for k in BREAKDOWN}
+        mean = {k: float(np.nanmean([r["breakdown"][k] for r in chosen])) for k in BREAKDOWN}
+        flips = int(np.nansum([r["breakdown"]["sign_flips"] for r in chosen]))
+        limbs = int(np.nansum([r["breakdown"]["limbs"] for r in chosen]))
         print(f"{'':>5} new path's error, peeled (cm): as fitted {mean['v2v']:.2f} | centroid offset: depth "
               f"{mean['depth']:.2f}, image plane {mean['plane']:.2f} | translation removed {mean['no_t']:.2f} | "
               f"height {mean['height_pct']:.1f}% of the truth's; scale removed {mean['no_ts']:.2f} | global rotation "
               f"{mean['rot_deg']:.1f} deg; rotation removed (PA) {mean['pa']:.2f} | pose alone (true shape) "
               f"{mean['pa_pose']:.2f}, shape alone (true pose) {mean['pa_shape']:.2f}, largest phenotype error "
               f"{mean['phen']:.2f} | the start's method on exact landmarks (PA) {mean['oracle_pa']:.2f}")
+        print(f"{'':>5} the landmark start (true shape), PA (cm): as MediaPipe gives it {mean['start_pa']:.2f} | each "
+              f"limb's depth sign from the truth {mean['sign_pa']:.2f} ({flips} of {limbs} limbs had it wrong) | each "
+              f"limb's elevation from the truth {mean['elevation_pa']:.2f}")
 
 
 if __name__ == "__main__":

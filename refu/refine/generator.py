@@ -260,8 +260,10 @@ def mirror_target_inputs(source_image: torch.Tensor, coarse_target: torch.Tensor
     """The generator's inputs for the subject mirrored through the plane x = 0: every image and mask flipped
     left-right, the warp flipped with its x coordinate negated (so each target pixel still points at the same,
     mirrored, source pixel) and :data:`~refu.refine.warp.OUTSIDE_FLOW` kept off the mask, as the renderer
-    would have written it for the mirrored subject. The source and every target camera share the vertical
-    plane through the subject's axis (``refu.cameras``), so the mirrored inputs are those of a real subject
+    would have written it for the mirrored subject. The source and back cameras lie in the plane x = 0
+    (``refu.cameras``: yaw 0 and 180), which the mirror maps onto itself; a side camera (yaw 90 or 270, the 4-view
+    variant's) maps onto the opposite side's, a view that variant also refines, and the generator is not told
+    which target it refines. Either way the mirrored inputs are those of a real subject seen by a target camera,
     and the mirrored target view is the right answer for them."""
     flipped = warp.flip(-1)
     outside = (flipped == OUTSIDE_FLOW).all(dim=1, keepdim=True)

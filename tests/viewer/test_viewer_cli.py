@@ -76,11 +76,10 @@ def test_every_host_but_loopback_warns():
         assert cli.exposure_warning(host) is None, host
 
 
-def test_sigterm_removes_the_uploads_folder(viewer_checkpoint, tmp_path):
-    """``refu-view`` stopped with SIGTERM (as service managers and ``kill`` do) removes its uploads folder,
-    an uploaded SMPL pickle in it included, and exits 0."""
+def _start_viewer(viewer_checkpoint, tmp_path):
+    """``python -m refu_viewer --no-start`` with its temporary files under ``tmp_path``: (the process, its line
+    saying where it serves), once it serves."""
     import os
-    import signal
     import subprocess
     import sys
     import time
@@ -91,12 +90,25 @@ def test_sigterm_removes_the_uploads_folder(viewer_checkpoint, tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "refu_viewer", "--ckpt", str(viewer_checkpoint), "--no-start",
                              "--port", str(free_port())], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
+    deadline = time.monotonic() + 120
+    line = ""
+    while " at http://" not in line and time.monotonic() < deadline and proc.poll() is None:
+        line = proc.stdout.readline()
+    if " at http://" not in line:
+        proc.kill()
+        raise AssertionError("refu-view did not start")
+    return proc, line
+
+
+def test_sigterm_removes_the_uploads_folder(viewer_checkpoint, tmp_path):
+    """``refu-view`` stopped with SIGTERM (as service managers and ``kill`` do) removes its uploads folder,
+    an uploaded SMPL pickle in it included, and exits 0."""
+    import signal
+    import subprocess
+    import time
+
+    proc, line = _start_viewer(viewer_checkpoint, tmp_path)
     try:
-        deadline = time.monotonic() + 120
-        line = ""
-        while " at http://" not in line and time.monotonic() < deadline and proc.poll() is None:
-            line = proc.stdout.readline()
-        assert " at http://" in line, "refu-view did not start"
         folders = list(tmp_path.glob("refu-view-uploads-*"))
         assert len(folders) == 1
         (folders[0] / "body-upload.pkl").write_bytes(b"an uploaded fit")
@@ -119,26 +131,12 @@ def test_sigterm_removes_the_uploads_folder(viewer_checkpoint, tmp_path):
 def test_sigusr1_prints_the_threads_and_the_viewer_keeps_serving(viewer_checkpoint, tmp_path):
     """``kill -USR1`` on a viewer that seems stuck prints every thread's stack to stderr; the viewer goes on
     serving and still stops cleanly on SIGTERM afterwards."""
-    import os
     import signal
-    import subprocess
-    import sys
     import time
     import urllib.request
 
-    from refu_viewer.snapshot import free_port
-
-    env = {**os.environ, "TMPDIR": str(tmp_path), "OMP_NUM_THREADS": "1"}
-    port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "refu_viewer", "--ckpt", str(viewer_checkpoint), "--no-start",
-                             "--port", str(port)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    proc, line = _start_viewer(viewer_checkpoint, tmp_path)
     try:
-        deadline = time.monotonic() + 120
-        line = ""
-        while " at http://" not in line and time.monotonic() < deadline and proc.poll() is None:
-            line = proc.stdout.readline()
-        assert " at http://" in line, "refu-view did not start"
         url = line.split(" at ", 1)[1].split()[0]
         proc.send_signal(signal.SIGUSR1)
         time.sleep(1.0)

@@ -47,9 +47,9 @@ FIELD_RECIPE_OPTIONS = ("batch_size", "lr", "lr_schedule", "lr_final", "n_occupa
 REFINE_RECIPE_OPTIONS = ("batch_size", "lr", "ema_half_life")
 # Loss weights a refine run may override (fields of RefineLossWeights, under RefineTrainingConfig.losses), with
 # the flags they take (``--l1-weight`` rather than ``--l1``); their argparse names start with ``loss_``.
-REFINE_LOSS_OPTIONS = ("l1", "adv", "adv_warmup", "feature_match")
+REFINE_LOSS_OPTIONS = ("l1", "adv", "adv_warmup", "feature_match", "l2")
 _LOSS_FLAGS = {"l1": "--l1-weight", "adv": "--adv-weight", "adv_warmup": "--adv-warmup",
-               "feature_match": "--feature-match-weight"}
+               "feature_match": "--feature-match-weight", "l2": "--l2-weight"}
 _FLAGS = {"init_from": "--from"}
 _METAVARS = {"init_from": "CKPT", "warm_start": "CKPT", "vgg_weights": "FILE", "extra_data": "DIR",
              "cache_subjects": "N"}

@@ -82,11 +82,12 @@ from refu.training.recipes import recipe
 from refu.training.refine_config import RefineTrainingConfig
 from refu.training.state import require_finite_weights
 from refu.training.refine_losses import (discriminator_adv_loss, feature_matching_loss, generator_adv_loss,
-                                         generator_total, masked_l1, perceptual_loss_from, r1_penalty)
+                                         generator_total, masked_l1, masked_l2, perceptual_loss_from,
+                                         r1_penalty)
 
 CHECKPOINT_NAME = "refine.safetensors"
-LOG_FIELDS = ("step", "seconds", "g_total", "l1", "vgg", "adv", "d_adv", "r1", "fm")
-"""log.csv's columns (``fm`` last: a run logged before it resumes with its older columns in place)."""
+LOG_FIELDS = ("step", "seconds", "g_total", "l1", "vgg", "adv", "d_adv", "r1", "fm", "l2")
+"""log.csv's columns (``fm`` and ``l2`` last: a run logged before them resumes with its older columns in place)."""
 
 
 @dataclass(frozen=True)
@@ -241,7 +242,7 @@ class RefineSettings:
     ADDED_SINCE: ClassVar[tuple[tuple[str, object], ...]] = (("recipe.losses.feature_match", 0.0),
                                                              ("cache_renderer", "exact"), ("targets", "back"),
                                                              ("preset_config.field.target_views", 1),
-                                                             ("warm_start", ""))
+                                                             ("warm_start", ""), ("recipe.losses.l2", 0.0))
     """Settings gained after runs were saved, with the value those runs trained with (filled into their
     saved settings on resume, ``refu.training.state.fill_added_settings``)."""
     NOT_COMPARED: ClassVar[tuple[str, ...]] = ("recipe.iterations",)
@@ -450,10 +451,12 @@ class RefineTrainer:
             fm = feature_matching_loss(fake_features, real_features)
             vgg = None if self.perceptual is None else self.perceptual(fake, target, mask)
             terms = generator_total(l1=masked_l1(fake, target, mask), adv=generator_adv_loss(fake_logits), vgg=vgg,
-                                    weights=self.weights, adv_weight=self.weights.adv_at(self.step_index), fm=fm)
+                                    weights=self.weights, adv_weight=self.weights.adv_at(self.step_index), fm=fm,
+                                    l2=masked_l2(fake, target, mask))
         self._generator_update(terms["total"])
         self.discriminator.requires_grad_(True)
-        out = {"g_total": terms["total"], "l1": terms["l1"], "adv": terms["adv"], "d_adv": d_adv, "fm": fm}
+        out = {"g_total": terms["total"], "l1": terms["l1"], "adv": terms["adv"], "d_adv": d_adv, "fm": fm,
+               "l2": terms["l2"]}
         if vgg is not None:
             out["vgg"] = vgg
         if r1 is not None:
@@ -461,15 +464,15 @@ class RefineTrainer:
         return {k: float(v.detach()) for k, v in out.items()}
 
     def _step_generator_only(self, batch: RefineInputs, mask: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
-        """The generator step of :meth:`step` without a discriminator: L1 (and the perceptual term where it is
-        on). ``adv``, ``d_adv`` and ``fm`` are not computed: they are absent from the terms, and ``log.csv``
-        writes them as ``nan``."""
+        """The generator step of :meth:`step` without a discriminator: L1, the squared error (logged at any
+        weight) and the perceptual term where it is on. ``adv``, ``d_adv`` and ``fm`` are not computed: they
+        are absent from the terms, and ``log.csv`` writes them as ``nan``."""
         self.generator.train()
         with self.precision.autocast():
             fake = self.refine(batch, mask, generator=self.noise)
             vgg = None if self.perceptual is None else self.perceptual(fake, target, mask)
             terms = generator_total(l1=masked_l1(fake, target, mask), adv=fake.new_zeros(()), vgg=vgg,
-                                    weights=self.weights, adv_weight=0.0)
+                                    weights=self.weights, adv_weight=0.0, l2=masked_l2(fake, target, mask))
         self._generator_update(terms["total"])
         return {("g_total" if k == "total" else k): float(v.detach()) for k, v in terms.items() if k != "adv"}
 

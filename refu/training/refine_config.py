@@ -32,11 +32,16 @@ class RefineLossWeights:
     """Weight of pix2pixHD's discriminator feature matching (``refine_losses.feature_matching_loss``, our
     addition: a perceptual term without downloaded weights); 0, the paper's recipe, leaves it out of the
     objective (it is still logged). Runs saved before the field existed trained with 0."""
+    l2: float = 0.0
+    """Weight of the masked mean squared error (``refine_losses.masked_l2``, our addition; always logged as
+    ``l2``). L1 regresses each pixel to the median of what it could be, a squared error to the mean, which is
+    what PSNR rewards where the back is not predictable from the front; 0, the paper's recipe, leaves it out.
+    Runs saved before the field existed trained with 0."""
 
     def __post_init__(self) -> None:
         if not (isinstance(self.adv_warmup, int) and self.adv_warmup >= 0):
             raise ValueError(f"RefineLossWeights.adv_warmup must be an integer >= 0, got {self.adv_warmup!r}")
-        for name in ("l1", "vgg", "adv", "r1_gamma", "feature_match"):
+        for name in ("l1", "vgg", "adv", "r1_gamma", "feature_match", "l2"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"RefineLossWeights.{name} must be a finite number >= 0, got {value!r}")

@@ -21,7 +21,9 @@ adv * L_adv + vgg * L_vgg + l1 * L_l1 with the weights of
 :class:`refu.training.refine_config.RefineLossWeights` (re-exported here), plus our addition,
 ``feature_match`` * L_fm: pix2pixHD's discriminator feature matching (:func:`feature_matching_loss`), a
 perceptual term that needs no downloaded weights (its features are the discriminator's own, trained on the
-back views); the paper's recipe has it at 0.
+back views); the paper's recipe has it at 0. And ``l2`` * :func:`masked_l2`, a masked mean squared error
+(also ours, at 0 in the paper's recipe): where the back cannot be told from the front, L1 pulls each pixel to
+the median of what it could be and a squared error to their mean, the value PSNR scores best.
 
 The paper gives no values for lambda_l1, lambda_vgg and the R1 lambda. Our defaults (l1 = 1, vgg = 1, adv = 1,
 R1 gamma = 10 applied lazily every 16 discriminator steps) are those of Pose with Style (AlBahar et al. 2021),
@@ -68,6 +70,15 @@ def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> t
     _check_pair(pred, target, mask)
     count = mask.sum() * (pred.shape[1] if mask.shape[1] == 1 else 1)
     return torch.abs(pred * mask - target * mask).sum() / count.clamp_min(1.0)
+
+
+def masked_l2(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """:func:`masked_l1` with squared differences: ``sum (pred * mask - target * mask)^2`` over the masked
+    element count (our addition, ``RefineLossWeights.l2``); scalar, 0 for an empty mask. With a soft mask a
+    pixel's error is weighted by the mask's square, as eq. 8 weights it by the mask."""
+    _check_pair(pred, target, mask)
+    count = mask.sum() * (pred.shape[1] if mask.shape[1] == 1 else 1)
+    return torch.square(pred * mask - target * mask).sum() / count.clamp_min(1.0)
 
 
 class PerceptualLoss(nn.Module):
@@ -188,12 +199,13 @@ def feature_matching_loss(fake_features: Sequence[torch.Tensor], real_features: 
 
 def generator_total(*, l1: torch.Tensor, adv: torch.Tensor, vgg: torch.Tensor | None,
                     weights: RefineLossWeights, adv_weight: float | None = None,
-                    fm: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                    fm: torch.Tensor | None = None, l2: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Eq. 11 plus feature matching: the terms by name plus ``total`` = adv * L_adv + vgg * L_vgg + l1 * L_l1
     + feature_match * L_fm (all scalars); ``adv_weight`` replaces ``weights.adv`` (the trainer passes
     :meth:`RefineLossWeights.adv_at` of its step). ``vgg`` is None when the perceptual loss is off; the term is
     then absent and its weight counts as 0. ``fm`` (:func:`feature_matching_loss`) is None when not computed;
-    given, it is reported, and it joins the total when ``weights.feature_match`` > 0."""
+    given, it is reported, and it joins the total when ``weights.feature_match`` > 0; ``l2``
+    (:func:`masked_l2`) likewise, joining it when ``weights.l2`` > 0."""
     terms = {"l1": l1, "adv": adv}
     total = weights.l1 * l1 + (weights.adv if adv_weight is None else adv_weight) * adv
     if vgg is not None:
@@ -203,4 +215,8 @@ def generator_total(*, l1: torch.Tensor, adv: torch.Tensor, vgg: torch.Tensor | 
         terms["fm"] = fm
         if weights.feature_match > 0:
             total = total + weights.feature_match * fm
+    if l2 is not None:
+        terms["l2"] = l2
+        if weights.l2 > 0:
+            total = total + weights.l2 * l2
     return {**terms, "total": total}

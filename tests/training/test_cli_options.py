@@ -94,10 +94,10 @@ def test_refine_loss_weights_override_the_recipes_and_keep_the_others():
     args = parser.parse_args(["refine", "--data", "d", "--out", "o", "--preset", "demo"])
     assert recipe_overrides(args, "refine") is None
     args = parser.parse_args(["refine", "--data", "d", "--out", "o", "--preset", "demo", "--adv-weight", "0",
-                              "--feature-match-weight", "0", "--ema-half-life", "0"])
+                              "--feature-match-weight", "0", "--ema-half-life", "0", "--l2-weight", "50"])
     got = recipe_overrides(args, "refine")
     assert got == dataclasses.replace(base, ema_half_life=0.0,
-                                      losses=dataclasses.replace(base.losses, adv=0.0, feature_match=0.0))
+                                      losses=dataclasses.replace(base.losses, adv=0.0, feature_match=0.0, l2=50.0))
     assert got.losses.l1 == base.losses.l1 == 10.0 and got.losses.adv_warmup == base.losses.adv_warmup
     args = parser.parse_args(["refine", "--data", "d", "--out", "o", "--preset", "demo", "--l1-weight", "-1"])
     with pytest.raises(ValueError, match="l1 must be a finite number >= 0"):

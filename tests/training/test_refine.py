@@ -204,8 +204,8 @@ def test_a_step_logs_feature_matching_and_a_positive_weight_trains_with_it(initi
     assert a["fm"] == pytest.approx(b["fm"]) and b["g_total"] == pytest.approx(a["g_total"] + 5.0 * b["fm"], rel=1e-4)
 
 
-def _save_without_feature_match(monkeypatch):
-    """Make the trainer save its settings as a run from before ``feature_match`` existed."""
+def _save_without_feature_match(monkeypatch, *, also_l2: bool = True):
+    """Make the trainer save its settings as a run from before ``feature_match`` (and ``l2``) existed."""
     import refu.training.scaffold as scaffold
 
     today = scaffold.plain_settings
@@ -213,6 +213,8 @@ def _save_without_feature_match(monkeypatch):
     def older(settings):
         plain = today(settings)
         del plain["recipe"]["losses"]["feature_match"]
+        if also_l2:
+            del plain["recipe"]["losses"]["l2"]
         return plain
 
     monkeypatch.setattr(scaffold, "plain_settings", older)
@@ -229,18 +231,39 @@ def test_a_run_saved_before_feature_matching_resumes(initial, tmp_path, monkeypa
         _save_without_feature_match(m)
         train_refine(_run(data, ckpt, out, steps=2), progress=False)
     saved = load_training_state(training_state_path(out / "refine.safetensors")).extra["settings"]
-    assert "feature_match" not in saved["recipe"]["losses"]
-    log = out / "log.csv"  # as an older run logged it: no fm column
-    rows = [r[:-1] for r in csv.reader(open(log))]
+    assert "feature_match" not in saved["recipe"]["losses"] and "l2" not in saved["recipe"]["losses"]
+    log = out / "log.csv"  # as an older run logged it: no fm or l2 column
+    rows = [r[:-2] for r in csv.reader(open(log))]
+    assert rows[0][-1] == "r1"
     log.write_text("".join(",".join(r) + "\n" for r in rows))
     train_refine(_run(data, ckpt, out, steps=3), resume=True, progress=False)
     got = list(csv.DictReader(open(log)))
     assert [r["step"] for r in got] == ["1", "2", "3"] and got[0]["fm"] is None and float(got[2]["fm"]) > 0
+    assert got[0]["l2"] is None and float(got[2]["l2"]) > 0
     # The older run trained without feature matching: a recipe with it is another run.
     r = recipe("test").refine
     weighted = dataclasses.replace(r, losses=dataclasses.replace(r.losses, feature_match=1.0))
     with pytest.raises(CheckpointError, match=r"recipe.losses.feature_match: saved 0.0, now 1.0"):
         RefineTrainer(dataclasses.replace(_run(data, ckpt, out, steps=4), training=weighted), resume=True)
+    squared = dataclasses.replace(r, losses=dataclasses.replace(r.losses, l2=2.0))
+    with pytest.raises(CheckpointError, match=r"recipe.losses.l2: saved 0.0, now 2.0"):
+        RefineTrainer(dataclasses.replace(_run(data, ckpt, out, steps=4), training=squared), resume=True)
+
+
+def test_a_step_logs_the_squared_error_and_a_positive_weight_trains_with_it(initial, tmp_path):
+    import dataclasses
+
+    data, ckpt = initial
+    r = recipe("test").refine
+    for label, losses in (("full", r.losses), ("l1", dataclasses.replace(r.losses, adv=0.0, feature_match=0.0))):
+        plain = RefineTrainer(dataclasses.replace(_run(data, ckpt, tmp_path / f"p{label}", steps=1),
+                                                  training=dataclasses.replace(r, losses=losses)))
+        weighted = RefineTrainer(dataclasses.replace(
+            _run(data, ckpt, tmp_path / f"w{label}", steps=1),
+            training=dataclasses.replace(r, losses=dataclasses.replace(losses, l2=3.0))))
+        a, b = plain.step(), weighted.step()  # same seed, same batch: the totals differ by 3 * l2
+        assert 0 < a["l2"] < a["l1"] and a["l2"] == pytest.approx(b["l2"])
+        assert b["g_total"] == pytest.approx(a["g_total"] + 3.0 * b["l2"], rel=1e-4)
 
 
 def test_an_l1_only_recipe_skips_the_discriminator_and_trains_the_same_generator(initial, tmp_path):
@@ -253,7 +276,7 @@ def test_an_l1_only_recipe_skips_the_discriminator_and_trains_the_same_generator
     assert not trainer.discriminator_used
     d_before = {k: v.clone() for k, v in trainer.discriminator.state_dict().items()}
     terms = trainer.step()
-    assert set(terms) == {"g_total", "l1"} and terms["g_total"] == pytest.approx(terms["l1"])
+    assert set(terms) == {"g_total", "l1", "l2"} and terms["g_total"] == pytest.approx(terms["l1"])
     assert all(torch.equal(v, trainer.discriminator.state_dict()[k]) for k, v in d_before.items())
     # The generator's update is the one the full step makes with the same zero weights: the discriminator
     # cannot reach it. (The full step draws the noise once more, so both use the stored noise images here.)
@@ -270,7 +293,7 @@ def test_an_l1_only_recipe_skips_the_discriminator_and_trains_the_same_generator
     rows_out = tmp_path / "log"
     train_refine(dataclasses.replace(_run(data, ckpt, rows_out, steps=1), training=l1_only), progress=False)
     row = next(csv.DictReader(open(rows_out / "log.csv")))
-    assert row["d_adv"] == "nan" and row["fm"] == "nan" and float(row["l1"]) > 0
+    assert row["d_adv"] == "nan" and row["fm"] == "nan" and float(row["l1"]) > 0 and float(row["l2"]) > 0
 
 
 def test_resume_does_not_compare_the_recipes_default_step_count(initial, tmp_path):

@@ -9,7 +9,8 @@ import torch
 from refu.nets.vgg import VGGFeatures, WeightsFileError
 from refu.training.refine_losses import (
     PAPER_VGG_LAYERS, PAPER_VGG_WEIGHTS, PerceptualLoss, RefineLossWeights, discriminator_adv_loss,
-    feature_matching_loss, generator_adv_loss, generator_total, masked_l1, perceptual_loss_from, r1_penalty,
+    feature_matching_loss, generator_adv_loss, generator_total, masked_l1, masked_l2, perceptual_loss_from,
+    r1_penalty,
 )
 
 
@@ -47,6 +48,25 @@ def test_masked_l1_checks_shapes():
         masked_l1(target, target, mask[:, :, :8])
     with pytest.raises(ValueError, match="target"):
         masked_l1(target, target[:1], mask)
+
+
+def test_masked_l2_is_the_mean_squared_error_over_masked_elements():
+    target, mask = images_and_mask()
+    pred = target + 0.5 * mask + 3.0 * (1 - mask)  # off by 0.5 inside, by 3 outside
+    assert float(masked_l2(pred, target, mask)) == pytest.approx(0.25)
+    assert float(masked_l2(pred, target, mask.expand_as(target))) == pytest.approx(0.25)
+    assert float(masked_l2(target + 0.5, target, 0.5 * mask)) == pytest.approx(0.25 * 0.5)  # mask squared
+    # Half the masked pixels off by 0.2, half by 0: L1 0.1, squared error 0.02 (the mean squared, not L1's).
+    half = mask.clone()
+    half[:, :, :, : half.shape[-1] // 2] = 0
+    assert float(masked_l2(target + 0.2 * half, target, mask)) == pytest.approx(0.02)
+    assert float(masked_l1(target + 0.2 * half, target, mask)) == pytest.approx(0.1)
+    empty = torch.rand_like(target, requires_grad=True)
+    loss = masked_l2(empty, target, torch.zeros_like(mask))
+    loss.backward()
+    assert float(loss.detach()) == 0.0 and torch.isfinite(empty.grad).all()
+    with pytest.raises(ValueError, match="mask"):
+        masked_l2(target, target, mask[:, :, :8])
 
 
 # ------------------------------------------------------------------------------------------- eq. 9
@@ -199,6 +219,18 @@ def test_generator_total_adds_feature_matching_only_at_a_positive_weight():
     assert RefineLossWeights().feature_match == 0.0  # the paper's recipe: no feature matching
     with pytest.raises(ValueError, match="feature_match"):
         RefineLossWeights(feature_match=-1.0)
+
+
+def test_generator_total_adds_the_squared_error_only_at_a_positive_weight():
+    l1, adv, l2 = torch.tensor(0.1), torch.tensor(0.7), torch.tensor(0.02)
+    off = generator_total(l1=l1, adv=adv, vgg=None, weights=RefineLossWeights(l1=2.0, adv=0.5), l2=l2)
+    assert float(off["l2"]) == pytest.approx(0.02) and float(off["total"]) == pytest.approx(0.2 + 0.35)
+    on = generator_total(l1=l1, adv=adv, vgg=None, weights=RefineLossWeights(l1=2.0, adv=0.5, l2=50.0), l2=l2)
+    assert float(on["total"]) == pytest.approx(0.2 + 0.35 + 50.0 * 0.02)
+    assert "l2" not in generator_total(l1=l1, adv=adv, vgg=None, weights=RefineLossWeights(l2=50.0))
+    assert RefineLossWeights().l2 == 0.0  # the paper's recipe: L1 only
+    with pytest.raises(ValueError, match="l2"):
+        RefineLossWeights(l2=float("nan"))
 
 
 # ------------------------------------------------------------------------------ feature matching

@@ -60,6 +60,16 @@ def _check_pair(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) ->
         raise ValueError(f"mask must be ({b}, 1, {h}, {w}) (or ({b}, {c}, {h}, {w})), got {tuple(mask.shape)}")
 
 
+def _masked_difference(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``pred * mask - target * mask`` and the masked element count (``C * sum(mask)``, ``sum(mask)`` for a
+    per-channel mask; at least 1, so an empty mask gives 0), the shapes checked: what eq. 8 and its squared
+    variant share."""
+    _check_pair(pred, target, mask)
+    count = mask.sum() * (pred.shape[1] if mask.shape[1] == 1 else 1)
+    return pred * mask - target * mask, count.clamp_min(1.0)
+
+
 def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Eq. 8: ``sum |pred * mask - target * mask|`` divided by the masked element count
     ``C * sum(mask)`` (``sum(mask)`` for a per-channel mask); scalar.
@@ -67,18 +77,16 @@ def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> t
     ``pred``, ``target``: ``(B, C, H, W)``; ``mask``: ``(B, 1, H, W)`` (or ``(B, C, H, W)``) in [0, 1].
     Pixels outside the mask contribute 0; an empty mask gives 0. Gradients reach every input that
     requires them (the caller passes the ground-truth target and mask)."""
-    _check_pair(pred, target, mask)
-    count = mask.sum() * (pred.shape[1] if mask.shape[1] == 1 else 1)
-    return torch.abs(pred * mask - target * mask).sum() / count.clamp_min(1.0)
+    difference, count = _masked_difference(pred, target, mask)
+    return torch.abs(difference).sum() / count
 
 
 def masked_l2(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """:func:`masked_l1` with squared differences: ``sum (pred * mask - target * mask)^2`` over the masked
     element count (our addition, ``RefineLossWeights.l2``); scalar, 0 for an empty mask. With a soft mask a
     pixel's error is weighted by the mask's square, as eq. 8 weights it by the mask."""
-    _check_pair(pred, target, mask)
-    count = mask.sum() * (pred.shape[1] if mask.shape[1] == 1 else 1)
-    return torch.square(pred * mask - target * mask).sum() / count.clamp_min(1.0)
+    difference, count = _masked_difference(pred, target, mask)
+    return torch.square(difference).sum() / count
 
 
 class PerceptualLoss(nn.Module):

@@ -12,7 +12,9 @@ L1 and PSNR ``bench_back_view.py`` prints for that checkpoint. A checkpoint whos
 first one's is refused (its coarse views would be other views). For a folder made with ``refu-synth
 --accessories`` the views are also scored by the accessories their subject carries. ``--cache`` keeps the
 rendered views (a torch file) for the next run; it is only reused for the same data, split, views and initial
-weights. Front leak and faces are ``bench_back_view.py``'s.
+weights. Front leak and faces are ``bench_back_view.py``'s. Each refiner's line also gives its generator's
+parameter count and the median wall time per view of its two passes (as seen and mirrored, one call, the
+threads torch was given), so a wider refiner's cost is measured beside its gain, in the same run.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import argparse
 import dataclasses
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -68,9 +71,10 @@ def rendered_views(ckpt: Path, data: Path, *, split: str, views: int, cache: Pat
 
 
 @torch.no_grad()
-def refined_views(ckpt: Path, views: list[BackViews]) -> dict[str, list[torch.Tensor]]:
+def refined_views(ckpt: Path, views: list[BackViews]) -> tuple[dict[str, list[torch.Tensor]], int, float]:
     """``ckpt``'s refined views of ``views``, ``once`` (the single pass) and ``mirror`` (the mirror average),
-    composited as the pipeline shows them."""
+    composited as the pipeline shows them; the generator's parameter count; the median seconds per view of
+    its two passes."""
     from refu.checkpoint import config_from_dict, load_checkpoint, load_into
     from refu.configs import Preset
     from refu.refine.generator import RefineConfig, RefineGenerator, composite_refined, refine_and_mirror
@@ -84,12 +88,15 @@ def refined_views(ckpt: Path, views: list[BackViews]) -> dict[str, list[torch.Te
     load_into(gen, stage)
     gen.eval()
     out: dict[str, list[torch.Tensor]] = {"once": [], "mirror": []}
+    seconds = []
     for v in views:
+        start = time.perf_counter()
         direct, mirrored = refine_and_mirror(gen, v.source[None], v.coarse[None], v.warp[None], v.mask[None],
                                              noise_mode="const")
+        seconds.append(time.perf_counter() - start)
         for kind, image in (("once", direct), ("mirror", 0.5 * (direct + mirrored))):
             out[kind].append(composite_refined(image[0].clamp(0, 1), v.coarse, v.mask))
-    return out
+    return out, sum(p.numel() for p in gen.parameters()), float(np.median(seconds))
 
 
 def accessory_groups(views: list[BackViews], data: Path) -> dict[str, list[int]]:
@@ -133,7 +140,9 @@ def main() -> None:
     groups = accessory_groups(views, args.data)
     print(line(f"coarse, {len(views)} views of split {args.split!r}", coarse, coarse))
     for ckpt in args.ckpt:
-        refined = refined_views(ckpt, views)
+        refined, parameters, seconds = refined_views(ckpt, views)
+        print(f"{ckpt}: generator {parameters:,} parameters, {1000 * seconds:.0f} ms per view for both passes "
+              f"(median of {len(views)}, {torch.get_num_threads()} threads)")
         for kind, label in (("once", "single pass"), ("mirror", "mirror-averaged")):
             scores = np.array([masked_scores(r, v.truth, v.truth_mask) for r, v in zip(refined[kind], views)])
             print(line(f"{ckpt} {label}", coarse, scores))

@@ -70,7 +70,7 @@ from refu.data.dataset import RefuDataset, sample_config
 from refu.data.thuman import ScanOptions
 from refu.fields import ImplicitField
 from refu.nets.discriminator import Discriminator
-from refu.refine.generator import RefineGenerator
+from refu.refine.generator import RefineConfig, RefineGenerator
 from refu.training import distributed as dist_utils
 from refu.training.loop import Intervals, run_training
 from refu.training.precision import MixedPrecision, PrecisionConfig
@@ -251,6 +251,22 @@ class RefineSettings:
     steps in issue 16; the runs saved before resume as they were)."""
 
 
+def _width_hint(saved: dict, wanted: RefineConfig) -> str:
+    """Where a saved refiner differs from ``wanted`` only by its channel counts (``RefineConfig.widened``), the
+    factor between them, as the option that sets it; otherwise nothing."""
+    from refu.serialization import config_to_dict
+
+    widths = saved.get("widths")
+    if not widths or not wanted.widths or not widths[0]:
+        return ""
+    factor = widths[0] / wanted.widths[0]
+    for candidate in {factor, round(factor, 2)}:
+        if config_to_dict(wanted.widened(candidate)) == dict(saved):
+            return (f"; its channel counts are {candidate:g}x this run's, so --width-multiplier {candidate:g} "
+                    f"(times any given already) builds this run at its width")
+    return ""
+
+
 class RefineTrainer:
     """Generator, discriminator, their optimisers, the cache and the data position; ``step()`` trains both."""
 
@@ -382,7 +398,8 @@ class RefineTrainer:
         if stage.config and dict(stage.config) != wanted:
             keys = sorted(k for k in {**stage.config, **wanted} if stage.config.get(k) != wanted.get(k))
             raise CheckpointError(f"--warm-start {path}: its refiner was built with other settings "
-                                  f"(differs in {', '.join(keys)}); pass one of this architecture")
+                                  f"(differs in {', '.join(keys)}); pass one of this architecture"
+                                  f"{_width_hint(stage.config, self.run.preset.refine)}")
         load_into(self.generator, stage, name=f"--warm-start {path} refine stage")
         return weights_sha1(self.generator.state_dict())
 

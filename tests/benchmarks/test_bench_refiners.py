@@ -21,7 +21,13 @@ def test_refiners_are_scored_on_the_views_bench_back_view_renders(trained_test_c
     views = bench_refiners.rendered_views(ckpt, data, split="test", views=2, cache=cache)
     reference = list(back_views(ckpt, data, split="test", views=2))
     assert [(v.subject_id, v.yaw) for v in views] == [(v.subject_id, v.yaw) for v in reference] and len(views) == 2
-    refined = bench_refiners.refined_views(ckpt, views)
+    refined, parameters, seconds = bench_refiners.refined_views(ckpt, views)
+    from refu.checkpoint import config_from_dict, load_checkpoint
+    from refu.refine.generator import RefineConfig, RefineGenerator
+    stage = load_checkpoint(ckpt).stages["refine"]
+    built = RefineGenerator(config_from_dict(RefineConfig, stage.config))
+    assert parameters == sum(p.numel() for p in built.parameters()) > 0  # the checkpoint's own architecture
+    assert 0 < seconds < 60
     for v, r, once, mirror in zip(views, reference, refined["once"], refined["mirror"]):
         assert torch.equal(v.coarse, r.coarse) and torch.equal(v.warp, r.warp) and torch.equal(v.truth, r.truth)
         torch.testing.assert_close(once, r.refined_once, atol=1e-6, rtol=0)

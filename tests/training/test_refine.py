@@ -333,8 +333,12 @@ def test_warm_start_begins_from_a_trained_refiner_and_is_compared_on_resume(init
         RefineTrainer(dataclasses.replace(run, out=tmp_path / "x", warm_start=ckpt))
     p = preset("test")
     other = dataclasses.replace(p, refine=dataclasses.replace(p.refine, modulation="adain"))
-    with pytest.raises(CheckpointError, match="modulation"):
+    with pytest.raises(CheckpointError, match="modulation") as refused:
         RefineTrainer(dataclasses.replace(run, out=tmp_path / "y", preset=other))
+    assert "--width-multiplier" not in str(refused.value)  # not a matter of width: no hint
+    narrower = dataclasses.replace(p, refine=p.refine.widened(0.5))  # the saved refiner is 2x this run's
+    with pytest.raises(CheckpointError, match=r"channel counts are 2x this run's, so --width-multiplier 2 "):
+        RefineTrainer(dataclasses.replace(run, out=tmp_path / "z", preset=narrower))
 
 
 def test_a_wider_generator_trains_is_recorded_and_loads_where_the_checkpoint_is_used(initial, tmp_path, capsys):
